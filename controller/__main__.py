@@ -2,7 +2,12 @@
 
     python -m controller --loop NAME (--model KP,T,B,D[,A] | --model-file FILE.json |
         --identify) [--per-direction] [--runs DIR] [--pv-timeout S] [--failsafe MV]
-        [--step-size FRAC] [--describe-timeout S] [--listen ..] [--connect ..] [--zmode ..]
+        [--step-size FRAC] [--mv-limits LO:HI] [--tuning robust|tight|TAU_C]
+        [--describe-timeout S] [--listen ..] [--connect ..] [--zmode ..]
+    python -m controller --site FILE [--group NAME | --loops A,B] [zenoh options]
+
+``--site`` runs the controllers of several loops of a site file
+(:mod:`schemas.sitefile`) in this one process, on one Zenoh session.
 
 ``--model`` gives b, d and a as fractions of T (the paper's convention).  ``--model-file``
 is a JSON object ``{"Kp":, "T":, "b":, "d":, "a":}``, or ``{"up": {...}, "down": {...}}``
@@ -20,7 +25,8 @@ import threading
 from pathlib import Path
 
 from schemas import keys, session
-from schemas.cli import arg_type, loop_name, number, open_session, Parser, run_main, Usage
+from schemas.cli import (add_site_arguments, arg_type, loop_name, number, open_session,
+                         parse_range, Parser, run_main, site_loops, site_settings, Usage)
 
 from .models import SOPDT
 
@@ -32,6 +38,21 @@ PROG = "python -m controller"
 
 
 _model = arg_type(SOPDT.parse)
+_mv_limits = arg_type(lambda text: parse_range(text, "MV limits"))
+
+
+def _tuning(text: str):
+    from .tuning import ROBUST, TIGHT
+    if text in (ROBUST, TIGHT):
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise ValueError(f"expected {ROBUST}, {TIGHT} or a closed-loop time constant in s, "
+                         f"got {text!r}") from None
+    if not (v >= 0 and v < float("inf")):
+        raise ValueError(f"a closed-loop time constant must be finite and >= 0: {text!r}")
+    return v
 
 
 def _model_of(d, where: str) -> SOPDT:
@@ -72,9 +93,9 @@ def build_parser() -> Parser:
     p = Parser(prog=PROG, description="Time-optimum set-point changes with an adaptive "
                 "SOPDT model, as a Zenoh service (PV in on ddc/<loop>/pv, MV out on "
                 "ddc/<loop>/mv, set points from ddc/<loop>/setpoint only).")
-    p.add_argument("--loop", type=loop_name, required=True,
-                   help="loop name: 1-64 of A-Z a-z 0-9 _ -")
-    src = p.add_mutually_exclusive_group(required=True)
+    p.add_argument("--loop", type=loop_name,
+                   help="loop name: 1-64 of A-Z a-z 0-9 _ - (required without --site)")
+    src = p.add_mutually_exclusive_group()
     src.add_argument("--model", type=_model, metavar="KP,T,B,D[,A]",
                      help="initial model (b, d, a as fractions of T)")
     src.add_argument("--model-file", metavar="FILE",
@@ -98,25 +119,46 @@ def build_parser() -> Parser:
     p.add_argument("--rel-rms-limit", type=fraction, metavar="FRAC",
                    help="refits: largest residual RMS as a fraction of the excursion "
                         "(default 0.02; 0.05 suits a nonlinear plant such as the reactor)")
+    p.add_argument("--mv-limits", type=_mv_limits, metavar="LO:HI",
+                   help="output limits inside the plant's MV range: the bang-bang bounds "
+                        "and the PID clamp (default: the plant's range)")
+    p.add_argument("--tuning", type=arg_type(_tuning), default="robust",
+                   metavar="robust|tight|TAU_C",
+                   help="PID tuning: SIMC with the robust (default) or tight closed-loop "
+                        "time constant, or TAU_C in s")
     p.add_argument("--describe-timeout", type=positive, default=30.0, metavar="S",
                    help="wall s to wait for the plant's description at start (default 30)")
     session.add_arguments(p, role="connect")
+    add_site_arguments(p)
     return p
+
+
+def _models(args) -> dict | None:
+    if args.model is not None:
+        return {"up": args.model, "down": args.model}
+    if args.model_file:
+        return _model_file(args.model_file)
+    return None
 
 
 def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    models = None
-    if args.model is not None:
-        models = {"up": args.model, "down": args.model}
-    elif args.model_file:
-        models = _model_file(args.model_file)
+    if args.site:
+        site, loops = site_loops(args, "controller", build_parser,
+                                 allow=("runs", "describe_timeout"))
+        chosen = [ns for _, ns in loops]
+    else:
+        if not args.loop or not (args.model or args.model_file or args.identify):
+            raise Usage("--loop and one of --model, --model-file, --identify are required "
+                        "(or --site FILE)")
+        site, chosen = None, [args]
+    specs = [(ns, _models(ns)) for ns in chosen]          # usage errors before Zenoh
     try:
-        zsettings = session.settings_from_args(args)
+        zsettings = site_settings(args, site) if site else session.settings_from_args(args)
     except ValueError as e:
         raise Usage(str(e)) from None
 
-    from .service import ControllerService, ServiceConfig, describe_plant, log
+    from .service import ControllerService, log, run_controllers
 
     stop = threading.Event()                 # handlers first: a SIGTERM at start-up
     for sig in (signal.SIGTERM, signal.SIGINT):  # still ends cleanly
@@ -124,40 +166,61 @@ def run(argv: list[str] | None = None) -> int:
     zs = open_session(PROG, zsettings)
     if zs is None:
         return 1
-    service = None
+    services = []
     try:
-        log(args.loop, f"waiting for the plant to describe itself on "
-                       f"{keys.plant_describe(args.loop)}")
-        try:
-            plant = describe_plant(zs, args.loop, args.describe_timeout, stop)
-        except RuntimeError as e:
-            print(f"{PROG}: error: {e}", file=sys.stderr)
-            return 1
-        if plant is None:                    # stopped while waiting
-            return 0
-        lo, hi = plant["mv_min"], plant["mv_max"]
-        if args.failsafe is not None and not lo <= args.failsafe <= hi:
-            raise Usage(f"--failsafe {args.failsafe:g} is outside the plant's MV limits "
-                         f"[{lo:g}, {hi:g}]")
-        cfg = ServiceConfig(args.loop, models, identify=args.identify,
-                            per_direction=args.per_direction, runs=Path(args.runs),
-                            pv_timeout=args.pv_timeout, failsafe=args.failsafe,
-                            step_size=args.step_size, step_direction=args.step_direction,
-                            rel_rms_limit=args.rel_rms_limit)
-        service = ControllerService(zs, cfg, plant)
-        what = ("identifying the model by a step test" if args.identify else
-                f"model {models['up']}" if models["up"] == models["down"] else
-                f"models up {models['up']} / down {models['down']}")
-        log(args.loop, f"plant {plant['name']} (MV [{lo:g}, {hi:g}], dt {plant['dt']:g} s, "
-                       f"{plant['mode']}); {what}; runs {Path(args.runs) / args.loop}; "
-                       f"zenoh {zsettings.mode} connect {zsettings.connect}")
-        service.run(stop)
-        log(args.loop, "stopping")
+        for ns, models in specs:
+            got = _configure(zs, ns, models, stop, zsettings)
+            if got is None:
+                return 0 if stop.is_set() else 1
+            services.append(ControllerService(zs, *got))
+        run_controllers(services, stop)
         return 0
     finally:
-        if service is not None:
-            service.close()
-        zs.close()
+        try:
+            for service in services:
+                log(service.loop, "stopping")
+                service.close()
+        finally:
+            zs.close()          # an open session would keep the process alive
+
+
+def _configure(zs, args, models, stop, zsettings):
+    """``(ServiceConfig, plant description)`` of one loop once its plant has described
+    itself; None if stopped or no description came."""
+    from schemas.query import operating_limits
+
+    from .service import ServiceConfig, describe_plant, log
+
+    log(args.loop, f"waiting for the plant to describe itself on "
+                   f"{keys.plant_describe(args.loop)}")
+    try:
+        plant = describe_plant(zs, args.loop, args.describe_timeout, stop)
+    except RuntimeError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return None
+    if plant is None:                        # stopped while waiting
+        return None
+    try:
+        lo, hi = operating_limits(plant, args.mv_limits, args.loop)
+    except ValueError as e:
+        raise Usage(str(e)) from None
+    if args.failsafe is not None and not lo <= args.failsafe <= hi:
+        raise Usage(f"loop {args.loop}: --failsafe {args.failsafe:g} is outside the MV "
+                    f"limits [{lo:g}, {hi:g}]")
+    cfg = ServiceConfig(args.loop, models, identify=args.identify,
+                        per_direction=args.per_direction, runs=Path(args.runs),
+                        pv_timeout=args.pv_timeout, failsafe=args.failsafe,
+                        step_size=args.step_size, step_direction=args.step_direction,
+                        rel_rms_limit=args.rel_rms_limit, mv_limits=args.mv_limits,
+                        tau_c=args.tuning)
+    what = ("identifying the model by a step test" if args.identify else
+            f"model {models['up']}" if models["up"] == models["down"] else
+            f"models up {models['up']} / down {models['down']}")
+    log(args.loop, f"plant {plant['name']} (MV [{lo:g}, {hi:g}], dt {plant['dt']:g} s, "
+                   f"{plant['mode']}); {what}; tuning {args.tuning}; runs "
+                   f"{Path(args.runs) / args.loop}; zenoh {zsettings.mode} connect "
+                   f"{zsettings.connect}")
+    return cfg, plant
 
 
 def main(argv: list[str] | None = None) -> int:

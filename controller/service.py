@@ -54,8 +54,9 @@ from .learning import Learning
 from .models import SOPDT
 from .modes import TimeOptimalController
 from .transient_log import TransientLog
+from .tuning import DEFAULT_TAU_C
 
-__all__ = ["ServiceConfig", "ControllerService", "describe_plant"]
+__all__ = ["ServiceConfig", "ControllerService", "run_controllers", "describe_plant"]
 
 OK, BAD, WAITING = "OK", "BAD", "WAITING"
 PREROLL = 20            # samples at rest opening each record (and before a step test)
@@ -73,6 +74,10 @@ class ServiceConfig:
     ``step_direction`` its sign (``mid``: towards mid-range, ``up``, ``down``).
     ``rel_rms_limit`` relaxes the refit's poor-fit test for a nonlinear plant (None:
     the refit's default; see :data:`controller.refit.NONLINEAR_REL_RMS_LIMIT`).
+    ``mv_limits`` are the controller's output limits ``(lo, hi)``, MV units, inside the
+    plant's physical range (None: the plant's range): the bang-bang bounds and the PID's
+    clamp.  ``tau_c`` is the PID tuning rule (:func:`controller.tuning.simc`: "robust",
+    "tight" or a closed-loop time constant in s).
     """
 
     loop: str
@@ -85,6 +90,8 @@ class ServiceConfig:
     step_size: float = 0.1
     step_direction: str = "mid"
     rel_rms_limit: float | None = None
+    mv_limits: tuple[float, float] | None = None
+    tau_c: float | str = DEFAULT_TAU_C
 
 
 def log(loop: str, text: str) -> None:
@@ -99,7 +106,8 @@ class ControllerService(Learning):
 
     def __init__(self, session, cfg: ServiceConfig, plant: dict) -> None:
         self.cfg, self.session, self.loop = cfg, session, cfg.loop
-        self.mv_min, self.mv_max, self.dt = plant["mv_min"], plant["mv_max"], plant["dt"]
+        self.mv_min, self.mv_max = cfg.mv_limits or (plant["mv_min"], plant["mv_max"])
+        self.dt = plant["dt"]
         self.units = {"pv_units": plant["pv_units"], "mv_units": plant["mv_units"]}
         self._plant_mv = plant["mv"]
         self._desc_mv, self._desc_wall = None, 0.0   # a re-description (plant restart)
@@ -151,7 +159,7 @@ class ControllerService(Learning):
 
     def _new_controller(self, models: dict, mv0: float, old=None) -> TimeOptimalController:
         ctl = TimeOptimalController(dict(models), self.mv_min, self.mv_max, dt=self.dt,
-                                    preroll=PREROLL, mv0=mv0)
+                                    preroll=PREROLL, mv0=mv0, tau_c=self.cfg.tau_c)
         if old is not None:                 # counters are totals since start
             ctl.counters = old.counters
         if self._ident is not None:         # hold the MV still until the step test
@@ -444,14 +452,17 @@ class ControllerService(Learning):
         if self._status_soon or now - self._last_status_wall >= STATUS_PERIOD:
             self._publish_status()
 
+    def watch(self, now: float) -> None:
+        """Watchdog, idle flushes and periodic status (``now``: monotonic wall s)."""
+        with self._lock:
+            try:
+                self._watch(now)
+            except Exception as e:
+                self._say(f"internal error in the watchdog: {type(e).__name__}: {e}")
+
     def run(self, stop: threading.Event) -> None:
         """Watch the PV and publish status until ``stop`` is set."""
-        while not stop.wait(TICK):
-            with self._lock:
-                try:
-                    self._watch(time.monotonic())
-                except Exception as e:
-                    self._say(f"internal error in the watchdog: {type(e).__name__}: {e}")
+        run_controllers([self], stop)
 
     def close(self) -> None:
         """Stop taking input, finish the fits, close files, undeclare everything."""
@@ -463,6 +474,15 @@ class ControllerService(Learning):
             _quiet(self._publish_status)
         for p in (self._token, *self._pub.values()):
             _quiet(p.undeclare)
+
+
+def run_controllers(services: list[ControllerService], stop: threading.Event) -> None:
+    """Watch every service of ``services`` (one process hosting many loops) until
+    ``stop`` is set; samples and set points are handled on Zenoh's threads."""
+    while not stop.wait(TICK):
+        now = time.monotonic()
+        for s in services:
+            s.watch(now)
 
 
 def _quiet(action) -> None:

@@ -4,6 +4,10 @@
         [--dt S] [--mv-timeout S] [--failsafe MV] [--noise SD --seed N] [--r0 PV]
         [--duration S] [--status-period S] [--listen ENDPOINTS] [--connect ENDPOINTS]
         [--zmode peer|client] [--config FILE]
+    python -m plant_sim --site FILE [--group NAME | --loops A,B] [zenoh options]
+
+``--site`` serves several loops of a site file (:mod:`schemas.sitefile`) in this one
+process on one Zenoh session, their realtime ticks phased evenly over the period.
 
 ``--config FILE`` is a JSON object whose keys are the long options (``"mode"``,
 ``"mv_timeout"``, ``"listen"``: a list or a comma-separated string, ...) plus
@@ -22,7 +26,8 @@ import sys
 import threading
 
 from schemas import session
-from schemas.cli import loop_name, number, open_session, Parser, run_main, Usage
+from schemas.cli import (add_site_arguments, loop_name, number, open_session, Parser,
+                         run_main, site_loops, site_settings, Usage)
 
 PROG = "python -m plant_sim"
 _CONFIG_DICTS = ("overrides", "zenoh")
@@ -70,6 +75,7 @@ def build_parser() -> Parser:
                    help="wall s between plant status messages (default 1)")
     p.add_argument("--config", metavar="FILE", help="JSON file of options (see module doc)")
     session.add_arguments(p, role="listen")
+    add_site_arguments(p)
     return p
 
 
@@ -146,51 +152,67 @@ def run(argv: list[str] | None = None) -> int:
         from plant_sim.catalog import plant_names
         print("\n".join(plant_names()))
         return 0
-    if not args.plant or not args.loop:
-        raise Usage("--plant and --loop are required")
+    if args.site:
+        site, loops = site_loops(args, "plant", build_parser,
+                                 allow=("status_period", "duration"))
+        items = [(ns, spec.overrides) for spec, ns in loops]
+    else:
+        if not args.plant or not args.loop:
+            raise Usage("--plant and --loop are required (or --site FILE)")
+        site, items = None, [(args, dicts.get("overrides", {}))]
     try:
-        zsettings = session.settings_from_args(args, dicts.get("zenoh"))
+        zsettings = (site_settings(args, site, dicts.get("zenoh")) if site else
+                     session.settings_from_args(args, dicts.get("zenoh")))
     except ValueError as e:
         raise Usage(str(e)) from None
-    plant, mv0 = _build_plant(args, dicts.get("overrides", {}))
-
-    from plant_sim.service import ServiceConfig
-    try:
-        cfg = ServiceConfig(loop=args.loop, mode=args.mode,
-                            dt=args.dt or plant.scenario.dt, speed=args.speed,
-                            mv_timeout=args.mv_timeout, failsafe=args.failsafe,
-                            duration=args.duration, status_period=args.status_period)
-    except ValueError as e:
-        raise Usage(str(e)) from None
+    plants = [_prepare(ns, overrides) for ns, overrides in items]
 
     # Handlers first: a SIGTERM during start-up still ends cleanly.
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set())
                 for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        return _serve(plant, mv0, cfg, zsettings, stop, args)
+        return _serve(plants, zsettings, stop)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
-def _serve(plant, mv0, cfg, zsettings, stop, args) -> int:
-    from plant_sim.service import PlantService
+def _prepare(args, overrides: dict):
+    """``(plant, mv0, ServiceConfig, args)`` of one loop's options."""
+    from plant_sim.service import ServiceConfig
+
+    plant, mv0 = _build_plant(args, overrides)
+    try:
+        cfg = ServiceConfig(loop=args.loop, mode=args.mode,
+                            dt=args.dt or plant.scenario.dt, speed=args.speed,
+                            mv_timeout=args.mv_timeout, failsafe=args.failsafe,
+                            duration=args.duration, status_period=args.status_period)
+    except ValueError as e:
+        raise Usage(f"loop {args.loop}: {e}") from None
+    return plant, mv0, cfg, args
+
+
+def _serve(plants, zsettings, stop) -> int:
+    from plant_sim.service import PlantService, run_plants
 
     zs = open_session(PROG, zsettings)
     if zs is None:
         return 1
-    service = None
+    services = []
     try:
-        service = PlantService(plant, zs, cfg, mv0, noise_sd=args.noise, seed=args.seed)
-        print(f"plant_sim: {plant.name} on loop {cfg.loop} ({cfg.mode}, dt {cfg.dt:g} s"
-              f"{f', speed {cfg.speed:g}' if cfg.mode == 'realtime' else ''}), "
-              f"zenoh {zsettings.mode} listen {zsettings.listen} connect {zsettings.connect}",
-              file=sys.stderr, flush=True)
-        service.run(stop)
-        return 1 if service.fatal else 0
+        for plant, mv0, cfg, args in plants:
+            services.append(PlantService(plant, zs, cfg, mv0, noise_sd=args.noise,
+                                         seed=args.seed))
+            print(f"plant_sim: {plant.name} on loop {cfg.loop} ({cfg.mode}, dt {cfg.dt:g} s"
+                  f"{f', speed {cfg.speed:g}' if cfg.mode == 'realtime' else ''})",
+                  file=sys.stderr, flush=True)
+        print(f"plant_sim: {len(services)} loop(s), zenoh {zsettings.mode} listen "
+              f"{zsettings.listen} connect {zsettings.connect}", file=sys.stderr, flush=True)
+        run_plants(services, stop)
+        return 1 if any(s.fatal for s in services) else 0
     finally:
-        if service is not None:
+        for service in services:
             service.close()
         zs.close()
 

@@ -28,10 +28,12 @@ reason and never applied; an MV beyond the limits is clipped by the plant and fl
 """
 from __future__ import annotations
 
+import heapq
 import math
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,10 +43,12 @@ from schemas.codec import WireError
 
 from .base import Plant
 
-__all__ = ["ServiceConfig", "PlantService", "LOCKSTEP", "REALTIME"]
+__all__ = ["ServiceConfig", "PlantService", "run_plants", "LOCKSTEP", "REALTIME"]
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 WAITING, RUNNING, MV_TIMEOUT, STOPPED = "waiting", "running", "mv_timeout", "stopped"
+#: Realtime steps over which the lateness and MV-latency percentiles are reported.
+LATENCY_WINDOW = 1024
 
 # Fields of the plant's describe() that the description carries at top level.
 _BASE_FIELDS = {"name", "pv_name", "pv_units", "mv_name", "mv_units", "mv_min", "mv_max",
@@ -176,9 +180,14 @@ class PlantService:
         self._first_sent = False
         self._status_soon = True
         self._max_late = 0.0
+        # Realtime: lateness of the recent steps after their deadlines, and the latency
+        # of the MVs answering in time (sample published -> MV received), wall s.
+        self._lateness: deque = deque(maxlen=LATENCY_WINDOW)
+        self._latency: deque = deque(maxlen=LATENCY_WINDOW)
+        self._next_status = self._start_wall
         self.counters = dict.fromkeys(
             ("samples", "resent", "mv_received", "mv_accepted", "mv_stale", "saturated",
-             "timeouts", "stalls", "missed_deadlines"), 0)
+             "timeouts", "stalls", "missed_deadlines", "mv_late"), 0)
         self.rejected = dict.fromkeys(codec.CATEGORIES, 0)
         self._last_reject: str | None = None
         self._status_seq = 0
@@ -235,7 +244,11 @@ class PlantService:
             return
         self.counters["mv_accepted"] += 1
         self._cmd_seq, self._last_cmd = seq, msg["mv"]
-        self._last_mv_wall = time.monotonic()
+        self._last_mv_wall = now = time.monotonic()
+        if seq == self._seq:
+            self._latency.append(now - self._sent_wall)
+        else:                               # the next sample had gone out already
+            self.counters["mv_late"] += 1
         self._mv_source = "controller"     # in force from the next tick
         if self._condition != RUNNING:
             self._condition = RUNNING
@@ -315,6 +328,10 @@ class PlantService:
         if not self._lockstep:
             msg["speed"] = float(self.cfg.speed)
             msg["max_lateness"] = self._max_late
+            for name, window in (("lateness_p99", self._lateness),
+                                 ("mv_latency_p99", self._latency)):
+                if window:
+                    msg[name] = float(np.percentile(np.fromiter(window, float, len(window)), 99))
         return msg
 
     def description(self) -> dict:
@@ -366,68 +383,57 @@ class PlantService:
 
     def run(self, stop: threading.Event) -> None:
         """Serve until ``stop`` is set, the duration is reached or a fatal error."""
-        self._status_soon = True
-        self._start_wall = time.monotonic()
-        if self._lockstep:
-            self._run_lockstep(stop)
-        else:
-            self._run_realtime(stop)
+        run_plants([self], stop)
 
     def _tick(self) -> float:
         c = self.cfg
         return min(0.05, c.resend_period / 2, c.mv_timeout / 4, c.status_period / 2)
 
-    def _housekeeping(self, now: float, next_status: float) -> float:
+    def _housekeeping(self, now: float) -> None:
         with self._lock:
             self._watch(now)
-            due = self._status_soon or now >= next_status
+            due = self._status_soon or now >= self._next_status
         if due:
             self.publish_status()
-            next_status = now + self.cfg.status_period
-        return next_status
+            self._next_status = now + self.cfg.status_period
 
-    def _run_lockstep(self, stop: threading.Event) -> None:
-        tick = self._tick()
-        next_status = time.monotonic()
-        while not stop.is_set() and not self._finished.is_set():
-            next_status = self._housekeeping(time.monotonic(), next_status)
-            stop.wait(tick)
-
-    def _run_realtime(self, stop: threading.Event) -> None:
-        period = self._dt / self.cfg.speed
-        tick = self._tick()
-        t0 = time.monotonic()
-        with self._lock:
-            self._pub_pv.put(self._write_pv(0, self._t, self._pv))
-            self.counters["samples"] += 1
-        k = 1
-        next_status = t0
-        while not stop.is_set() and not self._finished.is_set():
-            deadline = t0 + k * period
-            now = time.monotonic()
-            while now < deadline and not stop.is_set():
-                # Sleep in slices so status and timeouts are serviced at slow speeds.
-                stop.wait(min(deadline - now, tick))
-                now = time.monotonic()
-                if now < deadline:
-                    next_status = self._housekeeping(now, next_status)
-            if stop.is_set():
-                break
-            late = now - deadline
+    def _begin(self, now: float, phase: float = 0.0) -> None:
+        """Start the clock at wall time ``now``; realtime ticks fall at ``now + phase +
+        k period`` (``phase``: a fraction of the period)."""
+        self._status_soon = True
+        self._start_wall = self._next_status = now
+        self._period = self._dt / self.cfg.speed
+        self._t0 = now + phase * self._period
+        self._k = 1
+        if not self._lockstep:
             with self._lock:
-                self._watch(now)
-                if late > period:
-                    self.counters["missed_deadlines"] += 1
-                if late > self._max_late:
-                    self._max_late = late
-                try:
-                    self._step(self._last_cmd, now)
-                except Exception as e:
-                    self._fail(f"step failed: {type(e).__name__}: {e}")
-            k += 1
-            if self._status_soon or now >= next_status:
-                self.publish_status()
-                next_status = now + self.cfg.status_period
+                self._pub_pv.put(self._write_pv(0, self._t, self._pv))
+                self.counters["samples"] += 1
+                self._sent_wall = now
+
+    @property
+    def _deadline(self) -> float:
+        return self._t0 + self._k * self._period
+
+    def _tick_realtime(self, now: float) -> None:
+        """The realtime step due at :attr:`_deadline` (``now`` >= it)."""
+        late = now - self._deadline
+        with self._lock:
+            self._watch(now)
+            if late > self._period:
+                self.counters["missed_deadlines"] += 1
+            if late > self._max_late:
+                self._max_late = late
+            self._lateness.append(late)
+            try:
+                self._step(self._last_cmd, now)
+            except Exception as e:
+                self._fail(f"step failed: {type(e).__name__}: {e}")
+            due = self._status_soon or now >= self._next_status
+        self._k += 1
+        if due:
+            self.publish_status()
+            self._next_status = now + self.cfg.status_period
 
     def close(self) -> None:
         """Publish a last status (condition stopped) and undeclare everything."""
@@ -442,3 +448,43 @@ class PlantService:
                 action()
             except Exception:           # the session may already be closing
                 pass
+
+
+def run_plants(services: list[PlantService], stop: threading.Event) -> None:
+    """Serve every plant of ``services`` from this one thread until ``stop`` is set or
+    every one has finished (duration reached, or a fatal error of its own: the others
+    carry on).
+
+    Lockstep plants step in their MV callbacks; here they only get their housekeeping
+    (watchdog, re-sends, status).  Realtime plants step at absolute deadlines, earliest
+    first; plant ``i`` of ``n`` is phased ``i / n`` of a period after the first, so a
+    host of many loops spreads its steps (and its controllers' answers) over the period
+    instead of bursting them at one instant.
+    """
+    now = time.monotonic()
+    n = len(services)
+    for i, s in enumerate(services):
+        s._begin(now, i / n)
+    heap = [(s._deadline, i) for i, s in enumerate(services) if not s._lockstep]
+    heapq.heapify(heap)
+    tick = min(s._tick() for s in services)
+    next_house = now
+    while not stop.is_set():
+        now = time.monotonic()
+        if now >= next_house:
+            if all(s._finished.is_set() for s in services):
+                break
+            for s in services:
+                if not s._finished.is_set():
+                    s._housekeeping(now)
+            next_house = now + tick
+        if heap and now >= heap[0][0]:
+            _, i = heapq.heappop(heap)
+            s = services[i]
+            if not s._finished.is_set():
+                s._tick_realtime(now)
+                heapq.heappush(heap, (s._deadline, i))
+            continue
+        wake = min(next_house, heap[0][0]) if heap else next_house
+        if wake > now:
+            stop.wait(wake - now)

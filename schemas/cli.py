@@ -13,7 +13,8 @@ import sys
 
 from . import keys
 
-__all__ = ["Parser", "Usage", "number", "loop_name", "arg_type", "open_session", "run_main"]
+__all__ = ["Parser", "Usage", "number", "loop_name", "arg_type", "open_session", "run_main",
+           "parse_range", "add_site_arguments", "site_loops", "site_settings"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -50,6 +51,22 @@ def arg_type(parse):
             raise argparse.ArgumentTypeError(str(e)) from None
     typed.__name__ = getattr(parse, "__name__", "value")
     return typed
+
+
+def parse_range(text: str, what: str = "PV range") -> tuple[float, float]:
+    """``"LO:HI"`` -> ``(lo, hi)``, finite with ``lo < hi`` (ValueError naming ``what``)."""
+    parts = str(text).split(":")
+    if len(parts) != 2:
+        raise ValueError(f"{what}: expected LO:HI, got {text!r}")
+    try:
+        lo, hi = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"{what}: not a number in {text!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"{what}: must be finite: {text!r}")
+    if not lo < hi:
+        raise ValueError(f"{what}: need LO < HI (got {text!r})")
+    return lo, hi
 
 
 def loop_name(text: str) -> str:
@@ -91,3 +108,73 @@ def run_main(prog: str, run, argv=None) -> int:
         print(f"{prog}: internal error: {type(e).__name__}: {e} "
               "(DDC_DEBUG=1 shows the traceback)", file=sys.stderr)
         return 1
+
+
+# -- site files: many loops in one process -----------------------------------------------
+
+def add_site_arguments(parser) -> None:
+    """``--site FILE`` with ``--group G`` or ``--loops A,B``: host several loops of a site
+    file (:mod:`schemas.sitefile`) in this one process."""
+    g = parser.add_argument_group("site file (several loops in one process)")
+    g.add_argument("--site", metavar="FILE",
+                   help="serve the loops of this site file (TOML) instead of --loop")
+    g.add_argument("--group", metavar="NAME",
+                   help="--site: only the loops of this process group (default: all)")
+    g.add_argument("--loops", type=arg_type(_names), metavar="A,B,...",
+                   help="--site: only these loops")
+
+
+def _names(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise ValueError("expected loop names, comma-separated")
+    return [keys.check_loop(n) for n in names]
+
+
+def site_loops(args, service: str, build_parser, allow=()):
+    """``(SiteSpec, [(LoopSpec, Namespace)])``: each loop of ``args.site`` chosen by
+    ``--group`` / ``--loops``, its options for ``service`` parsed by ``build_parser()``
+    exactly as a command line would be (so the same rules apply).
+
+    The options named in ``allow`` (attribute names: the process's own, such as the
+    runs directory) are taken from the command line into every loop's namespace; any
+    other loop option beside ``--site`` is a usage error: the site file is the one place
+    a hosted loop is configured."""
+    from . import sitefile
+    from .session import ARGUMENT_DESTS
+
+    parser = build_parser()
+    skip = {"site", "group", "loops", "help", *ARGUMENT_DESTS, *allow}
+    given = [a.option_strings[-1] for a in parser._actions if a.option_strings
+             and a.dest not in skip and getattr(args, a.dest, None) != a.default]
+    if given:
+        raise Usage(f"with --site the loops are configured in the site file; "
+                    f"remove {', '.join(given)}")
+    try:
+        site = sitefile.load(args.site)
+        chosen = site.select(args.group, args.loops)
+    except sitefile.SiteError as e:
+        raise Usage(str(e)) from None
+    out = []
+    for spec in chosen:
+        p = build_parser()
+
+        def error(message, _name=spec.name):
+            raise Usage(f"site {args.site}, loop {_name}: {message}")
+        p.error = error
+        argv = spec.args[service] + (site.clock_args() if service == "plant" else [])
+        ns = p.parse_args(argv)
+        for dest in allow:
+            setattr(ns, dest, getattr(args, dest))
+        out.append((spec, ns))
+    return site, out
+
+
+def site_settings(args, site, extra=None):
+    """Zenoh settings for a hosted process: the command line's, else a client of the
+    site's router (``[site] connect``) when the command line names no endpoint."""
+    from . import session
+
+    if site.connect and not (args.listen or args.connect or args.zmode):
+        args.zmode, args.connect = "client", [site.connect]
+    return session.settings_from_args(args, extra)

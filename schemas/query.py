@@ -7,7 +7,7 @@ import time
 from . import codec, keys
 from .codec import WireError
 
-__all__ = ["DescribeError", "describe_plant"]
+__all__ = ["DescribeError", "describe_plant", "operating_limits"]
 
 
 class DescribeError(RuntimeError):
@@ -45,3 +45,16 @@ def describe_plant(session, loop: str, timeout: float, stop: threading.Event,
                 last = f"invalid plant description: {e.reason}"
         stop.wait(min(retry, max(0.0, deadline - time.monotonic())))
     return None
+
+
+def operating_limits(desc: dict, limits, loop: str) -> tuple[float, float]:
+    """The MV limits a loop works within, MV units: ``limits`` ``(lo, hi)`` when given
+    (ValueError unless inside the plant's MV range of description ``desc``), else the
+    plant's range."""
+    lo, hi = float(desc["mv_min"]), float(desc["mv_max"])
+    if limits is None:
+        return lo, hi
+    if not lo <= limits[0] < limits[1] <= hi:
+        raise ValueError(f"loop {loop}: MV limits {limits[0]:g}:{limits[1]:g} are outside "
+                         f"the plant's MV range [{lo:g}, {hi:g}]")
+    return float(limits[0]), float(limits[1])

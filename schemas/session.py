@@ -25,11 +25,13 @@ from dataclasses import dataclass, field
 
 from .acl import check_credential, client_auth, read_auth_file
 
-__all__ = ["DEFAULT_ENDPOINT", "ZMODES", "Settings", "check_endpoint", "parse_endpoints", "add_arguments",
+__all__ = ["DEFAULT_ENDPOINT", "ZMODES", "ARGUMENT_DESTS", "Settings", "check_endpoint", "parse_endpoints", "add_arguments",
            "settings_from_args", "load_config", "make_config", "open_session"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ZMODES = ("peer", "client", "router")
+#: Attribute names of the options :func:`add_arguments` adds.
+ARGUMENT_DESTS = ("listen", "connect", "zmode", "user", "password", "auth_file", "zenoh_config")
 
 # <protocol>/<address>, and for the IP protocols a port: 'tcp/127.0.0.1:7447',
 # 'tcp/[::1]:7447', 'tcp/localhost:7447'.  Zenoh checks the rest when it opens.

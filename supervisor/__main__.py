@@ -4,7 +4,12 @@
         [--optimizer reactor [--price-schedule T:VALUE:COST,...] [--resolve-period S]]
         [--pv-range LO:HI] [--deadband X] [--lockout S] [--model KP,T,B,D[,A]]
         [--request-log FILE] [--describe-timeout S] [--listen ...] [--connect ...]
-        [--zmode peer|client]
+        [--zmode peer|client] [--mv-limits LO:HI]
+    python -m supervisor --site FILE [--group NAME | --loops A,B] [zenoh options]
+
+``--site`` supervises several loops of a site file (:mod:`schemas.sitefile`) in this one
+process, on one Zenoh session (request logs: ``--request-log`` is then a directory,
+one ``<loop>.jsonl`` file per loop).
 
 Times (schedule, lock-out, re-solve period) are plant simulated seconds.  Values may
 start with a minus sign (``--pv-range -5:5``, ``--model -2.5,60,0.3,0.1``).  Exit codes: 0 stopped (SIGTERM
@@ -15,13 +20,15 @@ line on stderr (``DDC_DEBUG=1`` shows a traceback).
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import signal
 import sys
 import threading
 
 from schemas import keys, session
-from schemas.cli import open_session, Parser, run_main, Usage
+from schemas.cli import (add_site_arguments, open_session, parse_range, Parser, run_main,
+                         site_loops, site_settings, Usage)
 
 from . import options
 
@@ -58,8 +65,8 @@ def build_parser() -> Parser:
     p = Parser(prog=PROG, description="Supervisor of one loop: publishes set points on "
                 "ddc/<loop>/setpoint from a schedule, the reactor optimizer and validated "
                 "operator requests (queryable ddc/<loop>/supervisor/request).")
-    p.add_argument("--loop", type=_wrap(keys.check_loop), required=True,
-                   help="loop name: 1-64 of A-Z a-z 0-9 _ -")
+    p.add_argument("--loop", type=_wrap(keys.check_loop),
+                   help="loop name: 1-64 of A-Z a-z 0-9 _ - (required without --site)")
     p.add_argument("--schedule", type=_wrap(options.parse_schedule), metavar="T:SP,...",
                    help="timed set points: plant s and PV units")
     p.add_argument("--optimizer", choices=("reactor",),
@@ -80,41 +87,66 @@ def build_parser() -> Parser:
                         "(default 0: none)")
     p.add_argument("--model", type=_wrap(options.parse_model), metavar="KP,T,B,D[,A]",
                    help="initial model until the controller reports one")
+    p.add_argument("--mv-limits", type=_wrap(lambda t: parse_range(t, "MV limits")),
+                   metavar="LO:HI", help="the controller's output limits when narrower than "
+                   "the plant's MV range (feasibility is judged with them)")
     p.add_argument("--request-log", metavar="FILE",
                    help="append every request to FILE (JSON Lines)")
     p.add_argument("--describe-timeout", type=_wrap(_positive), default=30.0, metavar="S",
                    help="wall s to wait for the plant's description at start (default 30)")
     session.add_arguments(p, role="connect")
+    add_site_arguments(p)
     # argparse takes "-2.5,60,..." or "-5:5" for an option unless it looks like a plain
     # negative number; reverse-acting plants (the reactor, Kp < 0) need such values.
     p._negative_number_matcher = re.compile(r"^-\.?\d")
     return p
 
 
+def _config(args, request_log: str | None):
+    from .service import SupervisorConfig
+
+    if args.price_schedule and args.optimizer is None:
+        raise Usage(f"loop {args.loop}: --price-schedule needs --optimizer reactor")
+    if args.schedule and args.optimizer:
+        raise Usage(f"loop {args.loop}: give --schedule or --optimizer, not both")
+    return SupervisorConfig(loop=args.loop, pv_range=args.pv_range, lockout=args.lockout,
+                            deadband=args.deadband, model=args.model,
+                            schedule=args.schedule, optimizer=args.optimizer,
+                            prices=args.price_schedule, resolve_period=args.resolve_period,
+                            request_log=request_log, mv_limits=args.mv_limits)
+
+
 def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else list(argv))
-    if args.price_schedule and args.optimizer is None:
-        raise Usage("--price-schedule needs --optimizer reactor")
-    if args.schedule and args.optimizer:
-        raise Usage("give --schedule or --optimizer, not both")
+    if args.site:
+        site, loops = site_loops(args, "supervisor", build_parser,
+                                 allow=("request_log", "describe_timeout"))
+        logdir = args.request_log
+        cfgs = [(_config(ns, None if logdir is None else f"{logdir}/{ns.loop}.jsonl"),
+                 ns.describe_timeout) for _, ns in loops]
+    else:
+        if not args.loop:
+            raise Usage("--loop is required (or --site FILE)")
+        site, cfgs = None, [(_config(args, args.request_log), args.describe_timeout)]
     try:
-        zsettings = session.settings_from_args(args)
+        zsettings = site_settings(args, site) if site else session.settings_from_args(args)
     except ValueError as e:
         raise Usage(str(e)) from None
 
     from .requestlog import RequestLog
-    from .service import (ConfigError, DescribeError, SupervisorConfig, SupervisorService,
-                          describe_plant)
+    from .service import (ConfigError, DescribeError, SupervisorService, describe_plant,
+                          run_supervisors)
 
-    cfg = SupervisorConfig(loop=args.loop, pv_range=args.pv_range, lockout=args.lockout,
-                           deadband=args.deadband, model=args.model, schedule=args.schedule,
-                           optimizer=args.optimizer, prices=args.price_schedule,
-                           resolve_period=args.resolve_period, request_log=args.request_log)
+    logs = []
     try:
-        rlog = RequestLog(args.request_log)
+        for cfg, _ in cfgs:
+            if cfg.request_log and site:
+                os.makedirs(os.path.dirname(cfg.request_log) or ".", exist_ok=True)
+            logs.append(RequestLog(cfg.request_log))
     except OSError as e:
-        raise Usage(f"cannot open the request log {args.request_log}: "
-                     f"{e.strerror or e}") from None
+        for lg in logs:
+            lg.close()
+        raise Usage(f"cannot open the request log {e.filename}: {e.strerror or e}") from None
 
     # Handlers first: a SIGTERM during start-up (waiting for the plant) still ends cleanly.
     stop = threading.Event()
@@ -122,30 +154,32 @@ def run(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     zs = open_session(PROG, zsettings)
     if zs is None:
-        rlog.close()
+        for lg in logs:
+            lg.close()
         return 1
-    service = None
+    wake = threading.Event()
+    services = [SupervisorService(zs, cfg, lg, wake) for (cfg, _), lg in zip(cfgs, logs)]
     try:
-        service = SupervisorService(zs, cfg, rlog)
-        try:
-            desc = describe_plant(zs, args.loop, args.describe_timeout, stop)
-        except DescribeError as e:
-            print(f"{PROG}: error: {e}", file=sys.stderr)
-            return 1
-        if desc is None:                   # stopped while waiting
-            return 0
-        try:
-            service.start(desc)
-        except ConfigError as e:
-            raise Usage(str(e)) from None
-        service.run(stop)
+        for service, (cfg, timeout) in zip(services, cfgs):
+            try:
+                desc = describe_plant(zs, cfg.loop, timeout, stop)
+            except DescribeError as e:
+                print(f"{PROG}: error: {e}", file=sys.stderr)
+                return 1
+            if desc is None:               # stopped while waiting
+                return 0
+            try:
+                service.start(desc)
+            except ConfigError as e:
+                raise Usage(str(e)) from None
+        run_supervisors(services, stop)
         return 0
     finally:
-        if service is not None:
-            service.close()
-        else:
-            rlog.close()
-        zs.close()
+        try:
+            for service in services:
+                service.close()
+        finally:
+            zs.close()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 from controller.models import SOPDT
+from schemas.cli import parse_range  # one LO:HI syntax for every service
 
 __all__ = ["finite_number", "parse_schedule", "parse_price_schedule", "parse_model", "parse_range"]
 
@@ -53,12 +54,3 @@ def parse_model(text: str) -> SOPDT:
     return SOPDT.parse(text)
 
 
-def parse_range(text: str) -> tuple[float, float]:
-    """``"LO:HI"`` -> ``(lo, hi)`` in PV units with ``lo < hi``."""
-    parts = str(text).split(":")
-    if len(parts) != 2:
-        raise ValueError(f"PV range: expected LO:HI, got {text!r}")
-    lo, hi = (finite_number(p, "PV range") for p in parts)
-    if not lo < hi:
-        raise ValueError(f"PV range: need LO < HI (got {text!r})")
-    return lo, hi

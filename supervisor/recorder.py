@@ -2,6 +2,11 @@
 
     python -m supervisor.recorder --loop NAME [--runs DIR] [--rotate-mb N] [--rotate-s S]
         [--listen ENDPOINTS] [--connect ENDPOINTS] [--zmode peer|client]
+    python -m supervisor.recorder --site FILE [--group NAME | --loops A,B] [--runs DIR]
+        [--rotate-mb N] [--rotate-s S] [zenoh options]
+
+``--site`` records several loops of a site file (:mod:`schemas.sitefile`) in this one
+process: one subscriber and one set of files per loop, written by one thread.
 
 Subscribes to ``ddc/<loop>/**``, checks each payload with the codec against the schema of
 its key's message kind (:func:`schemas.keys.topic_of`) and writes every valid message to
@@ -40,7 +45,8 @@ from collections import Counter
 from pathlib import Path
 
 from schemas import codec, keys, session
-from schemas.cli import loop_name, number, open_session, Parser, run_main
+from schemas.cli import (add_site_arguments, loop_name, number, open_session, Parser,
+                         run_main, site_loops, site_settings, Usage)
 from schemas.codec import WireError
 from schemas.mcaplog import McapLog
 
@@ -195,18 +201,27 @@ class Recorder:
 
     def run(self, sub, stop: threading.Event) -> None:
         """Write what ``sub`` receives until ``stop`` is set, flushing also when quiet."""
-        while not stop.is_set():
-            if not self.drain(sub):
-                # sleep, not stop.wait(): the signal handler sets ``stop``, and Event.set
-                # inside a signal handler can deadlock on a lock wait() holds.
-                time.sleep(POLL)
-            self.log.flush_due()
+        run_recorders([(self, sub)], stop)
 
     def summary(self) -> str:
         c = self.counters
         why = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items()))
         return (f"{c['written']} messages written in {c['files']} file(s), "
                 f"{c['rejected']} rejected{f' ({why})' if why else ''}, {c['ignored']} ignored")
+
+
+def run_recorders(pairs, stop: threading.Event) -> None:
+    """Drain every ``(recorder, subscriber)`` of ``pairs`` from this one thread until
+    ``stop`` is set, flushing each also when its loop is quiet."""
+    while not stop.is_set():
+        busy = 0
+        for rec, sub in pairs:
+            busy += rec.drain(sub)
+            rec.log.flush_due()
+        if not busy:
+            # sleep, not stop.wait(): the signal handler sets ``stop``, and Event.set
+            # inside a signal handler can deadlock on a lock wait() holds.
+            time.sleep(POLL)
 
 
 # -- command line -------------------------------------------------------------------------
@@ -219,7 +234,8 @@ _positive = number(lambda v: v > 0, " > 0")
 def build_parser() -> Parser:
     p = Parser(prog=PROG, description="Record everything published on one loop "
                 "(ddc/<loop>/**) into rotated continuous MCAP files.")
-    p.add_argument("--loop", type=loop_name, required=True, help="loop name: 1-64 of A-Z a-z 0-9 _ -")
+    p.add_argument("--loop", type=loop_name,
+                   help="loop name: 1-64 of A-Z a-z 0-9 _ - (required without --site)")
     p.add_argument("--runs", default="runs", metavar="DIR",
                    help="runs directory; files go to DIR/<loop>/continuous (default runs)")
     p.add_argument("--rotate-mb", type=_positive, default=64.0, metavar="N",
@@ -227,58 +243,79 @@ def build_parser() -> Parser:
     p.add_argument("--rotate-s", type=_positive, default=3600.0, metavar="S",
                    help="rotate a file open S wall s (default 3600)")
     session.add_arguments(p, role="connect")
+    add_site_arguments(p)
     return p
 
 
 def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    site = None
+    if args.site:
+        # The runs directory and rotation are the recorder's own, not per loop.
+        site, loops = site_loops(args, "recorder", build_parser,
+                                 allow=("runs", "rotate_mb", "rotate_s"))
+        names = [ns.loop for _, ns in loops]
+    elif not args.loop:
+        raise Usage("--loop is required (or --site FILE)")
+    else:
+        names = [args.loop]
     try:
-        zsettings = session.settings_from_args(args)
+        zsettings = site_settings(args, site) if site else session.settings_from_args(args)
     except ValueError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
+        raise Usage(str(e)) from None
     # Handlers first: a SIGTERM during start-up still ends cleanly.
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    rec = Recorder(args.loop, args.runs, args.rotate_mb * 1e6, args.rotate_s)
+    recs = [Recorder(n, args.runs, args.rotate_mb * 1e6, args.rotate_s) for n in names]
+    opened = []
     try:
-        rec.open()
+        for rec in recs:
+            rec.open()
+            opened.append(rec)
     except OSError as e:
         print(f"{PROG}: error: cannot write in {rec.dir}: {e.strerror}", file=sys.stderr)
+        for r in opened:
+            r.close()
         return 1
     zs = open_session(PROG, zsettings)
     if zs is None:
-        rec.close()
+        for rec in recs:
+            rec.close()
         return 1
-    sub = token = None
+    pairs, tokens = [], []
     code = 0
     try:
         import zenoh
-        sub = zs.declare_subscriber(keys.loop_all(args.loop), zenoh.handlers.FifoChannel(CHANNEL))
-        # The token after the subscriber: alive means recording.
-        token = zs.liveliness().declare_token(keys.alive(args.loop, "recorder"))
-        _say(f"loop {args.loop} -> {rec.dir} (rotate at {args.rotate_mb:g} MB or "
-             f"{args.rotate_s:g} s), zenoh {zsettings.mode} connect {zsettings.connect}; "
-             f"opened {rec.log.path}")
-        rec.run(sub, stop)
+        for rec in recs:
+            sub = zs.declare_subscriber(keys.loop_all(rec.loop),
+                                        zenoh.handlers.FifoChannel(CHANNEL))
+            pairs.append((rec, sub))
+            # The token after the subscriber: alive means recording.
+            tokens.append(zs.liveliness().declare_token(keys.alive(rec.loop, "recorder")))
+            _say(f"loop {rec.loop} -> {rec.dir} (rotate at {args.rotate_mb:g} MB or "
+                 f"{args.rotate_s:g} s); opened {rec.log.path}")
+        _say(f"{len(recs)} loop(s), zenoh {zsettings.mode} connect {zsettings.connect}")
+        run_recorders(pairs, stop)
     except OSError as e:
-        print(f"{PROG}: error: writing {rec.log.path if rec.log else rec.dir}: "
-              f"{e.strerror or e}", file=sys.stderr)
+        print(f"{PROG}: error: writing: {e.strerror or e}", file=sys.stderr)
         code = 1
     finally:
         try:
-            if token is not None:
+            for token in tokens:
                 token.undeclare()
-            if sub is not None and code == 0:
-                rec.drain(sub, CHANNEL)       # what arrived before the stop
+            for rec, sub in pairs:
+                if code == 0:
+                    rec.drain(sub, CHANNEL)       # what arrived before the stop
                 sub.undeclare()
-            closed = rec.close()
-            _say(f"{args.loop}: stopped: {rec.summary()}; closed {closed}")
+            for rec in recs:
+                closed = rec.close()
+                _say(f"{rec.loop}: stopped: {rec.summary()}; closed {closed}")
         except OSError as e:
-            print(f"{PROG}: error: closing {rec.dir}: {e.strerror or e}", file=sys.stderr)
+            print(f"{PROG}: error: closing: {e.strerror or e}", file=sys.stderr)
             code = 1
-        zs.close()
+        finally:
+            zs.close()
     return code
 
 

@@ -31,14 +31,14 @@ from dataclasses import dataclass
 
 from controller.models import SOPDT
 from schemas import codec, keys
-from schemas.query import DescribeError, describe_plant  # noqa: F401  (re-exported)
+from schemas.query import DescribeError, describe_plant, operating_limits  # noqa: F401
 from schemas.codec import WireError
 
 from .requestlog import RequestLog, record
 from .validation import (ACCEPTED, INVALID, REFUSED, Context, Decision, check_setpoint,
                          controller_busy, reply_message, rest_from_status, validate_request)
 
-__all__ = ["SupervisorConfig", "SupervisorService", "DescribeError", "ConfigError",
+__all__ = ["SupervisorConfig", "SupervisorService", "run_supervisors", "DescribeError", "ConfigError",
            "describe_plant"]
 
 _MAX_SEQ = 2**53 - 1
@@ -77,6 +77,9 @@ class SupervisorConfig:
         Optimizer re-solve period, plant s.
     request_log : str or None
         JSON Lines file of every request.
+    mv_limits : (float, float) or None
+        The controller's output limits, MV units, when narrower than the plant's range
+        (feasibility is judged with the limits the controller plans with).
     """
 
     loop: str
@@ -89,6 +92,7 @@ class SupervisorConfig:
     prices: list | None = None
     resolve_period: float = 3600.0
     request_log: str | None = None
+    mv_limits: tuple[float, float] | None = None
 
 
 def _log(msg: str) -> None:
@@ -127,11 +131,13 @@ class SupervisorService:
     description, declares the publisher, the queryable and the liveliness token.
     """
 
-    def __init__(self, session, cfg: SupervisorConfig, request_log: RequestLog) -> None:
+    def __init__(self, session, cfg: SupervisorConfig, request_log: RequestLog,
+                 wake: threading.Event | None = None) -> None:
         self.session, self.cfg, self.log = session, cfg, request_log
         loop = self.loop = keys.check_loop(cfg.loop)
         self._lock = threading.Lock()
-        self._wake = threading.Event()
+        # Set when plant time advances; services hosted together share one (run_many).
+        self._wake = wake or threading.Event()
         self.ctx = Context(loop, pv_range=cfg.pv_range, lockout=float(cfg.lockout))
         if cfg.model is not None:
             self.ctx.models = {"up": cfg.model, "down": cfg.model}
@@ -155,8 +161,13 @@ class SupervisorService:
     # -- start ----------------------------------------------------------------------------
 
     def start(self, desc: dict) -> None:
-        """Take the plant description, build the set-point sources, start serving."""
+        """Take the plant description, build the set-point sources, start serving
+        (ConfigError if the configuration does not fit the plant)."""
         cfg = self.cfg
+        try:
+            lo, hi = operating_limits(desc, cfg.mv_limits, cfg.loop)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         self.desc = desc
         sources = []
         if cfg.schedule:
@@ -165,7 +176,7 @@ class SupervisorService:
         if cfg.optimizer == "reactor":
             sources.append(("optimizer", _build_optimizer(cfg, desc)))
         with self._lock:
-            self.ctx.mv_min, self.ctx.mv_max = float(desc["mv_min"]), float(desc["mv_max"])
+            self.ctx.mv_min, self.ctx.mv_max = lo, hi
             self.sources = sources
         loop = self.loop
         self._req_key = keys.supervisor_request(loop)
@@ -175,7 +186,7 @@ class SupervisorService:
         pu, mu = desc["pv_units"] or "-", desc["mv_units"] or "-"
         model = self.cfg.model
         _log(f"loop {loop}: plant {desc['name']} (PV {desc['pv_name']} [{pu}], MV "
-             f"{desc['mv_name']} {desc['mv_min']:g}..{desc['mv_max']:g} [{mu}]); "
+             f"{desc['mv_name']} {lo:g}..{hi:g} [{mu}]); "
              f"PV range {cfg.pv_range or 'any feasible'}; lock-out {cfg.lockout:g} s; "
              f"initial model {model or 'none (waiting for the controller)'}; sources "
              f"{', '.join(o for o, _ in sources) or 'operator only'}")
@@ -339,14 +350,7 @@ class SupervisorService:
 
     def run(self, stop: threading.Event) -> None:
         """Serve until ``stop`` is set (requests are answered on Zenoh's threads)."""
-        while not stop.is_set():
-            self._wake.wait(0.5)
-            self._wake.clear()
-            if stop.is_set():
-                break
-            self.poll()
-            # At most ~50 polls per wall second however fast PV samples arrive.
-            stop.wait(0.02)
+        run_supervisors([self], stop)
 
     def close(self) -> None:
         """Undeclare everything and say what happened."""
@@ -369,3 +373,21 @@ class SupervisorService:
              f"set points refused, bad wire input {bad or 'none'}")
         self.log.close()
 
+
+
+def run_supervisors(services: list[SupervisorService], stop: threading.Event) -> None:
+    """Run the schedules / optimizers of ``services`` (one process hosting many loops,
+    sharing one wake event) until ``stop`` is set: each is polled when plant time
+    advances, at most ~50 times per wall second, and at least every 0.5 s."""
+    wakes = {id(s._wake): s._wake for s in services}
+    if len(wakes) != 1:
+        raise ValueError("services run together must share one wake event")
+    (wake,) = wakes.values()
+    while not stop.is_set():
+        wake.wait(0.5)
+        wake.clear()
+        if stop.is_set():
+            break
+        for s in services:
+            s.poll()
+        stop.wait(0.02)

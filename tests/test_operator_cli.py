@@ -1,7 +1,6 @@
 """The operator's view, end to end: ddc up, status, setpoint, watch, log, down -- real
 services over real Zenoh on loopback, each test with its own state directory."""
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -11,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from schemas.mcaplog import read_record
+from zenoh_fixtures import process_alive as alive
 
 DDC = [sys.executable, "-m", "supervisor.cli"]
 
@@ -36,13 +36,6 @@ def pids(state: Path) -> dict:
     return {f.stem: int(f.read_text()) for f in (state / "pids").glob("*.pid")}
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    with open(f"/proc/{pid}/stat") as f:
-        return f.read().split(")")[-1].split()[0] != "Z"
 
 
 def test_up_status_setpoint_watch_log_down(site):
@@ -90,7 +83,7 @@ def test_bad_operator_input_is_rejected_and_nothing_reaches_the_controller(site)
         assert code == 1 and re.search(word, out), (value, out + err)
     code, out, err = ddc("setpoint", "--state", str(site), "0.6", "--loop", "nosuchloop",
                          "--timeout", "1")
-    assert code == 1 and "no supervisor" in out
+    assert code == 1 and "no loop 'nosuchloop'" in err          # refused before sending
     code, out, _ = ddc("status", "--state", state, "--json")
     st = json.loads(out)
     assert st["controller_status"]["mode"] == "REGULATING"

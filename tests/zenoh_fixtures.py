@@ -92,6 +92,19 @@ class Services:
             log.close()
 
 
+def process_alive(pid: int) -> bool:
+    """Whether ``pid`` is a live process (a zombie is not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def wait_for(pred, timeout: float = 10.0, interval: float = 0.02, what: str = "condition"):
     """Poll ``pred()`` until it returns a true value (returned) or fail after timeout."""
     end = time.monotonic() + timeout

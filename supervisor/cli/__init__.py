@@ -27,8 +27,8 @@ def build_parser() -> Parser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["plant"]:                 # every option belongs to the plant service
-        return plant.run_service(argv[1:])
+    if argv[:1] and argv[0] in plant.FOREGROUND:  # every option belongs to the service
+        return plant.run_service(argv[0], argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "run", None):

@@ -1,25 +1,30 @@
-"""``ddc plant ...``: run the plant simulator service in the foreground (the same entry
-point as ``python -m plant_sim``, with the same options)."""
+"""``ddc plant ...`` and ``ddc router ...``: run the plant simulator service or a Zenoh
+router in the foreground (the same entry points as ``python -m plant_sim`` and
+``python -m supervisor.router``, with the same options)."""
 from __future__ import annotations
 
 import argparse
 
+#: ddc sub-command -> (help, module whose main(argv) it runs).
+FOREGROUND = {
+    "plant": ("run the plant simulator service (python -m plant_sim)", "plant_sim.__main__"),
+    "router": ("run a Zenoh router (python -m supervisor.router; zenohd in production)",
+               "supervisor.router"),
+}
+
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("plant", help="run the plant simulator service (python -m plant_sim)",
-                       description="Runs the plant simulator service in the foreground; every "
-                       "option is passed to `python -m plant_sim` (see `ddc plant --help`).",
-                       add_help=False)
-    p.add_argument("args", nargs=argparse.REMAINDER)
-    p.set_defaults(run=run)
+    for name, (text, module) in FOREGROUND.items():
+        p = sub.add_parser(name, help=text, add_help=False,
+                           description=f"Runs `python -m {module.removesuffix('.__main__')}` "
+                           f"in the foreground with every option passed on (see `ddc {name} "
+                           "--help`).")
+        p.add_argument("args", nargs=argparse.REMAINDER)
+        p.set_defaults(run=lambda args, _n=name: run_service(_n, args.args))
 
 
-def run(args) -> int:
-    return run_service(args.args)
-
-
-def run_service(argv: list[str]) -> int:
+def run_service(name: str, argv: list[str]) -> int:
     # Dispatched before ddc's own parsing (argparse cannot pass "--opt" words through a
     # sub-command untouched), so `ddc plant --help` is the plant service's help.
-    from plant_sim.__main__ import main
-    return main(argv)
+    import importlib
+    return importlib.import_module(FOREGROUND[name][1]).main(argv)

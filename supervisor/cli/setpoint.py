@@ -7,8 +7,8 @@ import uuid
 
 from schemas import codec, keys
 
-from .common import CliError, fmt, print_json
-from .sitecmd import add_state_arg, connect, site_info, site_of
+from .common import fmt, print_json
+from .sitecmd import add_state_arg, connect, pick_loop, site_info, site_of
 
 
 def add_parser(sub) -> None:
@@ -18,7 +18,7 @@ def add_parser(sub) -> None:
                        "model, not in a ramp lock-out) and publishes it only when accepted.")
     add_state_arg(p)
     p.add_argument("value", metavar="VALUE", help="new set point, PV units")
-    p.add_argument("--loop", help="loop name (default: the site's)")
+    p.add_argument("--loop", help="loop name (default: the site's only loop)")
     p.add_argument("--preview", action="store_true", help="plan only: publish nothing")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the reply")
     p.add_argument("--json", action="store_true", help="print the reply as JSON")
@@ -44,11 +44,7 @@ def request(session, loop: str, r: float, preview: bool = False, timeout: float 
 def run(args) -> int:
     site = site_of(args)
     info = site_info(site)
-    loop = args.loop or info["loop"]
-    try:
-        keys.check_loop(loop)
-    except ValueError as e:
-        raise CliError(str(e), code=1)
+    loop = pick_loop(info, args.loop)
     try:
         r = float(args.value)
     except ValueError:

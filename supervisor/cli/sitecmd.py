@@ -34,28 +34,43 @@ def connect(info: dict):
         raise CliError(f"cannot reach the site's router at {info['endpoint']}: {e}", code=1)
 
 
-def alive_services(session, loop: str, timeout: float = 1.0) -> set[str]:
-    """Services of ``loop`` whose liveliness tokens are present now."""
-    out = set()
-    for reply in session.liveliness().get(keys.alive_all(loop), timeout=timeout):
-        try:
-            out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-        except Exception:
-            continue
+def alive_by_loop(session, loops, timeout: float = 1.0) -> dict[str, set[str]]:
+    """``{loop: services whose liveliness tokens are present now}`` for every loop of
+    ``loops`` (one query per loop, all in flight at once: per-loop keys are what an
+    access-controlled router lets an operator read)."""
+    pending = [(lp, session.liveliness().get(keys.alive_all(lp), timeout=timeout))
+               for lp in loops]
+    out: dict[str, set[str]] = {}
+    for lp, replies in pending:
+        got = out.setdefault(lp, set())
+        for reply in replies:
+            try:
+                got.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+            except Exception:
+                continue
     return out
 
 
-def wait_alive(session, loop: str, want: set[str], timeout: float, procs=None) -> set[str]:
-    """Wait until every service in ``want`` is alive; returns the missing ones (empty on
-    success).  Stops early if one of ``procs`` ({name: Popen}) exits."""
-    end = time.monotonic() + timeout
-    missing = set(want)
-    while time.monotonic() < end:
-        missing = want - alive_services(session, loop, timeout=0.5)
-        if not missing:
-            return set()
-        for name, p in (procs or {}).items():
-            if p.poll() is not None:
-                return {name}
-        time.sleep(0.1)
-    return missing
+def loops_of(info: dict) -> list[str]:
+    """The loops of a running site (site.json of any version)."""
+    return list(info.get("loops") or [info["loop"]])
+
+
+def pick_loop(info: dict, loop: str | None) -> str:
+    """``loop`` if given and valid, else the site's only loop (CliError when it has
+    several and none is named)."""
+    loops = loops_of(info)
+    if loop is None:
+        if len(loops) > 1:
+            shown = ", ".join(loops[:8]) + (", ..." if len(loops) > 8 else "")
+            raise CliError(f"this site has {len(loops)} loops ({shown}): say which with "
+                           "--loop NAME")
+        return loops[0]
+    try:
+        keys.check_loop(loop)
+    except ValueError as e:
+        raise CliError(str(e), code=1)
+    if loop not in loops:
+        raise CliError(f"no loop {loop!r} in this site (loops: {', '.join(loops[:8])}"
+                       f"{', ...' if len(loops) > 8 else ''})", code=1)
+    return loop

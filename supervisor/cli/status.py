@@ -1,4 +1,12 @@
-"""``ddc status``: every service alive, PV, SP, MV, mode, phase and model of the loop."""
+"""``ddc status``: every process and every loop of the site: services alive, PV, SP, MV,
+mode, condition and model.
+
+``--json``: for a site of one loop (or with ``--loop``) one object ``{loop, plant,
+endpoint, alive, controller_status, plant_status, processes}``; for a site of several
+loops ``{site, endpoint, processes, loops: [{loop, plant, alive, controller_status,
+plant_status}, ...]}``.  Exit 0 when every process runs and every service of every loop
+shown is alive, else 1.
+"""
 from __future__ import annotations
 
 import threading
@@ -6,69 +14,103 @@ import threading
 from schemas import codec, keys
 
 from .common import fmt, print_json
-from .sitecmd import add_state_arg, alive_services, connect, site_info, site_of
+from .sitecmd import add_state_arg, alive_by_loop, connect, loops_of, pick_loop, site_info, site_of
 
-SERVICES = ("router", "plant", "controller", "supervisor", "recorder")
+SERVICES = ("plant", "controller", "supervisor", "recorder")
+KINDS = {"controller_status": keys.controller_status, "plant_status": keys.plant_status}
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("status", help="services alive, PV, SP, MV, mode, model")
+    p = sub.add_parser("status", help="every loop: services alive, PV, SP, MV, mode, model")
     add_state_arg(p)
+    p.add_argument("--loop", help="one loop only (default: every loop of the site)")
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.add_argument("--wait", type=float, default=2.0, help="seconds to wait for status messages")
     p.set_defaults(run=run)
 
 
-def latest_status(session, loop: str, wait: float) -> dict:
-    """The first controller_status and plant_status seen within ``wait`` s."""
-    got: dict = {}
-    done = threading.Event()
+def latest_status(session, loops: list[str], wait: float) -> dict[str, dict]:
+    """``{loop: {kind: message}}``: the first controller_status and plant_status of each
+    loop seen within ``wait`` s (returns as soon as every loop has both)."""
+    got: dict[str, dict] = {lp: {} for lp in loops}
+    lock, done = threading.Lock(), threading.Event()
+    complete = [0]
 
-    def on(kind):
+    def on(loop, kind):
         def cb(sample):
             try:
-                got.setdefault(kind, codec.decode(kind, sample.payload.to_bytes(), loop=loop))
+                msg = codec.decode(kind, sample.payload.to_bytes(), loop=loop)
             except codec.WireError:
                 return
-            if len(got) == 2:
-                done.set()
+            with lock:
+                if kind not in got[loop]:
+                    got[loop][kind] = msg
+                    if len(got[loop]) == len(KINDS):
+                        complete[0] += 1
+                        if complete[0] == len(loops):
+                            done.set()
         return cb
 
-    subs = [session.declare_subscriber(keys.controller_status(loop), on("controller_status")),
-            session.declare_subscriber(keys.plant_status(loop), on("plant_status"))]
+    subs = [session.declare_subscriber(key(lp), on(lp, kind))
+            for lp in loops for kind, key in KINDS.items()]
     done.wait(wait)
     for s in subs:
         s.undeclare()
-    return got
+    with lock:
+        return {lp: dict(v) for lp, v in got.items()}
 
 
-def collect(info: dict, wait: float) -> dict:
-    loop = info["loop"]
+def collect(info: dict, loops: list[str], wait: float) -> list[dict]:
+    """One object per loop: its services alive and its latest status messages."""
     session = connect(info)
     try:
-        alive = alive_services(session, loop)
-        st = latest_status(session, loop, wait)
+        alive = alive_by_loop(session, loops)
+        st = latest_status(session, loops, wait)
     finally:
         session.close()
-    return {"loop": loop, "plant": info.get("plant"), "endpoint": info["endpoint"],
-            "alive": sorted(alive), **st}
+    plants = info.get("plants") or {}
+    return [{"loop": lp, "plant": plants.get(lp, info.get("plant")),
+             "alive": sorted(alive.get(lp, ())), **st[lp]} for lp in loops]
+
+
+def _expected(info: dict) -> set[str]:
+    return set(info.get("services") or SERVICES)
 
 
 def run(args) -> int:
     site = site_of(args)
     info = site_info(site)
+    loops = [pick_loop(info, args.loop)] if args.loop else loops_of(info)
     running = site.running()
-    out = collect(info, args.wait)
-    out["processes"] = running
+    expected_procs = set(info.get("commands") or ("router", *SERVICES))
+    rows = collect(info, loops, args.wait)
+    want = _expected(info)
+    ok = expected_procs <= set(running) and all(want <= set(r["alive"]) for r in rows)
     if args.json:
-        print_json(out)
-        return 0 if set(SERVICES) <= set(running) else 1
-    print(f"site {site.dir}: loop {out['loop']} ({out['plant']}), router {out['endpoint']}")
-    for s in SERVICES:
-        proc = f"pid {running[s]}" if s in running else "not running"
-        live = "alive" if (s in out["alive"] or (s == "router" and s in running)) else "-"
-        print(f"  {s:<11} {proc:<14} {live}")
-    c, p = out.get("controller_status"), out.get("plant_status")
+        if len(rows) == 1:
+            print_json({**rows[0], "endpoint": info["endpoint"], "processes": running})
+        else:
+            print_json({"site": info.get("site"), "endpoint": info["endpoint"],
+                        "processes": running, "loops": rows})
+        return 0 if ok else 1
+    name = info.get("site") or "site"
+    print(f"{name} in {site.dir}: {len(loops_of(info))} loop(s), router {info['endpoint']}, "
+          f"up since {info.get('started', '?')}")
+    for proc in sorted(expected_procs, key=lambda p: (p != "router", p)):
+        state = f"pid {running[proc]}" if proc in running else "NOT RUNNING"
+        print(f"  {proc:<20} {state}")
+    if len(rows) == 1:
+        _one(rows[0], want, args.wait)
+    else:
+        _table(rows, want, args.wait)
+    return 0 if ok else 1
+
+
+def _one(r: dict, want: set[str], wait: float) -> None:
+    print(f"loop {r['loop']} ({r['plant']}): alive {', '.join(r['alive']) or 'nothing'}"
+          + (f"; missing {', '.join(sorted(want - set(r['alive'])))}"
+             if want - set(r["alive"]) else ""))
+    c, p = r.get("controller_status"), r.get("plant_status")
     if p:
         print(f"plant       t {fmt(p.get('t'), 's')}  PV {fmt(p.get('pv'))}  MV {fmt(p.get('mv'))}"
               f"  {p.get('mode', '')} {p.get('condition', '')}")
@@ -80,5 +122,24 @@ def run(args) -> int:
             print(f"model       Kp {fmt(model.get('Kp'))}  T {fmt(model.get('T'), 's')}  "
                   f"b {fmt(model.get('b'))}  d {fmt(model.get('d'))}")
     if not c and not p:
-        print(f"no status messages within {args.wait:g} s")
-    return 0 if set(SERVICES) <= set(running) else 1
+        print(f"no status messages within {wait:g} s")
+
+
+def _table(rows: list[dict], want: set[str], wait: float) -> None:
+    order = [s for s in SERVICES if s in want]
+    print(f"{'loop':<14} {'plant':<13} {'alive':<6} {'cond':<8} {'mode':<11} "
+          f"{'SP':>10} {'PV':>10} {'MV':>10} {'t, s':>10}  model Kp, T")
+    for r in rows:
+        alive = "".join(s[0].upper() if s in r["alive"] else "-" for s in order)
+        c, p = r.get("controller_status") or {}, r.get("plant_status") or {}
+        m = (c.get("models") or {}).get("up") or {}
+        cond = c.get("condition") or ("?" if not p else p.get("condition", "?"))
+        model = f"{fmt(m.get('Kp'))}, {fmt(m.get('T'))}" if m else "-"
+        print(f"{r['loop']:<14} {str(r['plant']):<13} {alive:<6} {cond:<8} "
+              f"{str(c.get('mode', '-')):<11} {fmt(c.get('sp')):>10} {fmt(c.get('pv', p.get('pv'))):>10} "
+              f"{fmt(c.get('mv', p.get('mv'))):>10} {fmt(p.get('t', c.get('t'))):>10}  {model}")
+    silent = [r["loop"] for r in rows if not r.get("controller_status")]
+    if silent:
+        print(f"no controller status within {wait:g} s from: {', '.join(silent[:10])}"
+              + (" ..." if len(silent) > 10 else ""))
+    print(f"alive: {' '.join(f'{s[0].upper()}={s}' for s in order)}")

@@ -1,35 +1,46 @@
-"""``ddc up``: start a site's services in the background and wait until they are alive."""
+"""``ddc up``: start a site's services in the background and wait until they are alive.
+
+One loop from flags (``ddc up --plant water-tank``), or a whole site from a TOML site file
+(``ddc up --config site.toml``, :mod:`schemas.sitefile`).  Either way a Zenoh router is
+started first and every service connects to it as a client.  How loops map to processes
+is the site file's ``processes``: ``shared`` (one plant, controller, supervisor and
+recorder process per loop group, each hosting its loops) or ``per-loop``.
+"""
 from __future__ import annotations
 
+import shutil
 import socket
 import time
 
 from plant_sim.catalog import plant_names
+from schemas import sitefile
 
 from .common import CliError, positive
 from .sim import model_arg
-from .sitecmd import add_state_arg, connect, site_of, wait_alive
+from .sitecmd import add_state_arg, alive_by_loop, connect, site_of
 
-SERVICES = ("plant", "controller", "supervisor", "recorder")
-
-#: Controller settings a plant needs beyond the defaults.  The reactor is nonlinear: a
-#: small step test in the heating direction (the paper's 1 cc/s), and refits judged with
-#: the looser residual limit a linear model of a nonlinear transient can meet.
-PLANT_CONTROLLER_ARGS = {
-    "reactor": ["--step-size", "0.05", "--step-direction", "down", "--rel-rms-limit", "0.05"],
-}
+#: The single-loop flags (not allowed beside --config, where the site file says it all).
+_LOOP_FLAGS = ("plant", "loop", "lockstep", "speed", "dt", "model", "identify",
+               "per_direction", "noise", "supervisor_args")
+_MODULES = {"plant": "plant_sim", "controller": "controller", "supervisor": "supervisor",
+            "recorder": "supervisor.recorder"}
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("up", help="start the plant simulator, controller, supervisor and "
                        "recorder as background services",
-                       description="Starts a Zenoh router and the services of one loop, as "
-                       "background processes with pid files and logs in the state directory, "
-                       "and returns once every one is alive (liveliness tokens) -- or fails "
-                       "with the reason and leaves nothing running.")
+                       description="Starts a Zenoh router and the services of one loop "
+                       "(flags) or of every loop of a site file (--config), as background "
+                       "processes with pid files and logs in the state directory, and returns "
+                       "once every one is alive (liveliness tokens) -- or fails with the "
+                       "reason and leaves nothing running.")
     add_state_arg(p)
-    p.add_argument("--plant", default="water-tank", help=f"plant to simulate: {', '.join(plant_names())}")
-    p.add_argument("--loop", default="loop1", help="loop name (default loop1)")
+    p.add_argument("--config", metavar="SITE.toml",
+                   help="site file with many loops (deploy/site.example.toml); the "
+                        "single-loop flags below are then not used")
+    p.add_argument("--plant", default=None, help=f"plant to simulate: {', '.join(plant_names())} "
+                   "(default water-tank)")
+    p.add_argument("--loop", default=None, help="loop name (default loop1)")
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", help="plant waits for each MV (default)")
     clock.add_argument("--speed", type=positive, help="real time at N times real speed")
@@ -39,11 +50,12 @@ def add_parser(sub) -> None:
     m.add_argument("--identify", action="store_true",
                    help="identify the initial model by a step test (default without --model)")
     p.add_argument("--per-direction", action="store_true", help="separate models for increases and decreases")
-    p.add_argument("--noise", type=float, default=0.0, help="PV measurement noise SD, PV units")
+    p.add_argument("--noise", type=float, default=None, help="PV measurement noise SD, PV units")
     p.add_argument("--runs", metavar="DIR", help="transient MCAP files (default STATE/runs)")
     p.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
     p.add_argument("--timeout", type=positive, default=60.0, help="seconds to wait for the services")
-    p.add_argument("--supervisor-args", default="", help="extra arguments for the supervisor, quoted")
+    p.add_argument("--supervisor-args", default=None,
+                   help="extra arguments for the supervisor, quoted (single loop only)")
     p.set_defaults(run=run)
 
 
@@ -53,43 +65,127 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _one_loop(args) -> sitefile.SiteSpec:
+    """The site of the single-loop flags."""
+    loop = {"name": args.loop or "loop1", "plant": args.plant or "water-tank"}
+    if args.dt:
+        loop["dt"] = args.dt
+    if args.model:
+        m = args.model
+        loop["model"] = {"Kp": m.Kp, "T": m.T, "b": m.b, "d": m.d, "a": m.a}
+    if args.per_direction:
+        loop["per_direction"] = True
+    if args.noise:
+        loop["noise"], loop["seed"] = args.noise, 1
+    site = {"clock": "realtime" if args.speed else "lockstep", "speed": args.speed or 1.0,
+            "processes": "per-loop"}
+    return sitefile.from_dict({"site": site, "loop": [loop]}, "the command line")
+
+
+def _load(args) -> sitefile.SiteSpec:
+    if args.config:
+        given = [f"--{f.replace('_', '-')}" for f in _LOOP_FLAGS
+                 if getattr(args, f) not in (None, False)]
+        if given:
+            raise CliError(f"--config: the loops are configured in the site file; remove "
+                           f"{', '.join(given)}")
+        try:
+            site = sitefile.load(args.config)
+        except sitefile.SiteError as e:
+            raise CliError(str(e))
+    else:
+        if args.plant and args.plant not in plant_names():
+            raise CliError(f"unknown plant {args.plant!r}; choose from {', '.join(plant_names())}")
+        try:
+            site = _one_loop(args)
+        except sitefile.SiteError as e:
+            raise CliError(str(e).replace("the command line [[loop]] #1", "--loop"))
+    check_site(site)
+    return site
+
+
+def _parsers():
+    from controller.__main__ import build_parser as controller
+    from plant_sim.__main__ import build_parser as plant
+    from supervisor.__main__ import build_parser as supervisor
+    from supervisor.recorder import build_parser as recorder
+    return {"plant": plant, "controller": controller, "supervisor": supervisor,
+            "recorder": recorder}
+
+
+def check_site(site: sitefile.SiteSpec) -> None:
+    """Every loop's plant exists and its options parse by its service's rules (CliError
+    naming the loop if not): checked before anything starts."""
+    for lp in site.loops:
+        if lp.plant not in plant_names():
+            raise CliError(f"{site.path}: loop {lp.name}: unknown plant {lp.plant!r}; "
+                           f"choose from {', '.join(plant_names())}")
+    for service, build in _parsers().items():
+        for lp in site.loops:
+            p = build()
+
+            def error(message, _lp=lp, _s=service):
+                raise CliError(f"{site.path}: loop {_lp.name} ({_s}): {message}")
+            p.error = error
+            p.parse_args(_loop_argv(site, lp, service))
+
+
+def _loop_argv(site, lp, service: str) -> list[str]:
+    return lp.args[service] + (site.clock_args() if service == "plant" else [])
+
+
+def _services(site) -> tuple[str, ...]:
+    return tuple(s for s in sitefile.SERVICES if s != "recorder" or site.record)
+
+
+def commands(site: sitefile.SiteSpec, site_file: str | None, runs: str, zargs: list[str],
+             supervisor_args: list[str]) -> dict[str, list[str]]:
+    """Process name -> argv (after ``python``) of every service process of ``site``."""
+    own = {"controller": ["--runs", runs], "recorder": ["--runs", runs]}
+    cmds = {}
+    for service in _services(site):
+        if site.processes == "shared":
+            groups = site.groups()
+            for g in groups:
+                name = service if len(groups) == 1 else f"{service}-{g}"
+                cmds[name] = ["-m", _MODULES[service], "--site", site_file, "--group", g,
+                              *own.get(service, []), *zargs]
+        else:
+            for lp in site.loops:
+                name = service if len(site.loops) == 1 else f"{service}-{lp.name}"
+                extra = supervisor_args if service == "supervisor" else []
+                cmds[name] = ["-m", _MODULES[service], *_loop_argv(site, lp, service),
+                              *own.get(service, []), *extra, *zargs]
+    return cmds
+
+
 def run(args) -> int:
-    if args.plant not in plant_names():
-        raise CliError(f"unknown plant {args.plant!r}; choose from {', '.join(plant_names())}")
-    from schemas.keys import check_loop
-    try:
-        check_loop(args.loop)
-    except ValueError as e:
-        raise CliError(str(e))
+    site_spec = _load(args)
     site = site_of(args)
     if site.running():
         raise CliError(f"a site is already up in {site.dir} ({', '.join(site.running())}); "
                        "`ddc down` first or use another --state", code=1)
     port = args.port or _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = site_spec.connect or f"tcp/127.0.0.1:{port}"
     runs = args.runs or str(site.dir / "runs")
     zargs = ["--zmode", "client", "--connect", endpoint]
-    plant = ["-m", "plant_sim", "--plant", args.plant, "--loop", args.loop,
-             "--mode", "realtime" if args.speed else "lockstep", *zargs]
-    if args.speed:
-        plant += ["--speed", f"{args.speed:g}"]
-    if args.dt:
-        plant += ["--dt", f"{args.dt:g}"]
-    if args.noise:
-        plant += ["--noise", f"{args.noise:g}", "--seed", "1"]
-    controller = ["-m", "controller", "--loop", args.loop, "--runs", runs, *zargs]
-    controller += (["--model", ",".join(f"{v:.10g}" for v in (args.model.Kp, args.model.T,
-                   args.model.b, args.model.d, args.model.a))] if args.model else ["--identify"])
-    if args.per_direction:
-        controller.append("--per-direction")
-    controller += PLANT_CONTROLLER_ARGS.get(args.plant, [])
-    supervisor = ["-m", "supervisor", "--loop", args.loop, *zargs, *args.supervisor_args.split()]
-    recorder = ["-m", "supervisor.recorder", "--loop", args.loop, "--runs", runs, *zargs]
-    cmds = {"plant": plant, "controller": controller, "supervisor": supervisor, "recorder": recorder}
-    site.write_info({"loop": args.loop, "plant": args.plant, "endpoint": endpoint,
-                     "runs": runs, "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-                     "commands": {"router": ["-m", "supervisor.router", "--listen", endpoint], **cmds}})
-    procs = {"router": site.start("router", ["-m", "supervisor.router", "--listen", endpoint])}
+    site.dir.mkdir(parents=True, exist_ok=True)
+    site_file = None
+    if args.config:         # the services read a frozen copy: editing the file later
+        site_file = str((site.dir / "site.toml").resolve())   # changes nothing running
+        shutil.copyfile(args.config, site_file)
+    cmds = commands(site_spec, site_file, runs, zargs,
+                    (args.supervisor_args or "").split())
+    loops = [lp.name for lp in site_spec.loops]
+    router = ["-m", "supervisor.router", "--listen", endpoint]
+    site.write_info({"site": site_spec.name, "config": site_file, "loops": loops,
+                     "loop": loops[0], "plants": {lp.name: lp.plant for lp in site_spec.loops},
+                     "plant": site_spec.loops[0].plant, "processes": site_spec.processes,
+                     "clock": site_spec.clock, "endpoint": endpoint, "runs": runs,
+                     "services": list(_services(site_spec)),
+                     "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+                     "commands": {"router": router, **cmds}})
+    procs = {"router": site.start("router", router)}
     try:
         session = None
         end = time.monotonic() + args.timeout
@@ -100,19 +196,53 @@ def run(args) -> int:
                 session = connect({"endpoint": endpoint})
             except CliError:
                 time.sleep(0.2)
-        # The plant owns the clock: start it first, the controller asks it for its limits.
-        for name in SERVICES:
-            procs[name] = site.start(name, cmds[name])
-        missing = wait_alive(session, args.loop, set(SERVICES), args.timeout, procs)
+        # The plants own the clock: start them first, the controllers ask them for limits.
+        for name, argv in cmds.items():
+            procs[name] = site.start(name, argv)
+        missing = _wait_alive(session, loops, set(_services(site_spec)), args.timeout, procs)
         session.close()
         if missing:
-            why = "; ".join(f"{s}: {' | '.join(site.tail(s, 3)) or 'no output'}" for s in sorted(missing))
-            raise CliError(f"not alive after {args.timeout:g} s: {why}", code=1)
+            raise CliError(f"not alive after {args.timeout:g} s: {_why(site, missing, cmds)}",
+                           code=1)
     except BaseException:
         site.stop_all(timeout=5.0)
         raise
-    print(f"up: loop {args.loop} on {args.plant}, router {endpoint}, state {site.dir}")
-    for name in ("router", *SERVICES):
-        print(f"  {name:<11} pid {procs[name].pid:<8} log {site.logs / (name + '.log')}")
+    what = (f"loop {loops[0]} on {site_spec.loops[0].plant}" if len(loops) == 1 else
+            f"site {site_spec.name}: {len(loops)} loops in {len(cmds)} service processes "
+            f"({site_spec.processes})")
+    print(f"up: {what}, router {endpoint}, state {site.dir}")
+    for name in ("router", *cmds):
+        print(f"  {name:<18} pid {procs[name].pid:<8} log {site.logs / (name + '.log')}")
     print(f"  transients -> {runs}")
     return 0
+
+
+def _wait_alive(session, loops, want, timeout, procs) -> dict[str, set[str]]:
+    """Wait until every service of every loop is alive; ``{loop: missing}`` (empty on
+    success; a process that exits ends the wait at once)."""
+    end = time.monotonic() + timeout
+    missing = {lp: set(want) for lp in loops}
+    while time.monotonic() < end:
+        alive = alive_by_loop(session, loops)
+        missing = {lp: want - alive.get(lp, set()) for lp in loops}
+        missing = {lp: m for lp, m in missing.items() if m}
+        if not missing:
+            return {}
+        dead = [n for n, p in procs.items() if p.poll() is not None]
+        if dead:
+            return {"exited": set(dead)}
+        time.sleep(0.2)
+    return missing
+
+
+def _why(site, missing: dict, cmds: dict) -> str:
+    if "exited" in missing:
+        names = sorted(missing["exited"])
+        return "; ".join(f"{n} exited: {' | '.join(site.tail(n, 3)) or 'no output'}"
+                         for n in names)
+    parts = [f"{lp}: {', '.join(sorted(m))}" for lp, m in sorted(missing.items())]
+    shown = "; ".join(parts[:5]) + (f"; and {len(parts) - 5} more loops" if len(parts) > 5 else "")
+    logs = sorted({n for n in cmds for lp, m in missing.items() for s in m
+                   if n == s or n.startswith(f"{s}-")})[:3]
+    tails = "; ".join(f"{n}: {' | '.join(site.tail(n, 2)) or 'no output'}" for n in logs)
+    return f"{shown}" + (f" [{tails}]" if tails else "")

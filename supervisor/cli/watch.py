@@ -9,7 +9,7 @@ from collections import deque
 from schemas import codec, keys
 
 from .common import fmt
-from .sitecmd import add_state_arg, connect, site_info, site_of
+from .sitecmd import add_state_arg, connect, pick_loop, site_info, site_of
 
 BARS = "▁▂▃▄▅▆▇█"
 NEXT = {"BANG1": ("t2", "switch to the second bound"), "BANG2": ("t4", "hold mf"),
@@ -19,7 +19,7 @@ NEXT = {"BANG1": ("t2", "switch to the second bound"), "BANG2": ("t4", "hold mf"
 def add_parser(sub) -> None:
     p = sub.add_parser("watch", help="live view: PV, SP, MV, mode, countdown, trend")
     add_state_arg(p)
-    p.add_argument("--loop", help="loop name (default: the site's)")
+    p.add_argument("--loop", help="loop name (default: the site's only loop)")
     p.add_argument("--interval", type=float, default=0.5, help="refresh period, s")
     p.add_argument("--once", action="store_true", help="print one frame and exit")
     p.set_defaults(run=run)
@@ -70,7 +70,7 @@ def render(loop: str, desc: dict, ctl: dict | None, plant: dict | None, trend) -
 def run(args) -> int:
     site = site_of(args)
     info = site_info(site)
-    loop = args.loop or info["loop"]
+    loop = pick_loop(info, args.loop)
     session = connect(info)
     state = {"ctl": None, "plant": None}
     trend = deque(maxlen=600)

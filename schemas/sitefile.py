@@ -1,0 +1,325 @@
+"""A plant site in one TOML file: its loops, and how they map to processes.
+
+Example (deploy/site.example.toml is a complete one)::
+
+    [site]
+    name = "north-unit"            # shown by ddc status
+    clock = "realtime"             # or "lockstep" (default)
+    speed = 1.0                    # realtime: simulated s per wall s
+    processes = "shared"           # or "per-loop" (below)
+    record = true                  # run the continuous recorder (default true)
+    # connect = "tcp/127.0.0.1:7447"   # the router; ddc up picks a free loopback port
+
+    [defaults]                     # any loop key: every loop starts from these
+    plant = "water-tank"
+    tuning = "robust"
+
+    [[loop]]
+    name = "TIC101"
+    model = "12.09,151.8,0.5336,0.1627"
+    mv_limits = [0.2, 1.8]
+    pv_range = [60.0, 90.0]
+
+    [[loop]]
+    name = "TIC102"
+    identify = true
+    schedule = [[600, 72.0], [1800, 70.0]]
+
+Each loop key goes to the service that uses it, as that service's own command-line
+option, so a site file is validated by exactly the rules of the command line
+(:data:`LOOP_KEYS`).  ``processes`` says how loops map to processes:
+
+``shared`` (default)
+    one process per service kind hosts every loop of a ``group`` (loop key, default
+    ``main``): ``python -m controller --site FILE --group main`` runs the controllers
+    of all those loops on one Zenoh session.  A loop at 10 Hz costs its controller
+    well under 1 % of a core, so 50 loops fit in one process per kind (measured by
+    ``python -m bench.loops_bench``; README "Many loops").
+``per-loop``
+    one process per service and loop (``--site FILE --loops NAME``): isolation at
+    about 60 MB of memory and one Python interpreter per process.
+
+Pure parsing: no I/O beyond reading the file, no Zenoh.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import keys
+from .session import check_endpoint
+
+__all__ = ["SiteError", "LoopSpec", "SiteSpec", "load", "parse", "from_dict", "LOOP_KEYS", "SERVICES",
+           "CLOCKS", "PROCESSES"]
+
+SERVICES = ("plant", "controller", "supervisor", "recorder")
+CLOCKS = ("lockstep", "realtime")
+PROCESSES = ("shared", "per-loop")
+DEFAULT_GROUP = "main"
+
+
+class SiteError(ValueError):
+    """A site file that cannot be used; the message names the file and the place."""
+
+
+def _num(v) -> str:
+    return repr(v) if isinstance(v, float) else str(v)     # repr round-trips exactly
+
+
+def _pair(v, what: str) -> str:
+    if not (isinstance(v, list) and len(v) == 2 and all(_is_num(x) for x in v)):
+        raise ValueError(f"{what} must be [LO, HI] (two numbers)")
+    return f"{_num(v[0])}:{_num(v[1])}"
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _model(v, what: str) -> str:
+    if isinstance(v, str):
+        return v
+    if isinstance(v, dict) and {"Kp", "T"} <= set(v) <= {"Kp", "T", "b", "d", "a"} \
+            and all(_is_num(x) for x in v.values()):
+        return ",".join(_num(v.get(k, 0.0)) for k in ("Kp", "T", "b", "d", "a"))
+    raise ValueError(f"{what} must be \"KP,T,B,D[,A]\" or a table {{Kp, T, b, d, a}}")
+
+
+def _rows(v, width: int, what: str) -> str:
+    if isinstance(v, str):
+        return v
+    if not (isinstance(v, list) and v and all(
+            isinstance(r, list) and len(r) == width and all(_is_num(x) for x in r) for r in v)):
+        raise ValueError(f"{what} must be a list of [{', '.join(['T', 'R'] if width == 2 else ['T', 'VALUE', 'COST'])}] rows "
+                         "or the command line's text form")
+    return ",".join(":".join(_num(x) for x in r) for r in v)
+
+
+def _scalar(v, what: str) -> str:
+    if isinstance(v, bool) or not isinstance(v, (int, float, str)):
+        raise ValueError(f"{what} must be a number or a string")
+    return _num(v)
+
+
+def _flag(v, what: str) -> bool:
+    if not isinstance(v, bool):
+        raise ValueError(f"{what} must be true or false")
+    return v
+
+
+#: Loop key -> (service, option, converter).  A converter turns the TOML value into the
+#: option's text; a flag (converter None) is given when true.  ``plant`` table keys that
+#: are not options (``overrides``) are handled apart.
+LOOP_KEYS = {
+    "plant": ("plant", "--plant", _scalar),
+    "dt": ("plant", "--dt", _scalar),
+    "noise": ("plant", "--noise", _scalar),
+    "seed": ("plant", "--seed", _scalar),
+    "r0": ("plant", "--r0", _scalar),
+    "mv_timeout": ("plant", "--mv-timeout", _scalar),
+    "failsafe": ("plant", "--failsafe", _scalar),
+    "model": ("controller", "--model", _model),
+    "model_file": ("controller", "--model-file", _scalar),
+    "identify": ("controller", "--identify", None),
+    "per_direction": ("controller", "--per-direction", None),
+    "mv_limits": ("controller", "--mv-limits", _pair),
+    "tuning": ("controller", "--tuning", _scalar),
+    "pv_timeout": ("controller", "--pv-timeout", _scalar),
+    "step_size": ("controller", "--step-size", _scalar),
+    "step_direction": ("controller", "--step-direction", _scalar),
+    "rel_rms_limit": ("controller", "--rel-rms-limit", _scalar),
+    "pv_range": ("supervisor", "--pv-range", _pair),
+    "schedule": ("supervisor", "--schedule", lambda v, w: _rows(v, 2, w)),
+    "optimizer": ("supervisor", "--optimizer", _scalar),
+    "prices": ("supervisor", "--price-schedule", lambda v, w: _rows(v, 3, w)),
+    "resolve_period": ("supervisor", "--resolve-period", _scalar),
+    "deadband": ("supervisor", "--deadband", _scalar),
+    "lockout": ("supervisor", "--lockout", _scalar),
+}
+#: Loop keys that are not service options.
+_OTHER_KEYS = {"name", "group", "overrides"}
+#: Controller and supervisor share the MV limits: both plan with them.
+_ALSO = {"mv_limits": ("supervisor",)}
+#: Controller settings a plant needs beyond the defaults, unless the loop says otherwise.
+#: The reactor is nonlinear: a small step test in the heating direction (the paper's
+#: 1 cc/s), and refits judged with the looser residual limit a linear model of a
+#: nonlinear transient can meet.
+PLANT_DEFAULTS = {
+    "reactor": {"step_size": 0.05, "step_direction": "down", "rel_rms_limit": 0.05},
+}
+
+
+@dataclass
+class LoopSpec:
+    """One loop of a site: its name, process group, and each service's arguments."""
+
+    name: str
+    group: str
+    args: dict[str, list[str]]          # service -> argv for its entry point
+    overrides: dict = field(default_factory=dict)   # plant keyword overrides
+    values: dict = field(default_factory=dict)      # the loop's keys as written
+
+    @property
+    def plant(self) -> str:
+        return str(self.values.get("plant", ""))
+
+
+@dataclass
+class SiteSpec:
+    """A parsed site file."""
+
+    path: str
+    name: str
+    clock: str
+    speed: float
+    processes: str
+    record: bool
+    connect: str | None
+    loops: list[LoopSpec]
+
+    def loop(self, name: str) -> LoopSpec:
+        for lp in self.loops:
+            if lp.name == name:
+                return lp
+        raise SiteError(f"{self.path}: no loop {name!r} (loops: "
+                        f"{', '.join(lp.name for lp in self.loops)})")
+
+    def groups(self) -> list[str]:
+        return sorted({lp.group for lp in self.loops})
+
+    def select(self, group: str | None = None, loops: list[str] | None = None) -> list[LoopSpec]:
+        """The loops of ``group``, or those named in ``loops`` (None: every loop)."""
+        if loops:
+            return [self.loop(n) for n in loops]
+        if group is not None:
+            chosen = [lp for lp in self.loops if lp.group == group]
+            if not chosen:
+                raise SiteError(f"{self.path}: no loop in group {group!r} (groups: "
+                                f"{', '.join(self.groups())})")
+            return chosen
+        return list(self.loops)
+
+    def clock_args(self) -> list[str]:
+        """The plant's clock options for every loop."""
+        if self.clock == "realtime":
+            return ["--mode", "realtime", "--speed", _num(self.speed)]
+        return ["--mode", "lockstep"]
+
+
+def load(path) -> SiteSpec:
+    """Read and parse the site file at ``path`` (SiteError if unusable)."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as e:
+        raise SiteError(f"cannot read site file {path}: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise SiteError(f"site file {path} is not UTF-8 text") from None
+    return parse(text, str(path))
+
+
+def parse(text: str, path: str = "<site>") -> SiteSpec:
+    """Parse site-file ``text`` (``path`` names it in errors)."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SiteError(f"{path} is not TOML: {e}") from None
+    return from_dict(doc, path)
+
+
+def from_dict(doc: dict, path: str = "<site>") -> SiteSpec:
+    """A site from the data of a site file (``path`` names it in errors)."""
+    unknown = set(doc) - {"site", "defaults", "loop"}
+    if unknown:
+        raise SiteError(f"{path}: unknown section(s) {', '.join(sorted(unknown))} "
+                        "(expected [site], [defaults], [[loop]])")
+    site = _table(doc.get("site", {}), f"{path} [site]")
+    defaults = _table(doc.get("defaults", {}), f"{path} [defaults]")
+    loops = doc.get("loop")
+    if not isinstance(loops, list) or not loops:
+        raise SiteError(f"{path}: no loops (add [[loop]] tables)")
+    extra = set(site) - {"name", "clock", "speed", "processes", "record", "connect"}
+    if extra:
+        raise SiteError(f"{path} [site]: unknown key(s) {', '.join(sorted(extra))}")
+    clock = site.get("clock", "lockstep")
+    if clock not in CLOCKS:
+        raise SiteError(f"{path} [site]: clock must be one of {', '.join(CLOCKS)} (got {clock!r})")
+    speed = site.get("speed", 1.0)
+    if not (_is_num(speed) and math.isfinite(speed) and speed > 0):
+        raise SiteError(f"{path} [site]: speed must be a number > 0 (got {speed!r})")
+    processes = site.get("processes", "shared")
+    if processes not in PROCESSES:
+        raise SiteError(f"{path} [site]: processes must be one of {', '.join(PROCESSES)} "
+                        f"(got {processes!r})")
+    record = site.get("record", True)
+    if not isinstance(record, bool):
+        raise SiteError(f"{path} [site]: record must be true or false")
+    connect = site.get("connect")
+    if connect is not None:
+        try:
+            check_endpoint(connect)
+        except ValueError as e:
+            raise SiteError(f"{path} [site]: connect: {e}") from None
+    name = site.get("name", Path(path).stem)
+    if not isinstance(name, str) or not name.strip():
+        raise SiteError(f"{path} [site]: name must be a non-empty string")
+    specs, seen = [], set()
+    for i, raw in enumerate(loops):
+        where = f"{path} [[loop]] #{i + 1}"
+        values = {**defaults, **_table(raw, where)}
+        spec = _loop(values, where)
+        if spec.name in seen:
+            raise SiteError(f"{where}: loop name {spec.name!r} used twice")
+        seen.add(spec.name)
+        specs.append(spec)
+    return SiteSpec(path, name, clock, float(speed), processes, record, connect, specs)
+
+
+def _table(v, where: str) -> dict:
+    if not isinstance(v, dict):
+        raise SiteError(f"{where} must be a table")
+    return v
+
+
+def _loop(values: dict, where: str) -> LoopSpec:
+    name = values.get("name")
+    if not isinstance(name, str):
+        raise SiteError(f"{where}: every loop needs a name = \"...\"")
+    try:
+        keys.check_loop(name)
+    except ValueError as e:
+        raise SiteError(f"{where}: {e}") from None
+    where = f"{where} ({name})"
+    unknown = set(values) - set(LOOP_KEYS) - _OTHER_KEYS
+    if unknown:
+        raise SiteError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+    if "plant" not in values:
+        raise SiteError(f"{where}: no plant (set plant = \"...\" here or in [defaults])")
+    group = values.get("group", DEFAULT_GROUP)
+    try:
+        keys.check_loop(group)
+    except (ValueError, TypeError):
+        raise SiteError(f"{where}: group must be a name of A-Z a-z 0-9 _ - "
+                        f"(got {group!r})") from None
+    overrides = values.get("overrides", {})
+    if not isinstance(overrides, dict):
+        raise SiteError(f"{where}: overrides must be a table of plant parameters")
+    if not any(k in values for k in ("model", "model_file", "identify")):
+        values = {**values, "identify": True}
+    values = {**PLANT_DEFAULTS.get(str(values["plant"]), {}), **values}
+    args = {s: ["--loop", name] for s in SERVICES}
+    for key, v in values.items():
+        if key in _OTHER_KEYS:
+            continue
+        service, option, conv = LOOP_KEYS[key]
+        try:
+            if conv is None:
+                given = [option] if _flag(v, key) else []
+            else:       # one token: a value may start with '-' (Kp < 0, LO < 0)
+                given = [f"{option}={conv(v, key)}"]
+        except ValueError as e:
+            raise SiteError(f"{where}: {e}") from None
+        for s in (service, *_ALSO.get(key, ())):
+            args[s] += given
+    return LoopSpec(name, group, args, dict(overrides), dict(values))

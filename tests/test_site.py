@@ -1,0 +1,205 @@
+"""Site files: parsing and validation (pure), and whole sites brought up with
+``ddc up --config``: every loop makes a transient, everything stops cleanly."""
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from schemas import sitefile
+from zenoh_fixtures import process_alive as _alive
+
+DDC = [sys.executable, "-m", "supervisor.cli"]
+ROOT = Path(__file__).resolve().parent.parent
+WT_MODEL = "12.09,151.8,0.5336,0.1627"     # method.md Eq 25: the water tank's linearisation
+
+
+def ddc(*args, timeout=120):
+    p = subprocess.run([*DDC, *args], capture_output=True, text=True, timeout=timeout)
+    return p.returncode, p.stdout, p.stderr
+
+
+# -- parsing --------------------------------------------------------------------------------
+
+EXAMPLE = ROOT / "deploy" / "site.example.toml"
+
+
+def test_the_example_site_file_parses_and_every_loop_is_valid_for_its_services():
+    from supervisor.cli.up import check_site
+
+    site = sitefile.load(EXAMPLE)
+    assert len(site.loops) >= 3 and site.processes in sitefile.PROCESSES
+    check_site(site)                    # every plant exists, every option parses
+    bad = sitefile.parse(EXAMPLE.read_text().replace('tuning = "robust"', 'tuning = "fast"'))
+    with pytest.raises(Exception, match="tuning"):
+        check_site(bad)
+
+
+def test_defaults_apply_and_loop_values_win_and_reach_the_right_service():
+    site = sitefile.parse("""
+        [site]
+        clock = "realtime"
+        speed = 5
+        [defaults]
+        plant = "water-tank"
+        tuning = "tight"
+        [[loop]]
+        name = "A"
+        model = {Kp = -2.5, T = 60.0, b = 0.3, d = 0.1}
+        mv_limits = [-1.0, 1.5]
+        [[loop]]
+        name = "B"
+        tuning = 40
+        identify = true
+        schedule = [[600, 72.0], [1800, 70.5]]
+        group = "east"
+    """, "t.toml")
+    a, b = site.loops
+    assert a.args["controller"] == ["--loop", "A", "--tuning=tight",
+                                    "--model=-2.5,60.0,0.3,0.1,0.0", "--mv-limits=-1.0:1.5"]
+    assert "--mv-limits=-1.0:1.5" in a.args["supervisor"]          # both plan with them
+    assert a.args["plant"] == ["--loop", "A", "--plant=water-tank"]
+    assert "--tuning=40" in b.args["controller"] and "--identify" in b.args["controller"]
+    assert "--schedule=600:72.0,1800:70.5" in b.args["supervisor"]
+    assert (a.group, b.group) == ("main", "east") and site.groups() == ["east", "main"]
+    assert site.clock_args() == ["--mode", "realtime", "--speed", "5.0"]
+    assert [lp.name for lp in site.select(group="east")] == ["B"]
+
+
+def test_a_loop_without_a_model_identifies_it_and_the_reactor_gets_its_step_test():
+    site = sitefile.parse('[[loop]]\nname = "R"\nplant = "reactor"\n')
+    ctl = site.loops[0].args["controller"]
+    assert "--identify" in ctl and "--step-direction=down" in ctl and "--rel-rms-limit=0.05" in ctl
+
+
+@pytest.mark.parametrize("text, words", [
+    ("", "no loops"),
+    ("[[loop]]\nplant = 'water-tank'\n", "needs a name"),
+    ("[[loop]]\nname = 'a b'\nplant = 'water-tank'\n", "invalid loop name"),
+    ("[[loop]]\nname = 'A'\n", "no plant"),
+    ("[[loop]]\nname = 'A'\nplant = 'x'\n[[loop]]\nname = 'A'\nplant = 'x'\n", "used twice"),
+    ("[[loop]]\nname = 'A'\nplant = 'x'\nkp = 3\n", "unknown key(s) kp"),
+    ("[[loop]]\nname = 'A'\nplant = 'x'\nmv_limits = [1]\n", "[LO, HI]"),
+    ("[[loop]]\nname = 'A'\nplant = 'x'\nidentify = 'yes'\n", "true or false"),
+    ("[site]\nclock = 'fast'\n[[loop]]\nname = 'A'\nplant = 'x'\n", "clock must be"),
+    ("[site]\nspeed = -1\n[[loop]]\nname = 'A'\nplant = 'x'\n", "speed must be"),
+    ("[site]\nconnect = 'nowhere'\n[[loop]]\nname = 'A'\nplant = 'x'\n", "invalid endpoint"),
+    ("[sites]\n", "unknown section"),
+    ("[[loop]\n", "not TOML"),
+])
+def test_bad_site_files_are_refused_with_the_place_named(text, words):
+    with pytest.raises(sitefile.SiteError) as e:
+        sitefile.parse(text, "bad.toml")
+    assert words in str(e.value) and "bad.toml" in str(e.value)
+
+
+def test_ddc_up_refuses_a_bad_site_in_one_line_and_starts_nothing(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[loop]]\nname = "A"\nplant = "water-tank"\nmv_limits = [1.5, 0.5]\n')
+    state = tmp_path / "state"
+    code, out, err = ddc("up", "--config", str(bad), "--state", str(state))
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "loop A" in err and "LO < HI" in err
+    assert not (state / "pids").exists() or not list((state / "pids").glob("*.pid"))
+    bad.write_text('[[loop]]\nname = "A"\nplant = "nope"\n')
+    code, out, err = ddc("up", "--config", str(bad), "--state", str(state))
+    assert code == 2 and "unknown plant 'nope'" in err
+    code, out, err = ddc("up", "--config", str(bad), "--plant", "water-tank")
+    assert code == 2 and "remove --plant" in err
+
+
+def test_a_hosted_service_refuses_loop_options_beside_site(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text('[[loop]]\nname = "A"\nplant = "water-tank"\n')
+    p = subprocess.run([sys.executable, "-m", "controller", "--site", str(f), "--model",
+                        "1,2,0.5,0.1"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 2 and "remove --model" in p.stderr
+
+
+# -- whole sites ---------------------------------------------------------------------------
+
+def _site_text(n_tank: int, n_second: int, processes: str = "shared", groups=("main",)):
+    lines = ['[site]', 'name = "test-site"', 'clock = "realtime"', 'speed = 50',
+             f'processes = "{processes}"', '', '[defaults]', 'plant = "water-tank"',
+             f'model = "{WT_MODEL}"']
+    names = [f"TIC{i + 1:02d}" for i in range(n_tank)] + [f"FIC{i + 1:02d}" for i in range(n_second)]
+    for i, name in enumerate(names):
+        lines += ["", "[[loop]]", f'name = "{name}"', f'group = "{groups[i % len(groups)]}"']
+        if name.startswith("FIC"):
+            lines += ['plant = "second-order"', 'dt = 0.5', 'model = "1.3,28,0.3,0.2"']
+    return "\n".join(lines) + "\n", names
+
+
+
+
+def _run_site(tmp_path, text: str, names: list[str], changes: dict) -> dict:
+    """Bring the site up, make one change per loop, wait for every refit, bring it down;
+    returns what was seen."""
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(text)
+    state = tmp_path / "state"
+    code, out, err = ddc("up", "--config", str(cfg), "--state", str(state), timeout=180)
+    assert code == 0, out + err
+    seen = {"up": out}
+    try:
+        pids = {f.stem: int(f.read_text()) for f in (state / "pids").glob("*.pid")}
+        seen["pids"] = pids
+        code, out, err = ddc("status", "--state", str(state), "--json")
+        assert code == 0, out + err
+        st = json.loads(out)
+        assert [r["loop"] for r in st["loops"]] == names
+        for r in st["loops"]:
+            assert set(r["alive"]) == {"plant", "controller", "supervisor", "recorder"}, r
+            assert r["controller_status"]["mode"] == "REGULATING"
+        seen["status"] = st
+        for name in names:
+            code, out, err = ddc("setpoint", "--state", str(state), "--loop", name,
+                                 str(changes[name]))
+            assert code == 0 and out.startswith("accepted"), (name, out + err)
+        runs = state / "runs"
+        deadline = time.monotonic() + 120
+        listed = []
+        while time.monotonic() < deadline:
+            code, out, _ = ddc("log", "list", "--runs", str(runs), "--json")
+            listed = json.loads(out)["transients"] if code == 0 else []
+            if {r["loop"] for r in listed if r.get("fit") == "accepted"} == set(names):
+                break
+            time.sleep(1.0)
+        seen["listed"] = listed
+        code, out, err = ddc("status", "--state", str(state))
+        seen["table"] = out
+    finally:
+        code, out, err = ddc("down", "--state", str(state))
+        seen["down"] = (code, out + err)
+    return seen
+
+
+def test_a_site_of_ten_loops_comes_up_every_loop_makes_a_transient_and_all_stops(tmp_path):
+    text, names = _site_text(6, 4, groups=("east", "west"))
+    changes = {n: 71.5 if n.startswith("TIC") else 0.62 for n in names}
+    seen = _run_site(tmp_path, text, names, changes)
+    # Two groups: one process per service kind and group (plus the router).
+    assert set(seen["pids"]) == {"router"} | {f"{s}-{g}" for s in sitefile.SERVICES
+                                              for g in ("east", "west")}
+    refitted = {r["loop"] for r in seen["listed"] if r.get("fit") == "accepted"}
+    assert refitted == set(names), seen["listed"]
+    per_loop = {n: [r for r in seen["listed"] if r["loop"] == n] for n in names}
+    assert all(len(v) == 1 and v[0]["state"] == "complete" for v in per_loop.values()), per_loop
+    for n in names:                                          # the table shows every loop
+        assert any(line.startswith(n) for line in seen["table"].splitlines()), seen["table"]
+    code, text_down = seen["down"]
+    assert code == 0 and "killed" not in text_down, text_down   # stopped by SIGTERM
+    assert not [s for s, p in seen["pids"].items() if _alive(p)]     # no orphans
+    assert not list((tmp_path / "state" / "pids").glob("*.pid"))     # no stale pid files
+
+
+def test_a_per_loop_site_runs_one_process_per_service_and_loop(tmp_path):
+    text, names = _site_text(1, 1, processes="per-loop")
+    seen = _run_site(tmp_path, text, names, {"TIC01": 72.0, "FIC01": 0.6})
+    assert set(seen["pids"]) == {"router"} | {f"{s}-{n}" for s in sitefile.SERVICES
+                                              for n in names}
+    assert {r["loop"] for r in seen["listed"] if r.get("fit") == "accepted"} == set(names)
+    assert seen["down"][0] == 0
+    assert not [s for s, p in seen["pids"].items() if _alive(p)]
