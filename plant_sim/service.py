@@ -28,6 +28,7 @@ reason and never applied; an MV beyond the limits is clipped by the plant and fl
 """
 from __future__ import annotations
 
+import bisect
 import heapq
 import math
 import sys
@@ -49,6 +50,10 @@ LOCKSTEP, REALTIME = "lockstep", "realtime"
 WAITING, RUNNING, MV_TIMEOUT, STOPPED = "waiting", "running", "mv_timeout", "stopped"
 #: Realtime steps over which the lateness and MV-latency percentiles are reported.
 LATENCY_WINDOW = 1024
+#: Upper edges (wall s) of the lateness and MV-latency histograms in the plant status;
+#: the last bin takes everything above the one before.  Counts are totals since start,
+#: so the distribution over any interval is the difference of two statuses.
+LATENCY_BINS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, math.inf)
 
 # Fields of the plant's describe() that the description carries at top level.
 _BASE_FIELDS = {"name", "pv_name", "pv_units", "mv_name", "mv_units", "mv_min", "mv_max",
@@ -184,6 +189,8 @@ class PlantService:
         # of the MVs answering in time (sample published -> MV received), wall s.
         self._lateness: deque = deque(maxlen=LATENCY_WINDOW)
         self._latency: deque = deque(maxlen=LATENCY_WINDOW)
+        self._late_hist = [0] * len(LATENCY_BINS)
+        self._latency_hist = [0] * len(LATENCY_BINS)
         self._next_status = self._start_wall
         self.counters = dict.fromkeys(
             ("samples", "resent", "mv_received", "mv_accepted", "mv_stale", "saturated",
@@ -246,7 +253,9 @@ class PlantService:
         self._cmd_seq, self._last_cmd = seq, msg["mv"]
         self._last_mv_wall = now = time.monotonic()
         if seq == self._seq:
-            self._latency.append(now - self._sent_wall)
+            lat = now - self._sent_wall
+            self._latency.append(lat)
+            self._latency_hist[bisect.bisect_left(LATENCY_BINS, lat)] += 1
         else:                               # the next sample had gone out already
             self.counters["mv_late"] += 1
         self._mv_source = "controller"     # in force from the next tick
@@ -328,6 +337,8 @@ class PlantService:
         if not self._lockstep:
             msg["speed"] = float(self.cfg.speed)
             msg["max_lateness"] = self._max_late
+            msg["lateness_hist"] = list(self._late_hist)
+            msg["mv_latency_hist"] = list(self._latency_hist)
             for name, window in (("lateness_p99", self._lateness),
                                  ("mv_latency_p99", self._latency)):
                 if window:
@@ -425,6 +436,7 @@ class PlantService:
             if late > self._max_late:
                 self._max_late = late
             self._lateness.append(late)
+            self._late_hist[bisect.bisect_left(LATENCY_BINS, late)] += 1
             try:
                 self._step(self._last_cmd, now)
             except Exception as e:

@@ -20,7 +20,6 @@ line on stderr (``DDC_DEBUG=1`` shows a traceback).
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import signal
 import sys
@@ -140,8 +139,6 @@ def run(argv: list[str] | None = None) -> int:
     logs = []
     try:
         for cfg, _ in cfgs:
-            if cfg.request_log and site:
-                os.makedirs(os.path.dirname(cfg.request_log) or ".", exist_ok=True)
             logs.append(RequestLog(cfg.request_log))
     except OSError as e:
         for lg in logs:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import os
 
 from .validation import Decision
 
@@ -36,6 +37,8 @@ class RequestLog:
     def __init__(self, path: str | None) -> None:
         self.path = path
         # Opened at start so that an unwritable path is a start-up error, not a lost log.
+        if path is not None:
+            os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
         self._f = None if path is None else open(path, "a", encoding="utf-8")
 
     def write(self, rec: dict) -> None:

@@ -170,6 +170,9 @@ def _run_site(tmp_path, text: str, names: list[str], changes: dict) -> dict:
         seen["listed"] = listed
         code, out, err = ddc("status", "--state", str(state))
         seen["table"] = out
+        seen["requests"] = {n: [json.loads(line) for line in
+                                (state / "requests" / f"{n}.jsonl").read_text().splitlines()]
+                            for n in names}
     finally:
         code, out, err = ddc("down", "--state", str(state))
         seen["down"] = (code, out + err)
@@ -189,6 +192,7 @@ def test_a_site_of_ten_loops_comes_up_every_loop_makes_a_transient_and_all_stops
     assert all(len(v) == 1 and v[0]["state"] == "complete" for v in per_loop.values()), per_loop
     for n in names:                                          # the table shows every loop
         assert any(line.startswith(n) for line in seen["table"].splitlines()), seen["table"]
+        assert [r["status"] for r in seen["requests"][n]] == ["accepted"]   # logged per loop
     code, text_down = seen["down"]
     assert code == 0 and "killed" not in text_down, text_down   # stopped by SIGTERM
     assert not [s for s, p in seen["pids"].items() if _alive(p)]     # no orphans
@@ -203,3 +207,42 @@ def test_a_per_loop_site_runs_one_process_per_service_and_loop(tmp_path):
     assert {r["loop"] for r in seen["listed"] if r.get("fit") == "accepted"} == set(names)
     assert seen["down"][0] == 0
     assert not [s for s, p in seen["pids"].items() if _alive(p)]
+
+
+def test_a_site_behind_the_acl_router_works_for_the_right_identities_only(tmp_path):
+    """``ddc up --users``: the router authenticates every client and applies the site ACL;
+    the services and the operator commands use their roles; the operator's own identity
+    cannot put a set point past the supervisor."""
+    from schemas import codec, keys
+    from schemas.acl import read_auth_file
+    from schemas.session import Settings, open_session
+
+    text, names = _site_text(1, 1)
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(text.replace("speed = 50", "speed = 20"))
+    state = tmp_path / "state"
+    users = ROOT / "deploy" / "zenoh" / "users.txt"
+    code, out, err = ddc("up", "--config", str(cfg), "--state", str(state), "--users", str(users))
+    assert code == 0, out + err
+    try:
+        info = json.loads((state / "site.json").read_text())
+        with pytest.raises(Exception):              # no credentials: no connection at all
+            open_session(Settings("client", connect=[info["endpoint"]])).close()
+        code, out, err = ddc("setpoint", "--state", str(state), "--loop", "FIC01", "0.6")
+        assert code == 0 and out.startswith("accepted"), out + err
+        user, password = read_auth_file(info["auth_file"])
+        zs = open_session(Settings("client", connect=[info["endpoint"]], user=user,
+                                   password=password))
+        try:                                         # straight to the controller: denied
+            zs.put(keys.setpoint("FIC01"), codec.encode("setpoint", {
+                "loop": "FIC01", "seq": 2**52, "r": 0.7, "source": "intruder"}))
+            time.sleep(2.0)
+        finally:
+            zs.close()
+        code, out, err = ddc("status", "--state", str(state), "--json")
+        assert code == 0, out + err
+        st = {r["loop"]: r for r in json.loads(out)["loops"]}
+        c = st["FIC01"]["controller_status"]
+        assert c["counters"]["setpoints_received"] == 1 and c["sp"] == pytest.approx(0.6)
+    finally:
+        ddc("down", "--state", str(state))

@@ -4,6 +4,7 @@ from __future__ import annotations
 import time
 
 from schemas import keys
+from schemas.acl import read_auth_file
 from schemas.session import Settings, open_session
 from supervisor.site import Site, default_state
 
@@ -27,9 +28,17 @@ def site_info(site: Site) -> dict:
 
 
 def connect(info: dict):
-    """A Zenoh client session to the site's router."""
+    """A Zenoh client session to the site's router, as the operator when the site
+    authenticates its clients (``ddc up --users``)."""
+    user = password = None
+    if info.get("auth_file"):
+        try:
+            user, password = read_auth_file(info["auth_file"])
+        except (OSError, ValueError) as e:
+            raise CliError(f"cannot read the operator's credentials: {e}", code=1)
     try:
-        return open_session(Settings("client", connect=[info["endpoint"]]))
+        return open_session(Settings("client", connect=[info["endpoint"]], user=user,
+                                     password=password))
     except Exception as e:
         raise CliError(f"cannot reach the site's router at {info['endpoint']}: {e}", code=1)
 

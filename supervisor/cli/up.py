@@ -8,9 +8,11 @@ recorder process per loop group, each hosting its loops) or ``per-loop``.
 """
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import time
+from pathlib import Path
 
 from plant_sim.catalog import plant_names
 from schemas import sitefile
@@ -54,6 +56,11 @@ def add_parser(sub) -> None:
     p.add_argument("--runs", metavar="DIR", help="transient MCAP files (default STATE/runs)")
     p.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
     p.add_argument("--timeout", type=positive, default=60.0, help="seconds to wait for the services")
+    p.add_argument("--users", metavar="FILE",
+                   help="user:password lines for the roles plant, controller, supervisor, "
+                        "recorder and operator (deploy/zenoh/users.txt): the router then "
+                        "authenticates every client and applies the site ACL; each service "
+                        "and the operator commands use their role's identity")
     p.add_argument("--supervisor-args", default=None,
                    help="extra arguments for the supervisor, quoted (single loop only)")
     p.set_defaults(run=run)
@@ -138,10 +145,13 @@ def _services(site) -> tuple[str, ...]:
     return tuple(s for s in sitefile.SERVICES if s != "recorder" or site.record)
 
 
-def commands(site: sitefile.SiteSpec, site_file: str | None, runs: str, zargs: list[str],
-             supervisor_args: list[str]) -> dict[str, list[str]]:
-    """Process name -> argv (after ``python``) of every service process of ``site``."""
-    own = {"controller": ["--runs", runs], "recorder": ["--runs", runs]}
+def commands(site: sitefile.SiteSpec, site_file: str | None, runs: str, requests: str,
+             zargs: list[str], supervisor_args: list[str]) -> dict[str, list[str]]:
+    """Process name -> argv (after ``python``) of every service process of ``site``
+    (transient files under ``runs``, every set-point request logged under ``requests``,
+    one JSON Lines file per loop)."""
+    own = {"controller": ["--runs", runs], "recorder": ["--runs", runs],
+           "supervisor": ["--request-log", requests]}
     cmds = {}
     for service in _services(site):
         if site.processes == "shared":
@@ -154,9 +164,37 @@ def commands(site: sitefile.SiteSpec, site_file: str | None, runs: str, zargs: l
             for lp in site.loops:
                 name = service if len(site.loops) == 1 else f"{service}-{lp.name}"
                 extra = supervisor_args if service == "supervisor" else []
+                mine = own.get(service, [])
+                if service == "supervisor":
+                    mine = ["--request-log", f"{requests}/{lp.name}.jsonl"]
                 cmds[name] = ["-m", _MODULES[service], *_loop_argv(site, lp, service),
-                              *own.get(service, []), *extra, *zargs]
+                              *mine, *extra, *zargs]
     return cmds
+
+
+def _auth(users_file: str, auth_dir: Path) -> dict[str, str]:
+    """One ``user:password`` file per role in ``auth_dir`` (mode 600) from the users file;
+    ``{role: path}``."""
+    from schemas import acl
+
+    try:
+        users = acl.read_users(users_file)
+    except (OSError, ValueError) as e:
+        raise CliError(f"--users {users_file}: {getattr(e, 'strerror', None) or e}")
+    missing = [r for r in acl.ROLES if r not in users]
+    if missing:
+        raise CliError(f"--users {users_file}: no password for {', '.join(missing)} "
+                       f"(needs {', '.join(acl.ROLES)})")
+    auth_dir.mkdir(parents=True, exist_ok=True)
+    auth_dir.chmod(0o700)
+    out = {}
+    for role in acl.ROLES:
+        path = auth_dir / f"{role}.auth"
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{role}:{users[role]}\n")
+        out[role] = str(path)
+    return out
 
 
 def run(args) -> int:
@@ -170,18 +208,27 @@ def run(args) -> int:
     runs = args.runs or str(site.dir / "runs")
     zargs = ["--zmode", "client", "--connect", endpoint]
     site.dir.mkdir(parents=True, exist_ok=True)
+    loops = [lp.name for lp in site_spec.loops]
+    router = ["-m", "supervisor.router", "--listen", endpoint]
+    auth = None
+    if args.users:
+        auth = _auth(args.users, site.dir / "auth")
+        router += ["--users", str(Path(args.users).resolve()), "--acl", ",".join(loops)]
     site_file = None
     if args.config:         # the services read a frozen copy: editing the file later
         site_file = str((site.dir / "site.toml").resolve())   # changes nothing running
         shutil.copyfile(args.config, site_file)
-    cmds = commands(site_spec, site_file, runs, zargs,
+    requests = str(site.dir / "requests")
+    cmds = commands(site_spec, site_file, runs, requests, zargs,
                     (args.supervisor_args or "").split())
-    loops = [lp.name for lp in site_spec.loops]
-    router = ["-m", "supervisor.router", "--listen", endpoint]
+    if auth:
+        for name, argv in cmds.items():
+            argv += ["--auth-file", auth[name.split("-", 1)[0]]]
     site.write_info({"site": site_spec.name, "config": site_file, "loops": loops,
                      "loop": loops[0], "plants": {lp.name: lp.plant for lp in site_spec.loops},
                      "plant": site_spec.loops[0].plant, "processes": site_spec.processes,
                      "clock": site_spec.clock, "endpoint": endpoint, "runs": runs,
+                     "auth_file": auth and auth["operator"],
                      "services": list(_services(site_spec)),
                      "started": time.strftime("%Y-%m-%d %H:%M:%S"),
                      "commands": {"router": router, **cmds}})
@@ -193,7 +240,7 @@ def run(args) -> int:
             if procs["router"].poll() is not None or time.monotonic() > end:
                 raise CliError("the router did not start: " + " | ".join(site.tail("router", 3)), 1)
             try:
-                session = connect({"endpoint": endpoint})
+                session = connect({"endpoint": endpoint, "auth_file": auth and auth["operator"]})
             except CliError:
                 time.sleep(0.2)
         # The plants own the clock: start them first, the controllers ask them for limits.
@@ -213,7 +260,7 @@ def run(args) -> int:
     print(f"up: {what}, router {endpoint}, state {site.dir}")
     for name in ("router", *cmds):
         print(f"  {name:<18} pid {procs[name].pid:<8} log {site.logs / (name + '.log')}")
-    print(f"  transients -> {runs}")
+    print(f"  transients -> {runs}; set-point requests -> {requests}")
     return 0
 
 
