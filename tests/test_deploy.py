@@ -45,3 +45,16 @@ def test_systemd_analyze_verify(tmp_path):
     problems = [l for l in (p.stdout + p.stderr).splitlines()
                 if str(tmp_path) in l or "ddc-" in l]
     assert p.returncode == 0 and not problems, p.stdout + p.stderr
+
+
+def test_the_loopback_zenoh_configurations_load_and_bind_loopback_only():
+    import json
+
+    import zenoh
+    for name, mode in (("router-loopback.json5", "router"), ("client-loopback.json5", "client")):
+        cfg = zenoh.Config.from_file(str(UNITS.parent / "zenoh" / name))
+        assert json.loads(cfg.get_json("mode")) == mode
+        assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+        eps = json.loads(cfg.get_json("listen/endpoints" if mode == "router"
+                                      else "connect/endpoints"))
+        assert eps and all(e.startswith("tcp/127.0.0.1:") for e in eps), eps
