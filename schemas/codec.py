@@ -17,6 +17,14 @@ into ints, so a consumer sees one Python type per field.
 
 Every failure is one :class:`WireError` whose :attr:`~WireError.category` is one of
 :data:`CATEGORIES`, for the rejection counters of the services.
+
+Hot path: a flat message schema (``pv_sample``, ``mv_command``, ...) also gets one
+generated function that says whether a parsed message is valid *and* already in its
+normalised form (every field of its exact type and in range, no extra field), so the
+common message costs a single parse (orjson when installed) and one call.  Anything that
+check does not accept takes the full path (stdlib json and the compiled checks), which
+alone decides what is wrong and how to normalise; ``tests/test_schemas.py`` proves both
+paths give the same result, error category and reason on the fuzzed corpus.
 """
 from __future__ import annotations
 
@@ -26,6 +34,11 @@ import sys
 from importlib import resources
 
 from . import keys
+
+try:                                       # the fast parser of the hot path (optional)
+    import orjson as _orjson
+except ImportError:                        # pragma: no cover - stdlib json does it all
+    _orjson = None
 
 __all__ = ["WireError", "CATEGORIES", "KINDS", "MAX_PAYLOAD", "schema", "validate",
            "decode", "encode", "pv_sample_encoder", "mv_command_encoder"]
@@ -320,16 +333,18 @@ def _number_check(node):
     return number
 
 
+def _pattern(pat: str):
+    # ECMA-262 '$' (the dialect of JSON Schema) matches only at the very end; Python's
+    # also matches before a final newline, so translate an anchoring '$'.
+    return re.compile(pat[:-1] + r"\Z" if pat.endswith("$") and not pat.endswith("\\$")
+                      else pat)
+
+
 def _string_check(node):
     nmin, nmax, pat = node.get("minLength"), node.get("maxLength"), node.get("pattern")
     if nmin is None and nmax is None and pat is None:
         return None
-    # ECMA-262 '$' (the dialect of JSON Schema) matches only at the very end; Python's
-    # also matches before a final newline, so translate an anchoring '$'.
-    rx = None
-    if pat is not None:
-        rx = re.compile(pat[:-1] + r"\Z" if pat.endswith("$") and not pat.endswith("\\$")
-                        else pat)
+    rx = None if pat is None else _pattern(pat)
 
     def string(x):
         if nmax is not None and len(x) > nmax:
@@ -434,6 +449,135 @@ _DECODE = {k: _compile(s, s, True) for k, s in _SCHEMAS.items()}
 _ENCODE = {k: _compile(s, s, False) for k, s in _SCHEMAS.items()}
 
 
+# -- the hot path: one generated check per flat message kind ------------------------------
+
+_FAST_KEYWORDS = {"type", "enum", "minimum", "maximum", "exclusiveMinimum",
+                  "exclusiveMaximum", "minLength", "maxLength", "pattern"}
+
+
+def _fast_string(nmin, nmax, rx):
+    """(cache, check) for a constrained string field: valid strings are remembered."""
+    seen: set = set()
+
+    def ok(v: str) -> bool:
+        if ((nmin is None or len(v) >= nmin) and (nmax is None or len(v) <= nmax)
+                and (rx is None or rx.search(v) is not None)):
+            if len(seen) < 256:
+                seen.add(v)
+            return True
+        return False
+    return seen, ok
+
+
+def _fast_condition(node, root, i: int, env: dict, v: str) -> str | None:
+    """Python expression on the variable ``v``, true only if its value is valid against
+    ``node`` and of its exact decoded type (float in a number field, int in an integer
+    one), so decoding would leave it as it is; None when ``node`` is not a plain scalar
+    this can say.  Constants go into ``env`` under names ending in ``i``."""
+    if not isinstance(node, dict):
+        return None
+    if "$ref" in node:
+        ref = node["$ref"]
+        if len(node.keys() & _KEYWORDS) != 1 or not ref.startswith("#/$defs/"):
+            return None
+        return _fast_condition(root["$defs"][ref[len("#/$defs/"):]], root, i, env, v)
+    if (node.keys() & _KEYWORDS) - _FAST_KEYWORDS:
+        return None
+    t = node.get("type")
+    if "enum" in node:
+        values = node["enum"]
+        if (t not in (None, "string") or not all(type(x) is str for x in values)
+                or node.keys() & (_FAST_KEYWORDS - {"type", "enum"})):
+            return None
+        env[f"_E{i}"] = frozenset(values)
+        return f"type({v}) is str and {v} in _E{i}"
+    if t == "boolean":
+        return f"type({v}) is bool" if node.keys() & _FAST_KEYWORDS == {"type"} else None
+    if t in ("number", "integer"):
+        if node.keys() & {"minLength", "maxLength", "pattern"}:
+            return None
+        env[f"_LO{i}"] = max(node.get("minimum", -_MAXF), -_MAXF)
+        env[f"_HI{i}"] = min(node.get("maximum", _MAXF), _MAXF)
+        exact = "float" if t == "number" else "int"
+        cond = f"type({v}) is {exact} and _LO{i} <= {v} <= _HI{i}"
+        if "exclusiveMinimum" in node:
+            env[f"_XLO{i}"] = node["exclusiveMinimum"]
+            cond += f" and _XLO{i} < {v}"
+        if "exclusiveMaximum" in node:
+            env[f"_XHI{i}"] = node["exclusiveMaximum"]
+            cond += f" and {v} < _XHI{i}"
+        return cond
+    if t == "string":
+        if node.keys() & {"minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum"}:
+            return None
+        nmin, nmax, pat = node.get("minLength"), node.get("maxLength"), node.get("pattern")
+        if nmin is None and nmax is None and pat is None:
+            return f"type({v}) is str"
+        env[f"_S{i}"], env[f"_s{i}"] = _fast_string(
+            nmin, nmax, None if pat is None else _pattern(pat))
+        return f"type({v}) is str and ({v} in _S{i} or _s{i}({v}))"
+    return None                 # null, unions, containers: the full path
+
+
+def _fast_check(schema_: dict):
+    """``fast(msg, loop) -> bool`` for a flat object schema (every property a plain
+    scalar, no additional properties), or None.
+
+    True means ``msg`` is a dict valid against the schema, already normalised, and (if
+    ``loop`` is given) of that loop: exactly the messages the full path would return
+    unchanged.  False says nothing; the full path then decides (and explains).
+    """
+    if (schema_.get("type") != "object" or schema_.get("additionalProperties") is not False
+            or (schema_.keys() & _KEYWORDS) - {"type", "properties", "required",
+                                              "additionalProperties"}):
+        return None
+    props = schema_.get("properties", {})
+    required = list(dict.fromkeys(schema_.get("required", ())))
+    if not set(required) <= set(props):
+        return None
+    env: dict = {"_KEYS": frozenset(props)}
+    # Required fields are fetched into v0, v1, ... and tested in one expression (none
+    # allows null, so a missing one fails as None); optional ones only when present.
+    body = ["def fast(m, loop):",
+            "    if type(m) is not dict or not m.keys() <= _KEYS:",
+            "        return False",
+            "    g = m.get"]
+    tests = []
+    for i, k in enumerate(required):
+        cond = _fast_condition(props[k], schema_, i, env, f"v{i}")
+        if cond is None:
+            return None
+        body.append(f"    v{i} = g({k!r})")
+        tests.append(f"({cond})")
+        if k == "loop":
+            tests.append(f"(loop is None or v{i} == loop)")
+    if "loop" not in required:
+        tests.append("loop is None")
+    body += ["    if not (" + "\n            and ".join(tests) + "):",
+             "        return False"]
+    optional = [k for k in props if k not in required]
+    if optional:
+        body.append(f"    if len(m) > {len(required)}:")
+    for i, k in enumerate(optional, len(required)):
+        cond = _fast_condition(props[k], schema_, i, env, "v")
+        if cond is None:
+            return None
+        body += [f"        if {k!r} in m:",
+                 f"            v = m[{k!r}]",
+                 f"            if not ({cond}):",
+                 "                return False"]
+    body.append("    return True")
+    src = "\n".join(body) + "\n"
+    exec(compile(src, f"<codec fast check {schema_.get('$id', '?')}>", "exec"), env)
+    fast = env["fast"]
+    fast.source = src
+    return fast
+
+
+#: kind -> generated fast check, for the kinds whose schema allows one.
+_FAST = {k: f for k, f in ((k, _fast_check(s)) for k, s in _SCHEMAS.items()) if f}
+
+
 def schema(kind: str) -> dict:
     """The JSON Schema of message ``kind`` (a fresh copy)."""
     return json.loads(json.dumps(_SCHEMAS[_known(kind)]))
@@ -463,6 +607,9 @@ def validate(kind: str, msg: dict, loop: str | None = None) -> dict:
     WireError
         Not a valid ``kind`` message, or (``loop`` given) one for another loop.
     """
+    fast = _FAST.get(kind)
+    if fast is not None and fast(msg, loop):
+        return msg
     if type(msg) is not dict:
         raise WireError(f"not a JSON object (got {_type_name(msg)})")
     _run(_DECODE[_known(kind)], msg, loop)
@@ -491,6 +638,24 @@ def decode(kind: str, data, loop: str | None = None) -> dict:
     WireError
         Anything wrong with the payload; ``.category`` says what kind of wrong.
     """
+    fast = _FAST.get(kind)
+    if fast is not None and _orjson is not None:
+        t = type(data)
+        if (t is bytes or t is str) and len(data) <= MAX_PAYLOAD:
+            try:
+                msg = _orjson.loads(data)
+            except ValueError:             # orjson.JSONDecodeError: the full path says why
+                pass
+            else:
+                if fast(msg, loop):
+                    return msg
+    # Everything else (and the exact reason for a rejection) comes from stdlib json and
+    # the compiled checks; what orjson parsed is not reused here.
+    return _decode_full(kind, data, loop, fast)
+
+
+def _decode_full(kind: str, data, loop: str | None, fast) -> dict:
+    """:func:`decode` without orjson (``fast``: the kind's fast check or None)."""
     check = _DECODE.get(kind) or _DECODE[_known(kind)]
     if type(data) is not str:
         if len(data) > MAX_PAYLOAD:
@@ -519,6 +684,8 @@ def decode(kind: str, data, loop: str | None = None) -> dict:
         raise WireError("not JSON: nested too deeply", "not_json") from None
     except ValueError as e:              # JSONDecodeError, or an integer of > 4300 digits
         raise WireError(f"not JSON: {str(e)[:120]}", "not_json") from None
+    if fast is not None and fast(msg, loop):
+        return msg
     if type(msg) is not dict:
         raise WireError(f"not a JSON object (got {_type_name(msg)})")
     _run(check, msg, loop)
@@ -552,9 +719,31 @@ def encode(kind: str, msg: dict) -> bytes:
 #
 # The two per-sample messages are written by string formatting rather than through a
 # dict and json: a fraction of the cost, and tests prove the bytes equal encode()'s.
-# float.__repr__ is what json writes for a float, so the text is identical.
+# float.__repr__ is what json writes for a float, so the text is identical.  With orjson,
+# a message whose floats are all 0 or of magnitude >= 1e-4 is written by orjson.dumps
+# instead (formatting three floats is most of the cost otherwise): there orjson's
+# shortest round-trip text is repr's to the byte, below it orjson writes 0.00001 where
+# repr writes 1e-05, so those take the formatting path.
 
 _MAX_SEQ = 2**53 - 1
+
+
+def _orjson_writes_like_json() -> bool:
+    """orjson writes these messages byte for byte as json does (else it is not used)."""
+    if _orjson is None:
+        return False
+    probes = [0.0, -0.0, 1e-4, -1e-4, 0.00012, 0.1, 0.5123456789012345, 1 / 3, 2 / 3, 100.0,
+              123456.789, 1e15, 9999999999999998.0, 1e16, 1.2345678901234567e17, 1e22,
+              1.5e300, _MAXF, -_MAXF, 0, 1, _MAX_SEQ, True, False, "a-Z_09"]
+    msg = {"loop": "x", "seq": 1, "t": 0.5, "pv": -2.5, "saturated": False}
+    try:
+        return (all(_orjson.dumps(x) == json.dumps(x).encode() for x in probes)
+                and _orjson.dumps(msg) == _ENCODER.encode(msg).encode())
+    except Exception:                      # pragma: no cover - an incompatible orjson
+        return False
+
+
+_DUMPS = _orjson.dumps if _orjson_writes_like_json() else None
 
 
 def _finite(name: str, x) -> str:
@@ -584,9 +773,11 @@ def pv_sample_encoder(loop: str):
     (``t`` s, ``pv`` PV units, ``mv_applied`` MV units; None omits an optional field);
     the bytes are those :func:`encode` writes for the same fields in that order.
     """
-    head = '{"loop":' + json.dumps(keys.check_loop(loop)) + ',"seq":'
+    loop = str(keys.check_loop(loop))
+    head = '{"loop":' + json.dumps(loop) + ',"seq":'
+    dumps = _DUMPS
 
-    def write(seq, t, pv, mv_applied=None, saturated=None, resent=False) -> bytes:
+    def checked(seq, t, pv, mv_applied, saturated, resent) -> bytes:
         s = f'{head}{_seq(seq)},"t":{_time(t)},"pv":{_finite("pv", pv)}'
         if mv_applied is not None:
             s += ',"mv_applied":' + _finite("mv_applied", mv_applied)
@@ -595,6 +786,26 @@ def pv_sample_encoder(loop: str):
         if resent:
             s += ',"resent":true'
         return (s + "}").encode()
+
+    def write(seq, t, pv, mv_applied=None, saturated=None, resent=False) -> bytes:
+        # Exact types in range (what the services pass) in one test; anything else, and
+        # every refusal, through the checked writer above.
+        if (type(seq) is int and 0 <= seq <= _MAX_SEQ and type(t) is float
+                and 0.0 <= t <= _MAXF and type(pv) is float and -_MAXF <= pv <= _MAXF
+                and resent is False):
+            if (type(mv_applied) is float and -_MAXF <= mv_applied <= _MAXF
+                    and (saturated is False or saturated is True)):
+                if (dumps is not None and (t >= 1e-4 or t == 0.0)
+                        and (pv >= 1e-4 or pv <= -1e-4 or pv == 0.0)
+                        and (mv_applied >= 1e-4 or mv_applied <= -1e-4 or mv_applied == 0.0)):
+                    return dumps({"loop": loop, "seq": seq, "t": t, "pv": pv,
+                                  "mv_applied": mv_applied, "saturated": saturated})
+                return (f'{head}{seq},"t":{t!r},"pv":{pv!r},"mv_applied":{mv_applied!r}'
+                        + (',"saturated":true}' if saturated else ',"saturated":false}')
+                        ).encode()
+            if mv_applied is None and saturated is None:
+                return f'{head}{seq},"t":{t!r},"pv":{pv!r}}}'.encode()
+        return checked(seq, t, pv, mv_applied, saturated, resent)
     return write
 
 
@@ -607,13 +818,30 @@ def mv_command_encoder(loop: str):
     Returns ``write(seq, t, mv, mode=None) -> bytes`` (``t`` s, ``mv`` MV units); the
     bytes are those :func:`encode` writes for the same fields in that order.
     """
-    head = '{"loop":' + json.dumps(keys.check_loop(loop)) + ',"seq":'
+    loop = str(keys.check_loop(loop))
+    head = '{"loop":' + json.dumps(loop) + ',"seq":'
+    dumps = _DUMPS
 
-    def write(seq, t, mv, mode=None) -> bytes:
+    def checked(seq, t, mv, mode) -> bytes:
         s = f'{head}{_seq(seq)},"t":{_time(t)},"mv":{_finite("mv", mv)}'
         if mode is not None:
             if mode not in _MODES:
                 raise WireError(f"mode: {_short(mode)} is not one of {sorted(_MODES)}")
             s += ',"mode":"' + mode + '"'
         return (s + "}").encode()
+
+    def write(seq, t, mv, mode=None) -> bytes:
+        if (type(seq) is int and 0 <= seq <= _MAX_SEQ and type(t) is float
+                and 0.0 <= t <= _MAXF and type(mv) is float and -_MAXF <= mv <= _MAXF):
+            if (dumps is not None and (t >= 1e-4 or t == 0.0)
+                    and (mv >= 1e-4 or mv <= -1e-4 or mv == 0.0)):
+                if mode is None:
+                    return dumps({"loop": loop, "seq": seq, "t": t, "mv": mv})
+                if type(mode) is str and mode in _MODES:
+                    return dumps({"loop": loop, "seq": seq, "t": t, "mv": mv, "mode": mode})
+            elif mode is None:
+                return f'{head}{seq},"t":{t!r},"mv":{mv!r}}}'.encode()
+            elif type(mode) is str and mode in _MODES:
+                return f'{head}{seq},"t":{t!r},"mv":{mv!r},"mode":"{mode}"}}'.encode()
+        return checked(seq, t, mv, mode)
     return write

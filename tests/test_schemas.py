@@ -186,7 +186,8 @@ def generate(node, root, rng):
         n = rng.integers(node.get("minLength", 0), min(node.get("maxLength", 30), 30) + 1)
         return "".join(rng.choice(list(_TEXT_CHARS), n))
     if t == "array":
-        n = rng.integers(0, min(node.get("maxItems", 5), 5) + 1)
+        lo = node.get("minItems", 0)
+        n = rng.integers(lo, min(node.get("maxItems", 5), max(lo, 5)) + 1)
         return [generate(node.get("items", True), root, rng) for _ in range(n)]
     if t == "object" or t is None:
         props = node.get("properties", {})
@@ -357,6 +358,187 @@ def test_decoded_messages_still_validate(rng):
             _REF[kind].validate(m)
 
 
+# -- the hot path: generated fast checks and orjson ---------------------------------------
+
+HOT = ("pv_sample", "mv_command")
+
+
+def _same(a, b) -> bool:
+    """Equal values of identical types all the way down (-0.0 is not 0.0)."""
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, dict):
+        return list(a) == list(b) and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, float):
+        return repr(a) == repr(b)
+    return a == b
+
+
+def _outcome(fn, *args):
+    try:
+        return "ok", fn(*args)
+    except WireError as e:
+        return "error", (e.category, str(e))
+    except KeyError as e:
+        return "KeyError", str(e)
+
+
+def _agree(kind, data, loop):
+    """decode() (fast check, orjson) against the full path alone (stdlib json and the
+    compiled checks): the same message of the same types, or the same category and
+    reason."""
+    fast = _outcome(codec.decode, kind, data, loop)
+    full = _outcome(codec._decode_full, kind, data, loop, None)
+    if fast[0] != full[0]:
+        return False
+    return _same(fast[1], full[1]) if fast[0] == "ok" else fast[1] == full[1]
+
+
+def test_hot_kinds_have_a_fast_check():
+    assert set(HOT) <= set(codec._FAST)
+    # Only flat schemas get one; the others always take the full path.
+    assert "plant_status" not in codec._FAST and "plant_description" not in codec._FAST
+
+
+_HOT_EDGES = [
+    # Numbers where orjson and stdlib json parse differently (both must end up alike).
+    b'{"loop":"t1","seq":18446744073709551617,"t":0.5,"mv":0.5}',
+    b'{"loop":"t1","seq":18446744073709551615,"t":0.5,"mv":0.5}',
+    b'{"loop":"t1","seq":9007199254740991,"t":0.5,"mv":0.5}',
+    b'{"loop":"t1","seq":9007199254740992,"t":0.5,"mv":0.5}',
+    b'{"loop":"t1","seq":-0,"t":-0.0,"mv":-0.0}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":123456789012345678901234567890}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":-9223372036854775809}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":1e400}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":1.7976931348623157e308}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":1.7976931348623159e308}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":2.4703282292062328e-324}',
+    b'{"loop":"t1","seq":1,"t":1e-400,"mv":0.1000000000000000055511151231257827}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":NaN}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":-Infinity}',
+    b'{"loop":"t1","seq":1.0,"t":0,"mv":1}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":0.5,"mode":null}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":0.5,"mode":"HOLD","mode":"TURBO"}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":0.5,"mv":"x"}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":"x","mv":0.5}',
+    # Strings: escapes, surrogates, a BOM, a newline before the end.
+    b'{"loop":"\\u0074\\u0031","seq":1,"t":0.5,"mv":0.5}',
+    b'{"loop":"t1\\ud800","seq":1,"t":0.5,"mv":0.5}',
+    b'{"loop":"t1\\n","seq":1,"t":0.5,"mv":0.5}',
+    '\ufeff{"loop":"t1","seq":1,"t":0.5,"mv":0.5}'.encode(),
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":0.5,"mode":"HOLD\\u0000"}',
+    # Whitespace JSON allows, and some it does not.
+    b' \t\r\n{"loop":"t1", "seq" :1,"t":0.5,"mv":0.5}\n\r\t ',
+    b'\x0c{"loop":"t1","seq":1,"t":0.5,"mv":0.5}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":0.5}\x0b',
+    '{"loop":"t1","seq":1,"t":0.5,"mv":0.5}\u00a0'.encode(),
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":0.5}\x00',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":0.5}{}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":.5}',
+    b'{"loop":"t1","seq":01,"t":0.5,"mv":0.5}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":1.}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":+1}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":0.5,}',
+    b'{"loop":"t1","seq":1,"t":0.5,"mv":0.5,"saturated":true}',
+    b'{"loop":"t1","seq":1,"t":0.5,"pv":0.5,"saturated":1}',
+    b'{"loop":"t1","seq":1,"t":0.5,"pv":0.5,"resent":false,"mv_applied":7}',
+    b'{"loop":"t1","seq":1,"t":0.5,"pv":0.5,"mv_applied":null}',
+    b'{"seq":1,"t":0.5,"pv":0.5,"mv_applied":0.5,"saturated":true}',
+    b'[' * 2000 + b']' * 2000,
+]
+
+
+def _hot_corpus(rng, n=1500):
+    """Hot-kind payloads as the services write them, and text edits of those."""
+    wpv, wmv = codec.pv_sample_encoder("t1"), codec.mv_command_encoder("t1")
+    out = [(kind, d) for d in _HOT_EDGES for kind in HOT]
+    for _ in range(n):
+        seq = int(rng.choice([0, 1, 2**53 - 1, rng.integers(0, 2**53)]))
+        t = float(abs(rng.normal()) * 10.0 ** rng.integers(-5, 9))
+        x = float(rng.normal() * 10.0 ** rng.integers(-300, 300))
+        u = float(rng.normal())
+        for kind, data in (("pv_sample", wpv(seq, t, x)),
+                           ("pv_sample", wpv(seq, t, x, u, bool(rng.integers(0, 2)))),
+                           ("pv_sample", wpv(seq, t, x, u, True, True)),
+                           ("mv_command", wmv(seq, t, u)),
+                           ("mv_command", wmv(seq, t, u, "BANG1"))):
+            out.append((kind, data))
+            out.append((kind, mutate_text(data, rng)))
+            if rng.random() < 0.3:
+                out.append((HOT[1 - HOT.index(kind)], data))
+    return out
+
+
+def test_fast_path_agrees_with_the_full_path(rng):
+    items = corpus(rng, per_kind=200) + _hot_corpus(rng)
+    loops = [None, "t1", "t2"]
+    bad, taken = [], 0
+    for i, (kind, data) in enumerate(items):
+        loop = loops[i % 3]
+        for d in (data, data.decode("utf-8", "replace")) if i % 7 == 0 else (data,):
+            if not _agree(kind, d, loop):
+                bad.append((kind, loop, d[:200], _outcome(codec.decode, kind, d, loop),
+                            _outcome(codec._decode_full, kind, d, loop, None)))
+        if kind in codec._FAST:
+            try:
+                taken += codec._FAST[kind](json.loads(data.decode("utf-8")), loop)
+            except (ValueError, RecursionError):
+                pass
+    assert not bad, f"{len(bad)} differences, e.g. {bad[:3]}"
+    # The fast path must have been taken often, or the agreement proves little.
+    assert taken > 2000, taken
+
+
+def test_fast_check_accepts_only_what_jsonschema_accepts(rng):
+    for kind, data in corpus(rng, per_kind=200) + _hot_corpus(rng, 500):
+        fast = codec._FAST.get(kind)
+        if fast is None:
+            continue
+        try:
+            msg = json.loads(data.decode("utf-8"))
+        except (ValueError, RecursionError):
+            continue
+        if fast(msg, None):
+            assert reference_accepts(kind, data), (kind, data)
+            assert _same(codec._decode_full(kind, data, None, None), msg), (kind, data)
+
+
+def _validate_full(kind, msg, loop):
+    if type(msg) is not dict:
+        raise WireError(f"not a JSON object (got {codec._type_name(msg)})")
+    codec._run(codec._DECODE[kind], msg, loop)
+    return msg
+
+
+def test_validate_fast_and_full_agree(rng):
+    for kind, data in corpus(rng, per_kind=100):
+        try:
+            text = data.decode("utf-8")
+            a = _outcome(codec.validate, kind, json.loads(text), "t1")
+            b = _outcome(_validate_full, kind, json.loads(text), "t1")
+        except (ValueError, RecursionError):
+            continue
+        assert a[0] == b[0] and (_same(a[1], b[1]) if a[0] == "ok" else a[1] == b[1]), data
+
+
+def test_fast_path_without_orjson(monkeypatch, rng):
+    with_orjson = codec.pv_sample_encoder("t1"), codec.mv_command_encoder("t1")
+    monkeypatch.setattr(codec, "_orjson", None)
+    monkeypatch.setattr(codec, "_DUMPS", None)
+    for i, (kind, data) in enumerate(_hot_corpus(rng, 300)):
+        assert _agree(kind, data, [None, "t1", "t2"][i % 3]), (kind, data)
+    wpv, wmv = codec.pv_sample_encoder("t1"), codec.mv_command_encoder("t1")
+    xs = _doubles(rng, 500)
+    for i, x in enumerate(xs):
+        t = abs(xs[i - 1])
+        for args in ((i, t, x), (i, t, x, xs[i - 2], bool(i % 2))):
+            assert wpv(*args) == with_orjson[0](*args)
+        assert wmv(i, t, x) == with_orjson[1](i, t, x)
+        assert wmv(i, t, x, "BANG2") == with_orjson[1](i, t, x, "BANG2")
+
+
 # -- round trips -------------------------------------------------------------------------
 
 def test_round_trip_encode_decode(rng):
@@ -388,6 +570,18 @@ def test_fast_writers_match_encode(rng):
                     resent=True)
         assert wpv(seq, t, x, u, sat, True) == codec.encode("pv_sample", full)
         assert codec.decode("pv_sample", wpv(seq, t, x, u, sat, True)) == full
+        # What the plant writes (no resent): the writer's fast branch.
+        del full["resent"]
+        assert wpv(seq, t, x, u, sat) == codec.encode("pv_sample", full)
+        assert wpv(seq, t, x, u, sat, False) == codec.encode("pv_sample", full)
+        assert _same(codec.decode("pv_sample", wpv(seq, t, x, u, sat)), full)
+        # numpy scalars, and a saturated flag that is only truthy, take the checked writer
+        assert wpv(seq, np.float64(t), np.float64(x), np.float64(u), np.bool_(sat)) == \
+            codec.encode("pv_sample", full)
+        assert wpv(seq, t, x, u, int(sat)) == codec.encode("pv_sample", full)
+        assert wpv(seq, t, x, None, sat) == codec.encode(
+            "pv_sample", dict(loop="loop_1", seq=seq, t=t, pv=x, saturated=sat))
+        assert wmv(seq, t, u) == codec.encode("mv_command", dict(loop="loop_1", seq=seq, t=t, mv=u))
         mode = str(rng.choice(["REGULATING", "BANG1", "BANG2", "HOLD", "MANUAL"]))
         assert wmv(seq, t, u, mode) == codec.encode(
             "mv_command", dict(loop="loop_1", seq=seq, t=t, mv=u, mode=mode))
@@ -395,15 +589,59 @@ def test_fast_writers_match_encode(rng):
     assert wmv(1, np.float64(0.5), np.float64(0.25)) == b'{"loop":"loop_1","seq":1,"t":0.5,"mv":0.25}'
 
 
+def _doubles(rng, n):
+    """Finite doubles of every magnitude: random bit patterns, and the values around the
+    bound below which orjson and repr write floats differently (1e-4)."""
+    bits = rng.integers(0, 2**63, n, dtype=np.uint64) | (
+        rng.integers(0, 2, n, dtype=np.uint64) << np.uint64(63))
+    out = [float(x) for x in bits.view(np.float64) if math.isfinite(x)]
+    edge = [1e-4, 1e-5, 9.5e-5, 1e16, 1e15, 1e-300, 5e-324, MAXF, 0.0, -0.0]
+    for x in edge:
+        out += [x, -x, math.nextafter(x, 0.0), math.nextafter(x, math.inf),
+                math.nextafter(-x, -math.inf)]
+    return [x for x in out if math.isfinite(x)]
+
+
+def test_fast_writers_match_encode_at_every_magnitude(rng):
+    wpv = codec.pv_sample_encoder("L-2")
+    wmv = codec.mv_command_encoder("L-2")
+    xs = _doubles(rng, 6000)
+    for i, x in enumerate(xs):
+        y, z = xs[i - 1], xs[i - 2]
+        t = abs(z)
+        sat = bool(i % 2)
+        assert wpv(i, t, x, y, sat) == codec.encode(
+            "pv_sample", dict(loop="L-2", seq=i, t=t, pv=x, mv_applied=y, saturated=sat))
+        assert wpv(i, t, x) == codec.encode("pv_sample", dict(loop="L-2", seq=i, t=t, pv=x))
+        assert wmv(i, t, x) == codec.encode("mv_command", dict(loop="L-2", seq=i, t=t, mv=x))
+        assert wmv(i, t, y, "HOLD") == codec.encode(
+            "mv_command", dict(loop="L-2", seq=i, t=t, mv=y, mode="HOLD"))
+        m = codec.decode("pv_sample", wpv(i, t, x, y, sat), "L-2")
+        assert _same(m, dict(loop="L-2", seq=i, t=t, pv=x, mv_applied=y, saturated=sat))
+
+
 @pytest.mark.parametrize("call", [
     lambda w: w(1, 0.0, math.nan), lambda w: w(1, math.inf, 0.5), lambda w: w(-1, 0.0, 0.5),
     lambda w: w(1.0, 0.0, 0.5), lambda w: w(2**53, 0.0, 0.5), lambda w: w(1, -1.0, 0.5),
-    lambda w: w(1, 0.0, 0.5, math.inf)])
+    lambda w: w(1, 0.0, 0.5, math.inf), lambda w: w(1, 0.0, 0.5, math.nan, False),
+    lambda w: w(1, 0.0, 0.5, -math.inf, True), lambda w: w(True, 0.0, 0.5, 0.5, False),
+    lambda w: w(1, math.nan, 0.5, 0.5, False), lambda w: w(1, 0.0, -math.inf, 0.5, True),
+    lambda w: w(1, -5e-324, 0.5, 0.5, True)])
 def test_fast_writer_refuses_what_encode_refuses(call):
     with pytest.raises(WireError):
         call(codec.pv_sample_encoder("a"))
+    for mode in ("TURBO", "hold", 1, ""):
+        with pytest.raises(WireError):
+            codec.mv_command_encoder("a")(1, 0.0, 0.5, mode)
+
+
+@pytest.mark.parametrize("args", [
+    (1, 0.0, math.nan), (1, math.inf, 0.5), (-1, 0.0, 0.5), (1.0, 0.0, 0.5), (True, 0.0, 0.5),
+    (2**53, 0.0, 0.5), (1, -1.0, 0.5), (1, -5e-324, 0.5), (1, 0.0, -math.inf, "HOLD"),
+    (1, math.nan, 0.5, "HOLD")])
+def test_fast_mv_writer_refuses_what_encode_refuses(args):
     with pytest.raises(WireError):
-        codec.mv_command_encoder("a")(1, 0.0, 0.5, "TURBO")
+        codec.mv_command_encoder("a")(*args)
     with pytest.raises(ValueError):
         codec.pv_sample_encoder("bad loop")
 
