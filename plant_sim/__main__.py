@@ -20,6 +20,7 @@ Errors are one line on stderr (``DDC_DEBUG=1`` shows a traceback).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import sys
@@ -207,6 +208,9 @@ def _serve(plants, zsettings, stop) -> int:
             print(f"plant_sim: {plant.name} on loop {cfg.loop} ({cfg.mode}, dt {cfg.dt:g} s"
                   f"{f', speed {cfg.speed:g}' if cfg.mode == 'realtime' else ''})",
                   file=sys.stderr, flush=True)
+        # Everything built so far lives for the whole run: out of the collector's way, so
+        # its passes over the young objects of each sample stay short (latency).
+        gc.freeze()
         print(f"plant_sim: {len(services)} loop(s), zenoh {zsettings.mode} listen "
               f"{zsettings.listen} connect {zsettings.connect}", file=sys.stderr, flush=True)
         run_plants(services, stop)

@@ -31,6 +31,32 @@ __all__ = ["LinearPlant", "lag_cascade", "second_order", "sopdt"]
 # Rounding h by <= 5e-13 relative is far below any accuracy that matters here.
 _KEY_DIGITS = 12
 _CACHE_MAX = 256
+#: Up to this many states the state is a list of Python floats propagated by unrolled
+#: arithmetic: numpy's fixed cost per call (about 1 us, several times that with cold
+#: caches between the Zenoh messages of a service) exceeds a small product's work.
+_UNROLL_MAX = 4
+
+
+def _unrolled(n: int):
+    """``(step, output)`` in plain floats for ``n`` states: ``step(P, G, x, u)`` is
+    ``Phi x + Gamma u`` with ``P`` = Phi row by row (flat), ``G`` = Gamma, and
+    ``output(C, x)`` is ``C . x`` (all flat tuples; ``x`` a list)."""
+    xs = ", ".join(f"x{j}" for j in range(n))
+    ps = ", ".join(f"p{i}_{j}" for i in range(n) for j in range(n))
+    gs = ", ".join(f"g{i}" for i in range(n))
+    cs = ", ".join(f"c{j}" for j in range(n))
+    rows = ", ".join(" + ".join([*(f"p{i}_{j} * x{j}" for j in range(n)), f"g{i} * u"])
+                     for i in range(n))
+    out = " + ".join(f"c{j} * x{j}" for j in range(n))
+    src = (f"def step(P, G, x, u):\n    {ps}, = P\n    {gs}, = G\n    {xs}, = x\n"
+           f"    return [{rows}]\n"
+           f"def output(C, x):\n    {cs}, = C\n    {xs}, = x\n    return {out}\n")
+    env: dict = {}
+    exec(compile(src, f"<unrolled {n}-state plant>", "exec"), env)
+    return env["step"], env["output"]
+
+
+_UNROLLED = {n: _unrolled(n) for n in range(1, _UNROLL_MAX + 1)}
 
 
 class LinearPlant(Plant):
@@ -95,7 +121,10 @@ class LinearPlant(Plant):
         # Augmented generator for exact ZOH discretisation: expm([[A, B], [0, 0]] h).
         self._M = np.zeros((n + 1, n + 1))
         self._M[:n, :n], self._M[:n, n] = A, B
-        self._disc_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._disc_cache: dict[float, tuple] = {}    # rounded h -> (Phi, Gamma, flat)
+        self._exact_cache: dict[float, tuple] = {}   # h as given -> the same entry
+        self._unrolled = _UNROLLED.get(n)
+        self._C_flat = tuple(float(c) for c in C)
         # Rest state per unit MV, x = -A^-1 B u; fails loudly for an integrating plant.
         self._x_per_u = (0.0 - np.linalg.solve(A, B)) if n else np.zeros(0)
         self._dc_gain = float(C @ self._x_per_u) + self.D
@@ -199,14 +228,15 @@ class LinearPlant(Plant):
         holds ``mv`` too, so nothing from before the reset is still in transit."""
         u = self.clip(float(mv))
         self.t = 0.0
-        self._x = self._x_per_u * u
+        x = self._x_per_u * u
+        self._x = [float(v) for v in x] if self._unrolled else x
         # Queue of (arrival time = time applied + dead time, MV), arrival ascending.
         # _queue[0] is the input the state sees now; later entries are still in transit.
         self._queue: deque[tuple[float, float]] = deque([(-math.inf, u)])
 
     @property
     def state(self) -> np.ndarray:
-        return self._x.copy()
+        return np.array(self._x, dtype=float)
 
     @property
     def mv(self) -> float:
@@ -215,7 +245,9 @@ class LinearPlant(Plant):
 
     @property
     def pv(self) -> float:
-        return float(self.C @ self._x) + self.D * self._queue[0][1] + self.pv_offset
+        cx = (self._unrolled[1](self._C_flat, self._x) if self._unrolled
+              else float(self.C @ self._x))
+        return cx + self.D * self._queue[0][1] + self.pv_offset
 
     def step(self, dt: float, mv: float) -> float:
         """Hold ``mv`` (clipped) for ``dt`` s (>= 0); return the PV at the end.
@@ -263,11 +295,15 @@ class LinearPlant(Plant):
         """Exact state after holding delayed input ``u`` for ``h`` s."""
         if h <= 0 or self.order == 0:
             return
-        phi, gamma = self._discretise(h)
-        self._x = phi @ self._x + gamma * u
+        hit = self._exact_cache.get(h) or self._discretise(h)
+        if self._unrolled:
+            self._x = self._unrolled[0](hit[2], hit[3], self._x, u)
+        else:
+            self._x = hit[0] @ self._x + hit[1] * u
 
-    def _discretise(self, h: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(Phi, Gamma)`` for a hold of ``h`` s, from one augmented matrix exponential."""
+    def _discretise(self, h: float) -> tuple:
+        """``(Phi, Gamma, Phi flat, Gamma flat)`` for a hold of ``h`` s, from one
+        augmented matrix exponential, cached by ``h`` rounded (and by ``h`` itself)."""
         key = float(f"{h:.{_KEY_DIGITS}g}")
         hit = self._disc_cache.get(key)
         if hit is None:
@@ -275,7 +311,12 @@ class LinearPlant(Plant):
                 self._disc_cache.clear()   # irregular step lengths: bound memory
             E = expm(self._M * key)
             n = self.order
-            hit = self._disc_cache[key] = (E[:n, :n].copy(), E[:n, n].copy())
+            phi, gamma = E[:n, :n].copy(), E[:n, n].copy()
+            hit = self._disc_cache[key] = (phi, gamma, tuple(phi.ravel().tolist()),
+                                           tuple(gamma.tolist()))
+        if len(self._exact_cache) >= _CACHE_MAX:
+            self._exact_cache.clear()
+        self._exact_cache[h] = hit
         return hit
 
 
