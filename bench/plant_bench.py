@@ -228,7 +228,7 @@ def zenoh_rates(rounds: int = 5, seconds: float = 1.0, warmup: float = 0.3) -> l
     return rows
 
 
-def run(rounds: int = 5, seconds: float = 1.0) -> list[dict]:
+def run(rounds: int = 7, seconds: float = 1.5) -> list[dict]:
     return codec_costs() + inprocess_rates() + zenoh_rates(rounds, seconds)
 
 
@@ -258,8 +258,8 @@ def print_table(rows: list[dict]) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.plant_bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rounds", type=int, default=5)
-    p.add_argument("--seconds", type=float, default=1.0, help="window per round, s")
+    p.add_argument("--rounds", type=int, default=7)
+    p.add_argument("--seconds", type=float, default=1.5, help="window per round, s")
     p.add_argument("--pinger", metavar="ENDPOINT", help=argparse.SUPPRESS)
     p.add_argument("--codec", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
