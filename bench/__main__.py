@@ -45,13 +45,19 @@ def main() -> int:
     t0 = time.monotonic()
     results = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.platform(),
                "python": platform.python_version(), "cpus": os.cpu_count(), "suites": {}}
-    summary = []
+    summary, failed = [], []
     for name in SUITES:
-        mod = importlib.import_module(name)
         print(f"== {name}")
         t = time.monotonic()
-        rows = mod.run()
-        mod.print_table(rows)
+        try:                        # one failing suite must not lose the others' figures
+            mod = importlib.import_module(name)
+            rows = mod.run()
+            mod.print_table(rows)
+        except Exception as e:
+            failed.append(name)
+            results["suites"][name] = {"error": f"{type(e).__name__}: {e}"}
+            print(f"FAILED: {type(e).__name__}: {e}\n")
+            continue
         results["suites"][name] = rows
         summary += getattr(mod, "summary", _generic)(rows)
         print(f"({time.monotonic() - t:.0f} s)\n")
@@ -63,7 +69,9 @@ def main() -> int:
     print_summary(summary)
     Path(__file__).with_name("results.json").write_text(json.dumps(results, indent=1, default=str))
     print(f"\nall benchmarks in {results['seconds']:.0f} s; figures in bench/results.json")
-    return 0
+    if failed:
+        print(f"FAILED suites: {', '.join(failed)}")
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ window) and measures:
   answering it received by the plant (``mv_latency_hist``);
 * **missed deadlines**: plant steps more than one period late, plus MVs that arrived
   after the next sample had gone out (``mv_late``), summed over the loops in the window;
-* **memory**: resident set of all the site's processes.
+* **memory**: proportional set size (PSS) of all the site's processes.
 
 The anchor measured in the same run is the same site with ``processes = "per-loop"``
 (one process per service and loop) at ``--per-loop`` loops: the mapping the README
@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -69,11 +71,13 @@ def _cpu(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / _TICK
 
 
-def _rss(pid: int) -> float:
-    """Resident set of ``pid``, MB."""
-    with open(f"/proc/{pid}/status") as f:
+def _pss(pid: int) -> float:
+    """Proportional set size of ``pid``, MB: its resident memory with each shared page
+    divided among the processes sharing it, so a sum over processes is not inflated by
+    the libraries they all map."""
+    with open(f"/proc/{pid}/smaps_rollup") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith("Pss:"):
                 return int(line.split()[1]) / 1024
     return 0.0
 
@@ -116,7 +120,13 @@ def _p99(first: dict, last: dict, name: str) -> float:
         acc += c
         if total and acc >= 0.99 * total:
             return edge
-    return 0.0
+    return math.nan                 # nothing in the window: no figure, not a perfect one
+
+
+def _worst(values) -> float:
+    """The largest value; NaN when any loop had no figure (so it cannot look perfect)."""
+    values = list(values)
+    return math.nan if any(math.isnan(v) for v in values) else max(values)
 
 
 def measure(n: int, seconds: float, processes: str = "shared", settle: float = 3.0) -> dict:
@@ -153,7 +163,7 @@ def measure(n: int, seconds: float, processes: str = "shared", settle: float = 3
             time.sleep(max(0.0, w0 + seconds - time.monotonic()))
             window = time.monotonic() - w0
             cpu1 = {k: _cpu(p) for k, p in pids.items()}
-            rss = sum(_rss(p) for p in pids.values())
+            rss = sum(_pss(p) for p in pids.values())
             time.sleep(1.1)                       # a status sent after the window
             last = watch.snapshot()
         finally:
@@ -161,6 +171,7 @@ def measure(n: int, seconds: float, processes: str = "shared", settle: float = 3
             session.close()
     finally:
         _ddc("down", "--state", str(state))
+        shutil.rmtree(tmp, ignore_errors=True)
     cpu = sum(cpu1[k] - cpu0[k] for k in pids)
     missing = [lp for lp in loops if lp not in last or lp not in first]
     if missing:
@@ -181,7 +192,7 @@ def measure(n: int, seconds: float, processes: str = "shared", settle: float = 3
             "cpu_per_loop_pct": 100 * cpu / window / n,
             "site_cpu_pct_of_machine": 100 * cpu / window / (os.cpu_count() or 1),
             "by_process": {k: round(100 * (cpu1[k] - cpu0[k]) / window, 1) for k in pids},
-            "lateness_p99_ms": 1e3 * max(lat), "mv_latency_p99_ms": 1e3 * max(mvl),
+            "lateness_p99_ms": 1e3 * _worst(lat), "mv_latency_p99_ms": 1e3 * _worst(mvl),
             "missed_deadlines": delta("missed_deadlines"), "mv_late": delta("mv_late"),
             "steps": steps, "steps_expected": round(due),
             "rss_mb": rss, "refused": refused}
@@ -196,7 +207,7 @@ def run(sizes=(1, 10, 50), seconds: float = 15.0, per_loop: int = 10) -> list[di
 
 def print_table(rows: list[dict]) -> None:
     print(f"{'loops at 10 Hz, real time':<30} {'procs':>5} {'CPU/loop':>9} {'site CPU':>9} "
-          f"{'p99 late':>9} {'p99 MV':>8} {'missed':>7} {'steps':>12} {'RSS':>8}")
+          f"{'p99 late':>9} {'p99 MV':>8} {'missed':>7} {'steps':>12} {'PSS':>8}")
     for r in rows:
         name = f"N = {r['loops']} ({r['processes']})"
         print(f"{name:<30} {r['n_processes']:>5} {r['cpu_per_loop_pct']:>7.2f} % "

@@ -147,6 +147,10 @@ def run(argv: list[str] | None = None) -> int:
         site, loops = site_loops(args, "controller", build_parser,
                                  allow=("runs", "describe_timeout"))
         chosen = [ns for _, ns in loops]
+        for ns in chosen:
+            if not (ns.model or ns.model_file or ns.identify):
+                raise Usage(f"site {args.site}, loop {ns.loop}: no model: give model, "
+                            "model_file or identify = true")
     else:
         if not args.loop or not (args.model or args.model_file or args.identify):
             raise Usage("--loop and one of --model, --model-file, --identify are required "
@@ -158,7 +162,9 @@ def run(argv: list[str] | None = None) -> int:
     except ValueError as e:
         raise Usage(str(e)) from None
 
-    from .service import ControllerService, log, run_controllers
+    from schemas.query import start_when_described
+
+    from .service import ControllerService, describe_plant, log, run_controllers
 
     stop = threading.Event()                 # handlers first: a SIGTERM at start-up
     for sig in (signal.SIGTERM, signal.SIGINT):  # still ends cleanly
@@ -166,47 +172,61 @@ def run(argv: list[str] | None = None) -> int:
     zs = open_session(PROG, zsettings)
     if zs is None:
         return 1
-    services = []
+    services: list = []
+    threads = []
     try:
-        for ns, models in specs:
-            got = _configure(zs, ns, models, stop, zsettings)
-            if got is None:
-                return 0 if stop.is_set() else 1
-            services.append(ControllerService(zs, *got))
+        if site is None:                     # one loop: no plant within the timeout -> 1
+            args_, models = specs[0]
+            log(args_.loop, f"waiting for the plant to describe itself on "
+                            f"{keys.plant_describe(args_.loop)}")
+            try:
+                plant = describe_plant(zs, args_.loop, args_.describe_timeout, stop)
+            except RuntimeError as e:
+                print(f"{PROG}: error: {e}", file=sys.stderr)
+                return 1
+            if plant is None:                # stopped while waiting
+                return 0
+            try:
+                cfg = _config(args_, models, plant, zsettings)
+            except ValueError as e:
+                raise Usage(str(e)) from None
+            services.append(ControllerService(zs, cfg, plant))
+        else:                                # each loop as soon as its plant answers
+            by_loop = {ns.loop: (ns, models) for ns, models in specs}
+            lock = threading.Lock()
+
+            def start(loop, plant):
+                ns, models = by_loop[loop]
+                svc = ControllerService(zs, _config(ns, models, plant, zsettings), plant)
+                with lock:
+                    services.append(svc)
+            threads = start_when_described(zs, list(by_loop), args.describe_timeout, stop,
+                                           start, log)
         run_controllers(services, stop)
         return 0
     finally:
         try:
-            for service in services:
+            stop.set()
+            for t in threads:
+                t.join(5)
+            for service in list(services):
                 log(service.loop, "stopping")
                 service.close()
         finally:
             zs.close()          # an open session would keep the process alive
 
 
-def _configure(zs, args, models, stop, zsettings):
-    """``(ServiceConfig, plant description)`` of one loop once its plant has described
-    itself; None if stopped or no description came."""
+def _config(args, models, plant: dict, zsettings):
+    """The ServiceConfig of one loop for its plant's description ``plant`` (ValueError
+    if the options do not fit the plant)."""
     from schemas.query import operating_limits
 
-    from .service import ServiceConfig, describe_plant, log
+    from .service import ServiceConfig, log
 
-    log(args.loop, f"waiting for the plant to describe itself on "
-                   f"{keys.plant_describe(args.loop)}")
-    try:
-        plant = describe_plant(zs, args.loop, args.describe_timeout, stop)
-    except RuntimeError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return None
-    if plant is None:                        # stopped while waiting
-        return None
-    try:
-        lo, hi = operating_limits(plant, args.mv_limits, args.loop)
-    except ValueError as e:
-        raise Usage(str(e)) from None
+    lo, hi = operating_limits(plant, args.mv_limits, args.loop)
     if args.failsafe is not None and not lo <= args.failsafe <= hi:
-        raise Usage(f"loop {args.loop}: --failsafe {args.failsafe:g} is outside the MV "
-                    f"limits [{lo:g}, {hi:g}]")
+        raise ValueError(f"loop {args.loop}: --failsafe {args.failsafe:g} is outside the MV "
+                         f"limits [{lo:g}, {hi:g}]")
     cfg = ServiceConfig(args.loop, models, identify=args.identify,
                         per_direction=args.per_direction, runs=Path(args.runs),
                         pv_timeout=args.pv_timeout, failsafe=args.failsafe,
@@ -220,7 +240,7 @@ def _configure(zs, args, models, stop, zsettings):
                    f"{plant['mode']}); {what}; tuning {args.tuning}; runs "
                    f"{Path(args.runs) / args.loop}; zenoh {zsettings.mode} connect "
                    f"{zsettings.connect}")
-    return cfg, plant
+    return cfg
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,7 +25,8 @@ no MV is sent (there is nothing to answer), so the plant holds its last MV or ap
 its own fail-safe.  When samples return the condition is OK again and the loop carries
 on where it was.  The mode logic is re-initialised from the new sample (set point = PV,
 MV = its ``mv_applied``, bumpless) when the plant restarted, or when it is holding
-another MV than ours (its fail-safe).  With ``failsafe`` configured the controller
+an MV that is none of our last three answers (its fail-safe; the one before our
+latest is still ours: that answer may have been in flight when samples stopped).  With ``failsafe`` configured the controller
 itself goes to MANUAL at that MV when the timeout trips (abandoning any transient), and
 stays there until the next set point.
 
@@ -114,6 +115,7 @@ class ControllerService(Learning):
         self._lock = threading.RLock()
         self.condition = WAITING
         self._last = None                      # (seq, t, mv bytes) of the last answer
+        self._recent_mvs: deque = deque(maxlen=3)   # MVs of the last answers
         self._last_pv_wall = time.monotonic()
         self._preroll: deque = deque(maxlen=PREROLL)
         self._log: TransientLog | None = None  # file of the transient being recorded
@@ -281,12 +283,19 @@ class ControllerService(Learning):
                 self._say(f"first sample seq {seq} t {t:.6g} s: taking over at the MV the "
                           f"plant holds, {mv0:.6g}, set point = PV {msg['pv']:.6g}")
             elif (was_bad and self.cfg.failsafe is None and held is not None
-                  and abs(held - self.ctl.mv) > 1e-9 * (self.mv_max - self.mv_min)):
+                  and not self._ours(held)):
                 self._reinit(held, f"the plant holds MV {held:.6g}, not ours "
                                    f"{self.ctl.mv:.6g}")
             self._answer(seq, t, msg["pv"], data)
         self._last_pv_wall = time.monotonic()
         self._set_condition(OK)
+
+    def _ours(self, held: float) -> bool:
+        """Whether ``held`` is one of the MVs we sent last: after a gap the plant may
+        still hold the one before our latest (that answer was in flight when samples
+        stopped), which is ours, not a fail-safe of its own."""
+        tol = 1e-9 * (self.mv_max - self.mv_min)
+        return any(abs(held - mv) <= tol for mv in (self.ctl.mv, *self._recent_mvs))
 
     def _described_mv(self) -> float | None:
         """The MV in force from a plant description asked for since the last call
@@ -340,6 +349,7 @@ class ControllerService(Learning):
         self._put("mv", mv_data)                 # first: the plant waits for it
         self.counters["mv_sent"] += 1
         self._last = (seq, t, mv_data)
+        self._recent_mvs.append(mv)
         self._handle_events(ctl.pop_events(), (t, data, mv_data))
         self._preroll.append((t, data, mv_data))
         self._n += 1
@@ -477,11 +487,12 @@ class ControllerService(Learning):
 
 
 def run_controllers(services: list[ControllerService], stop: threading.Event) -> None:
-    """Watch every service of ``services`` (one process hosting many loops) until
-    ``stop`` is set; samples and set points are handled on Zenoh's threads."""
+    """Watch every service of ``services`` (one process hosting many loops; the list may
+    grow while this runs, as loops start) until ``stop`` is set; samples and set points
+    are handled on Zenoh's threads."""
     while not stop.wait(TICK):
         now = time.monotonic()
-        for s in services:
+        for s in list(services):
             s.watch(now)
 
 

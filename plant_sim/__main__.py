@@ -166,7 +166,7 @@ def run(argv: list[str] | None = None) -> int:
                      session.settings_from_args(args, dicts.get("zenoh")))
     except ValueError as e:
         raise Usage(str(e)) from None
-    plants = [_prepare(ns, overrides) for ns, overrides in items]
+    plants = [prepare_loop(ns, overrides) for ns, overrides in items]
 
     # Handlers first: a SIGTERM during start-up still ends cleanly.
     stop = threading.Event()
@@ -179,8 +179,9 @@ def run(argv: list[str] | None = None) -> int:
             signal.signal(sig, handler)
 
 
-def _prepare(args, overrides: dict):
-    """``(plant, mv0, ServiceConfig, args)`` of one loop's options."""
+def prepare_loop(args, overrides: dict):
+    """``(plant, mv0, ServiceConfig, args)`` of one loop's options (Usage if unusable;
+    also how ``ddc up`` checks a site before starting it)."""
     from plant_sim.service import ServiceConfig
 
     plant, mv0 = _build_plant(args, overrides)

@@ -268,6 +268,8 @@ class PlantService:
     def _step(self, mv: float, now: float) -> None:
         """Hold ``mv`` for dt, publish the next sample (``now``: monotonic wall s)."""
         pv = self.plant.step(self._dt, mv)
+        if not math.isfinite(pv):           # never published, never stored
+            raise ValueError(f"the plant produced a non-finite PV ({pv!r})")
         sat = self._saturated = self.plant.saturated
         applied = self._mv = self._applied = min(max(mv, self._lo), self._hi)
         self._seq += 1
@@ -383,8 +385,11 @@ class PlantService:
     def _fail(self, reason: str) -> None:
         if self._fatal is None:
             self._fatal = reason
-            print(f"plant_sim: error: {reason}", file=sys.stderr, flush=True)
+            print(f"plant_sim: error: loop {self.cfg.loop}: {reason}; this loop stops",
+                  file=sys.stderr, flush=True)
         self._done = True
+        self._condition = STOPPED
+        self._status_soon = True
         self._finished.set()
 
     @property
@@ -465,7 +470,7 @@ class PlantService:
 def run_plants(services: list[PlantService], stop: threading.Event) -> None:
     """Serve every plant of ``services`` from this one thread until ``stop`` is set or
     every one has finished (duration reached, or a fatal error of its own: the others
-    carry on).
+    carry on; a failed loop's last status says ``stopped`` when it is closed).
 
     Lockstep plants step in their MV callbacks; here they only get their housekeeping
     (watchdog, re-sends, status).  Realtime plants step at absolute deadlines, earliest
@@ -473,11 +478,23 @@ def run_plants(services: list[PlantService], stop: threading.Event) -> None:
     host of many loops spreads its steps (and its controllers' answers) over the period
     instead of bursting them at one instant.
     """
+    def guarded(s: PlantService, action, *args) -> None:
+        # One loop's failure (a plant error, a publish that fails) stops that loop only.
+        try:
+            action(*args)
+        except Exception as e:
+            s._fail(f"{getattr(action, '__name__', 'service')} failed: {type(e).__name__}: {e}")
+            try:
+                s.publish_status()          # condition stopped: say so once
+            except Exception:
+                pass
+
     now = time.monotonic()
     n = len(services)
     for i, s in enumerate(services):
-        s._begin(now, i / n)
-    heap = [(s._deadline, i) for i, s in enumerate(services) if not s._lockstep]
+        guarded(s, s._begin, now, i / n)
+    heap = [(s._deadline, i) for i, s in enumerate(services)
+            if not s._lockstep and not s._finished.is_set()]
     heapq.heapify(heap)
     tick = min(s._tick() for s in services)
     next_house = now
@@ -488,13 +505,13 @@ def run_plants(services: list[PlantService], stop: threading.Event) -> None:
                 break
             for s in services:
                 if not s._finished.is_set():
-                    s._housekeeping(now)
+                    guarded(s, s._housekeeping, now)
             next_house = now + tick
         if heap and now >= heap[0][0]:
             _, i = heapq.heappop(heap)
             s = services[i]
             if not s._finished.is_set():
-                s._tick_realtime(now)
+                guarded(s, s._tick_realtime, now)
                 heapq.heappush(heap, (s._deadline, i))
             continue
         wake = min(next_house, heap[0][0]) if heap else next_house

@@ -118,16 +118,20 @@ def add_site_arguments(parser) -> None:
     g = parser.add_argument_group("site file (several loops in one process)")
     g.add_argument("--site", metavar="FILE",
                    help="serve the loops of this site file (TOML) instead of --loop")
-    g.add_argument("--group", metavar="NAME",
-                   help="--site: only the loops of this process group (default: all)")
-    g.add_argument("--loops", type=arg_type(_names), metavar="A,B,...",
-                   help="--site: only these loops")
+    one = g.add_mutually_exclusive_group()
+    one.add_argument("--group", metavar="NAME",
+                     help="--site: only the loops of this process group (default: all)")
+    one.add_argument("--loops", type=arg_type(_names), metavar="A,B,...",
+                     help="--site: only these loops")
 
 
 def _names(text: str) -> list[str]:
     names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
         raise ValueError("expected loop names, comma-separated")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"loop named twice: {', '.join(twice)}")
     return [keys.check_loop(n) for n in names]
 
 

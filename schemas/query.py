@@ -7,7 +7,7 @@ import time
 from . import codec, keys
 from .codec import WireError
 
-__all__ = ["DescribeError", "describe_plant", "operating_limits"]
+__all__ = ["DescribeError", "describe_plant", "operating_limits", "start_when_described"]
 
 
 class DescribeError(RuntimeError):
@@ -58,3 +58,34 @@ def operating_limits(desc: dict, limits, loop: str) -> tuple[float, float]:
         raise ValueError(f"loop {loop}: MV limits {limits[0]:g}:{limits[1]:g} are outside "
                          f"the plant's MV range [{lo:g}, {hi:g}]")
     return float(limits[0]), float(limits[1])
+
+
+def start_when_described(session, loops, timeout: float, stop: threading.Event, start,
+                         say) -> list[threading.Thread]:
+    """For a process hosting several loops: in one thread per loop, ask for the loop's
+    plant description until it comes (calling ``say(loop, text)`` every ``timeout`` s
+    it is still missing), then call ``start(loop, description)``; an exception from
+    ``start`` (a configuration that does not fit the plant) is said and that loop is
+    left out.  So each loop starts as soon as its own plant answers, and one missing or
+    misconfigured loop delays or stops no other.  Returns the threads (each ends once
+    its loop has started, been left out, or ``stop`` is set)."""
+    def one(loop: str) -> None:
+        while not stop.is_set():
+            try:
+                desc = describe_plant(session, loop, timeout, stop)
+            except DescribeError as e:
+                say(loop, f"{e}; still waiting")
+                continue
+            if desc is None:
+                return
+            try:
+                start(loop, desc)
+            except Exception as e:
+                say(loop, f"not started: {e}")
+            return
+
+    threads = [threading.Thread(target=one, args=(lp,), name=f"describe-{lp}", daemon=True)
+               for lp in loops]
+    for t in threads:
+        t.start()
+    return threads

@@ -138,6 +138,8 @@ LOOP_KEYS = {
     "deadband": ("supervisor", "--deadband", _scalar),
     "lockout": ("supervisor", "--lockout", _scalar),
 }
+#: Where a loop's initial model comes from: one of these (default: identify = true).
+_MODEL_SOURCES = {"model", "model_file", "identify"}
 #: Loop keys that are not service options.
 _OTHER_KEYS = {"name", "group", "overrides"}
 #: Controller and supervisor share the MV limits: both plan with them.
@@ -267,7 +269,12 @@ def from_dict(doc: dict, path: str = "<site>") -> SiteSpec:
     specs, seen = [], set()
     for i, raw in enumerate(loops):
         where = f"{path} [[loop]] #{i + 1}"
-        values = {**defaults, **_table(raw, where)}
+        raw = _table(raw, where)
+        base = dict(defaults)
+        if raw.keys() & _MODEL_SOURCES:     # the loop's own model source replaces the default's
+            for k in _MODEL_SOURCES:
+                base.pop(k, None)
+        values = {**base, **raw}
         spec = _loop(values, where)
         if spec.name in seen:
             raise SiteError(f"{where}: loop name {spec.name!r} used twice")
@@ -305,7 +312,12 @@ def _loop(values: dict, where: str) -> LoopSpec:
     overrides = values.get("overrides", {})
     if not isinstance(overrides, dict):
         raise SiteError(f"{where}: overrides must be a table of plant parameters")
-    if not any(k in values for k in ("model", "model_file", "identify")):
+    given = [k for k in ("model", "model_file") if k in values]
+    if len(given) + (values.get("identify") is True) > 1:
+        raise SiteError(f"{where}: give one of model, model_file, identify = true")
+    if values.get("identify") is False and not given:
+        raise SiteError(f"{where}: identify = false needs a model or model_file")
+    if not given and "identify" not in values:
         values = {**values, "identify": True}
     values = {**PLANT_DEFAULTS.get(str(values["plant"]), {}), **values}
     args = {s: ["--loop", name] for s in SERVICES}

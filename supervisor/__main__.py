@@ -101,7 +101,7 @@ def build_parser() -> Parser:
     return p
 
 
-def _config(args, request_log: str | None):
+def loop_config(args, request_log: str | None):
     from .service import SupervisorConfig
 
     if args.price_schedule and args.optimizer is None:
@@ -121,18 +121,20 @@ def run(argv: list[str] | None = None) -> int:
         site, loops = site_loops(args, "supervisor", build_parser,
                                  allow=("request_log", "describe_timeout"))
         logdir = args.request_log
-        cfgs = [(_config(ns, None if logdir is None else f"{logdir}/{ns.loop}.jsonl"),
+        cfgs = [(loop_config(ns, None if logdir is None else f"{logdir}/{ns.loop}.jsonl"),
                  ns.describe_timeout) for _, ns in loops]
     else:
         if not args.loop:
             raise Usage("--loop is required (or --site FILE)")
-        site, cfgs = None, [(_config(args, args.request_log), args.describe_timeout)]
+        site, cfgs = None, [(loop_config(args, args.request_log), args.describe_timeout)]
     try:
         zsettings = site_settings(args, site) if site else session.settings_from_args(args)
     except ValueError as e:
         raise Usage(str(e)) from None
 
     from .requestlog import RequestLog
+    from schemas.query import start_when_described
+
     from .service import (ConfigError, DescribeError, SupervisorService, describe_plant,
                           run_supervisors)
 
@@ -156,8 +158,10 @@ def run(argv: list[str] | None = None) -> int:
         return 1
     wake = threading.Event()
     services = [SupervisorService(zs, cfg, lg, wake) for (cfg, _), lg in zip(cfgs, logs)]
+    threads = []
     try:
-        for service, (cfg, timeout) in zip(services, cfgs):
+        if site is None:                     # one loop: no plant within the timeout -> 1
+            (service,), ((cfg, timeout),) = services, cfgs
             try:
                 desc = describe_plant(zs, cfg.loop, timeout, stop)
             except DescribeError as e:
@@ -169,10 +173,19 @@ def run(argv: list[str] | None = None) -> int:
                 service.start(desc)
             except ConfigError as e:
                 raise Usage(str(e)) from None
+        else:                                # each loop as soon as its plant answers
+            by_loop = {s.loop: s for s in services}
+            threads = start_when_described(
+                zs, list(by_loop), cfgs[0][1], stop, lambda loop, desc: by_loop[loop].start(desc),
+                lambda loop, text: print(f"supervisor: loop {loop}: {text}", file=sys.stderr,
+                                         flush=True))
         run_supervisors(services, stop)
         return 0
     finally:
         try:
+            stop.set()
+            for t in threads:
+                t.join(5)
             for service in services:
                 service.close()
         finally:

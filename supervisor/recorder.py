@@ -301,21 +301,32 @@ def run(argv: list[str] | None = None) -> int:
         print(f"{PROG}: error: writing: {e.strerror or e}", file=sys.stderr)
         code = 1
     finally:
-        try:
-            for token in tokens:
+        # Each loop on its own: one loop's failure must not leave the others' files
+        # without their summary and footer.
+        for token in tokens:
+            try:
                 token.undeclare()
-            for rec, sub in pairs:
-                if code == 0:
-                    rec.drain(sub, CHANNEL)       # what arrived before the stop
-                sub.undeclare()
-            for rec in recs:
+            except Exception:                     # the session may be closing
+                pass
+        subs = dict(pairs)
+        for rec in recs:
+            try:
+                sub = subs.get(rec)
+                if sub is not None:
+                    if code == 0:
+                        rec.drain(sub, CHANNEL)   # what arrived before the stop
+                    sub.undeclare()
+            except Exception as e:
+                print(f"{PROG}: error: loop {rec.loop}: draining: {e}", file=sys.stderr)
+                code = 1
+            try:
                 closed = rec.close()
                 _say(f"{rec.loop}: stopped: {rec.summary()}; closed {closed}")
-        except OSError as e:
-            print(f"{PROG}: error: closing: {e.strerror or e}", file=sys.stderr)
-            code = 1
-        finally:
-            zs.close()
+            except OSError as e:
+                print(f"{PROG}: error: loop {rec.loop}: closing: {e.strerror or e}",
+                      file=sys.stderr)
+                code = 1
+        zs.close()
     return code
 
 

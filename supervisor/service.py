@@ -158,6 +158,9 @@ class SupervisorService:
             session.declare_subscriber(keys.pv(loop), self._on_pv)]
         self._pub = self._queryable = self._token = None
 
+    def _say(self, msg: str) -> None:
+        _log(f"loop {self.loop}: {msg}")
+
     # -- start ----------------------------------------------------------------------------
 
     def start(self, desc: dict) -> None:
@@ -185,7 +188,7 @@ class SupervisorService:
         self._token = self.session.liveliness().declare_token(keys.alive(loop, "supervisor"))
         pu, mu = desc["pv_units"] or "-", desc["mv_units"] or "-"
         model = self.cfg.model
-        _log(f"loop {loop}: plant {desc['name']} (PV {desc['pv_name']} [{pu}], MV "
+        self._say(f"plant {desc['name']} (PV {desc['pv_name']} [{pu}], MV "
              f"{desc['mv_name']} {lo:g}..{hi:g} [{mu}]); "
              f"PV range {cfg.pv_range or 'any feasible'}; lock-out {cfg.lockout:g} s; "
              f"initial model {model or 'none (waiting for the controller)'}; sources "
@@ -204,7 +207,7 @@ class SupervisorService:
             if say:
                 self._reject_logged[(topic, e.category)] = now
         if say:
-            _log(f"rejected {topic} message ({e.category}, {n} so far): {e.reason[:300]}")
+            self._say(f"rejected {topic} message ({e.category}, {n} so far): {e.reason[:300]}")
 
     def _advance(self, t) -> None:
         """Plant time moves forward only (a late or repeated message cannot rewind it)."""
@@ -217,7 +220,7 @@ class SupervisorService:
         for d in dirs:
             self.ctx.models[d] = model
         if changed:
-            _log(f"model {'/'.join(changed)} from {why}: {model}")
+            self._say(f"model {'/'.join(changed)} from {why}: {model}")
 
     def _on_status(self, sample) -> None:
         try:
@@ -230,7 +233,7 @@ class SupervisorService:
             self.ctx.rest = rest_from_status(msg)
             busy = controller_busy(msg)
             if busy != self.ctx.busy:
-                _log(f"controller {'busy: ' + busy if busy else 'ready for set points'}")
+                self._say(f"controller {'busy: ' + busy if busy else 'ready for set points'}")
             self.ctx.busy = busy
             for d, m in (msg.get("models") or {}).items():
                 self._set_model(d, SOPDT.from_dict(m), "controller status")
@@ -292,11 +295,11 @@ class SupervisorService:
         r = "?" if d.r is None else f"{d.r:g}"
         what = d.status + (f" ({d.category})" if d.category else "")
         what += f" seq={seq}" if seq is not None else ""
-        _log(f"request from {who}{rid}: r={r}: {what}: {d.reason}")
+        self._say(f"request from {who}{rid}: r={r}: {what}: {d.reason}")
         try:
             self.log.write(record(d, self.loop, origin, t=self.ctx.t, seq=seq))
         except (OSError, ValueError) as e:       # a full disk must not stop the service
-            _log(f"request log write failed: {e}")
+            self._say(f"request log write failed: {e}")
 
     def _on_request(self, query) -> None:
         try:
@@ -309,7 +312,7 @@ class SupervisorService:
                 reply = reply_message(d, self.loop, seq=seq, t=self.ctx.t)
             query.reply(self._req_key, codec.encode("setpoint_reply", reply))
         except Exception as e:                   # a bug: still answer, never a hang
-            _log(f"internal error answering a request: {type(e).__name__}: {e}")
+            self._say(f"internal error answering a request: {type(e).__name__}: {e}")
             try:
                 msg = {"loop": self.loop, "status": INVALID, "category": "internal",
                        "reason": f"internal error: {type(e).__name__}: {e}"[:1000]}
@@ -332,13 +335,13 @@ class SupervisorService:
         if not ready:
             if not self._waiting_said:
                 self._waiting_said = True
-                _log("schedule waiting for plant time, a model and a ready controller")
+                self._say("schedule waiting for plant time, a model and a ready controller")
             return
         for origin, src in self.sources:
             try:
                 r = src.update(t)
             except Exception as e:               # e.g. an optimizer failure: keep serving
-                _log(f"{origin} update at t={t:g} s failed: {type(e).__name__}: {e}")
+                self._say(f"{origin} update at t={t:g} s failed: {type(e).__name__}: {e}")
                 continue
             if r is None:
                 continue
@@ -367,7 +370,7 @@ class SupervisorService:
                 pass
         c = self.counters
         bad = {k: sum(v.values()) for k, v in self.rejected.items()}
-        _log(f"stopped: {c['requests']} requests ({c['accepted']} accepted, "
+        self._say(f"stopped: {c['requests']} requests ({c['accepted']} accepted, "
              f"{c['previewed']} previewed, {c['refused']} refused, {c['invalid']} invalid), "
              f"{c['published']} set points published, {c['auto_refused']} schedule/optimizer "
              f"set points refused, bad wire input {bad or 'none'}")

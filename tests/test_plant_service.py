@@ -501,3 +501,93 @@ def test_realtime_rate_and_deadline_report():
     assert st["speed"] == speed and st["mode"] == "realtime"
     assert sum(m.get("mv_applied") == 0.6 for _, m in samples) > 0.8 * len(samples)
     assert not ctl.errors
+
+
+# -- (e) many plants in one process ------------------------------------------------------
+
+class _FailsAt:
+    """A plant whose PV turns NaN after ``n`` steps (a model that blew up)."""
+
+    def __init__(self, plant, n):
+        self._p, self._n = plant, n
+
+    def __getattr__(self, name):
+        return getattr(self._p, name)
+
+    def step(self, dt, mv):
+        self._n -= 1
+        pv = self._p.step(dt, mv)
+        return math.nan if self._n < 0 else pv
+
+
+def test_hosted_plants_are_phased_isolated_and_keep_latency_histograms():
+    """run_plants: realtime plants of one process tick phased over the period; one plant
+    failing stops that loop only; late MVs are counted; the histograms add up."""
+    import plant_sim  # noqa: F401
+    from plant_sim.catalog import make_plant
+    from plant_sim.service import LATENCY_BINS, PlantService, ServiceConfig, run_plants
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    zs = session.open_session(session.Settings("peer", [ep], []))
+    client = session.open_session(session.Settings("peer", [], [ep]))
+    loops = ["h0", "h1", "h2"]
+    try:
+        services, arrivals = [], {lp: [] for lp in loops}
+        for i, lp in enumerate(loops):
+            p = make_plant("normalized")
+            p.reset(0.5)
+            if lp == "h2":
+                p = _FailsAt(p, 30)
+            services.append(PlantService(p, zs, ServiceConfig(
+                loop=lp, mode="realtime", dt=0.02, status_period=0.2), 0.5))
+        writers = {lp: codec.mv_command_encoder(lp) for lp in loops}
+        pubs = {lp: client.declare_publisher(keys.mv(lp)) for lp in loops}
+        last_status = {}
+
+        def on_pv(lp):
+            def cb(sample):
+                m = codec.decode("pv_sample", sample.payload.to_bytes(), lp)
+                arrivals[lp].append((time.monotonic(), m["seq"]))
+                # h1 answers every 5th sample one period late: the next sample is out.
+                if lp == "h1" and m["seq"] % 5 == 0:
+                    time.sleep(0.025)
+                pubs[lp].put(writers[lp](m["seq"], m["t"], 0.55))
+            return cb
+
+        def on_status(lp):
+            def cb(sample):
+                last_status[lp] = codec.decode("plant_status", sample.payload.to_bytes(), lp)
+            return cb
+        subs = [client.declare_subscriber(keys.pv(lp), on_pv(lp)) for lp in loops]
+        subs += [client.declare_subscriber(keys.plant_status(lp), on_status(lp)) for lp in loops]
+        time.sleep(0.5)                                   # subscriptions in place
+        stop = threading.Event()
+        th = threading.Thread(target=run_plants, args=(services, stop))
+        th.start()
+        time.sleep(2.5)
+        stop.set()
+        th.join(5)
+        assert not th.is_alive()
+        time.sleep(0.3)
+        h0, h1, h2 = services
+        assert h2.fatal and "non-finite" in h2.fatal
+        assert h0.fatal is None and h1.fatal is None
+        assert h0.counters["samples"] >= 100 and h2.counters["samples"] <= 32
+        assert last_status["h2"]["condition"] == "stopped"
+        # Phasing: h1's samples come about a third of a period after h0's.
+        t0 = dict((s, w) for w, s in arrivals["h0"])
+        lags = [w - t0[s] for w, s in arrivals["h1"][10:60] if s in t0]
+        assert 0.004 < float(np.median(lags)) < 0.010, np.median(lags)
+        # Late answers are counted; histograms total the steps and the in-time MVs.
+        st0, st1 = last_status["h0"], last_status["h1"]
+        assert st1["counters"]["mv_late"] >= 10 and st0["counters"]["mv_late"] <= 2
+        for st in (st0, st1):
+            assert len(st["lateness_hist"]) == len(LATENCY_BINS)
+            assert sum(st["lateness_hist"]) == st["counters"]["samples"] - 1
+            in_time = st["counters"]["mv_accepted"] - st["counters"]["mv_late"]
+            assert sum(st["mv_latency_hist"]) == in_time
+    finally:
+        for s in services:
+            s.close()
+        client.close()
+        zs.close()

@@ -331,3 +331,27 @@ def test_bidiagonal_cascade_is_well_conditioned():
     p = make_plant("tenth-order")
     assert np.linalg.cond(p.A) < 1e4
     assert isinstance(p, LinearPlant)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_plain_float_stepping_agrees_with_the_numpy_propagation(n):
+    """Up to 4 states the state is propagated in unrolled float arithmetic; it must
+    follow the numpy matrix product (the path of larger plants) to rounding, without
+    drift, through dead time, irregular steps and saturation."""
+    rng = np.random.default_rng(10 + n)
+    taus = rng.uniform(0.5, 5.0, n)
+    ref = LinearPlant.lag_cascade(list(taus), 1.7, 0.35)
+    fast = LinearPlant.lag_cascade(list(taus), 1.7, 0.35)
+    assert fast._unrolled is not None
+    ref._unrolled = None                        # force the numpy path on the reference
+    ref.reset(0.5)
+    ref._x = np.asarray(ref._x, dtype=float)
+    fast.reset(0.5)
+    worst = 0.0
+    for i in range(5000):
+        dt = (0.01, 0.05, 0.013)[i % 3]
+        mv = float(rng.uniform(-0.2, 1.2))      # sometimes beyond the limits
+        a, b = ref.step(dt, mv), fast.step(dt, mv)
+        worst = max(worst, abs(a - b), float(np.max(np.abs(ref.state - fast.state))))
+    assert worst < 1e-12, worst
+    assert fast.t == ref.t

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from schemas import sitefile
+from zenoh_fixtures import client, router, services  # noqa: F401
 from zenoh_fixtures import process_alive as _alive
 
 DDC = [sys.executable, "-m", "supervisor.cli"]
@@ -246,3 +247,59 @@ def test_a_site_behind_the_acl_router_works_for_the_right_identities_only(tmp_pa
         assert c["counters"]["setpoints_received"] == 1 and c["sp"] == pytest.approx(0.6)
     finally:
         ddc("down", "--state", str(state))
+
+
+def test_a_hosting_process_starts_each_loop_when_its_plant_answers_and_waits_for_the_rest(
+        router, services, client, tmp_path):
+    """A controller (and supervisor) host of two loops whose second plant is missing:
+    the first loop runs at once, the host keeps waiting (no exit after the describe
+    timeout), and the second loop starts when its plant appears; SIGTERM ends it all."""
+    from zenoh_fixtures import wait_for
+    from supervisor.cli.sitecmd import alive_by_loop
+
+    f = tmp_path / "site.toml"
+    f.write_text('[site]\nclock = "realtime"\nspeed = 20\n[defaults]\nplant = "second-order"\n'
+                 'dt = 0.5\nmodel = "1.3,28,0.3,0.2"\n[[loop]]\nname = "A"\n[[loop]]\nname = "B"\n')
+    z = router.client_args
+    plant_a = services.start("-m", "plant_sim", "--site", str(f), "--loops", "A", *z, name="plantA")
+    ctl = services.start("-m", "controller", "--site", str(f), "--describe-timeout", "1",
+                         "--runs", str(tmp_path / "runs"), *z, name="controller")
+    sup = services.start("-m", "supervisor", "--site", str(f), "--describe-timeout", "1", *z,
+                         name="supervisor")
+    alive = lambda: alive_by_loop(client, ["A", "B"], timeout=0.5)   # noqa: E731
+    wait_for(lambda: {"controller", "supervisor"} <= alive()["A"], 30, what="loop A up")
+    time.sleep(2.5)                                   # > the describe timeout
+    assert ctl.poll() is None and sup.poll() is None, services.log(ctl)
+    assert not alive()["B"] & {"controller", "supervisor"}
+    assert "still waiting" in services.log(ctl)
+    plant_b = services.start("-m", "plant_sim", "--site", str(f), "--loops", "B", *z, name="plantB")
+    wait_for(lambda: {"plant", "controller", "supervisor"} <= alive()["B"], 30, what="loop B up")
+    for p in (sup, ctl, plant_a, plant_b):
+        assert services.stop(p) == 0, services.log(p)
+
+
+@pytest.mark.parametrize("extra, words", [
+    ('prices = [[0, 0.8, 0.0003]]', "needs --optimizer"),
+    ('schedule = [[10, 72.0]]\noptimizer = "reactor"', "not both"),
+    ('overrides = {bogus = 1}', "bogus"),
+    ('mv_limits = [0.5, 2.5]', "outside the plant's MV range"),
+    ('failsafe = 3.0', "outside the MV limits"),
+    ('identify = false', "needs a model"),
+])
+def test_check_site_catches_what_only_a_running_service_would(extra, words):
+    from supervisor.cli.common import CliError
+    from supervisor.cli.up import check_site
+
+    text = f'[[loop]]\nname = "A"\nplant = "water-tank"\n{extra}\n'
+    with pytest.raises((CliError, sitefile.SiteError), match=words):
+        check_site(sitefile.parse(text, "s.toml"))
+
+
+def test_a_loop_named_twice_or_group_with_loops_is_a_usage_error(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text('[[loop]]\nname = "A"\nplant = "water-tank"\n')
+    for extra, words in ((["--loops", "A,A"], "named twice"),
+                         (["--loops", "A", "--group", "main"], "not allowed with")):
+        p = subprocess.run([sys.executable, "-m", "plant_sim", "--site", str(f), *extra],
+                           capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert p.returncode == 2 and words in p.stderr, p.stderr

@@ -78,7 +78,7 @@ def pick_loop(info: dict, loop: str | None) -> str:
     try:
         keys.check_loop(loop)
     except ValueError as e:
-        raise CliError(str(e), code=1)
+        raise CliError(str(e))               # unusable argument: exit 2
     if loop not in loops:
         raise CliError(f"no loop {loop!r} in this site (loops: {', '.join(loops[:8])}"
                        f"{', ...' if len(loops) > 8 else ''})", code=1)

@@ -121,20 +121,36 @@ def _parsers():
 
 
 def check_site(site: sitefile.SiteSpec) -> None:
-    """Every loop's plant exists and its options parse by its service's rules (CliError
-    naming the loop if not): checked before anything starts."""
+    """Everything about every loop that can be known before starting (CliError naming
+    the loop if not): the plant exists and can be built with its overrides, every
+    service's options parse and fit together, and the MV limits lie inside the plant's
+    range."""
+    from plant_sim.__main__ import prepare_loop
+    from schemas.cli import Usage
+    from schemas.query import operating_limits
+    from supervisor.__main__ import loop_config
+
+    parsers = _parsers()
     for lp in site.loops:
         if lp.plant not in plant_names():
             raise CliError(f"{site.path}: loop {lp.name}: unknown plant {lp.plant!r}; "
                            f"choose from {', '.join(plant_names())}")
-    for service, build in _parsers().items():
-        for lp in site.loops:
+        ns = {}
+        for service, build in parsers.items():
             p = build()
 
-            def error(message, _lp=lp, _s=service):
-                raise CliError(f"{site.path}: loop {_lp.name} ({_s}): {message}")
+            def error(message, _s=service):
+                raise CliError(f"{site.path}: loop {lp.name} ({_s}): {message}")
             p.error = error
-            p.parse_args(_loop_argv(site, lp, service))
+            ns[service] = p.parse_args(_loop_argv(site, lp, service))
+        try:
+            plant = prepare_loop(ns["plant"], lp.overrides)[0]
+            loop_config(ns["supervisor"], None)
+            for s in ("controller", "supervisor"):
+                operating_limits({"mv_min": plant.mv_min, "mv_max": plant.mv_max},
+                                 ns[s].mv_limits, lp.name)
+        except (Usage, ValueError) as e:
+            raise CliError(f"{site.path}: {e if str(e).startswith('loop ') else f'loop {lp.name}: {e}'}")
 
 
 def _loop_argv(site, lp, service: str) -> list[str]:
@@ -249,8 +265,9 @@ def run(args) -> int:
         missing = _wait_alive(session, loops, set(_services(site_spec)), args.timeout, procs)
         session.close()
         if missing:
-            raise CliError(f"not alive after {args.timeout:g} s: {_why(site, missing, cmds)}",
-                           code=1)
+            when = ("during start-up" if "exited" in missing
+                    else f"not alive after {args.timeout:g} s")
+            raise CliError(f"{when}: {_why(site, missing, cmds)}", code=1)
     except BaseException:
         site.stop_all(timeout=5.0)
         raise
