@@ -162,9 +162,9 @@ def run(argv: list[str] | None = None) -> int:
     except ValueError as e:
         raise Usage(str(e)) from None
 
-    from schemas.query import start_when_described
+    from schemas.query import describe_once, start_when_described
 
-    from .service import ControllerService, describe_plant, log, run_controllers
+    from .service import ControllerService, log, run_controllers
 
     stop = threading.Event()                 # handlers first: a SIGTERM at start-up
     for sig in (signal.SIGTERM, signal.SIGINT):  # still ends cleanly
@@ -179,13 +179,9 @@ def run(argv: list[str] | None = None) -> int:
             args_, models = specs[0]
             log(args_.loop, f"waiting for the plant to describe itself on "
                             f"{keys.plant_describe(args_.loop)}")
-            try:
-                plant = describe_plant(zs, args_.loop, args_.describe_timeout, stop)
-            except RuntimeError as e:
-                print(f"{PROG}: error: {e}", file=sys.stderr)
-                return 1
-            if plant is None:                # stopped while waiting
-                return 0
+            plant = describe_once(PROG, zs, args_.loop, args_.describe_timeout, stop)
+            if isinstance(plant, int):       # no description (1) or stopped (0)
+                return plant
             try:
                 cfg = _config(args_, models, plant, zsettings)
             except ValueError as e:

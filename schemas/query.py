@@ -7,7 +7,8 @@ import time
 from . import codec, keys
 from .codec import WireError
 
-__all__ = ["DescribeError", "describe_plant", "operating_limits", "start_when_described"]
+__all__ = ["DescribeError", "describe_plant", "operating_limits", "start_when_described",
+           "describe_once"]
 
 
 class DescribeError(RuntimeError):
@@ -89,3 +90,16 @@ def start_when_described(session, loops, timeout: float, stop: threading.Event, 
     for t in threads:
         t.start()
     return threads
+
+
+def describe_once(prog: str, session, loop: str, timeout: float, stop: threading.Event):
+    """For a single-loop service at start: the plant's description, or the exit code to
+    end with -- 1 after one line on stderr when none came within ``timeout`` s, 0 when
+    ``stop`` was set while waiting."""
+    import sys
+    try:
+        desc = describe_plant(session, loop, timeout, stop)
+    except DescribeError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 1
+    return 0 if desc is None else desc

@@ -133,10 +133,9 @@ def run(argv: list[str] | None = None) -> int:
         raise Usage(str(e)) from None
 
     from .requestlog import RequestLog
-    from schemas.query import start_when_described
+    from schemas.query import describe_once, start_when_described
 
-    from .service import (ConfigError, DescribeError, SupervisorService, describe_plant,
-                          run_supervisors)
+    from .service import ConfigError, SupervisorService, run_supervisors
 
     logs = []
     try:
@@ -162,13 +161,9 @@ def run(argv: list[str] | None = None) -> int:
     try:
         if site is None:                     # one loop: no plant within the timeout -> 1
             (service,), ((cfg, timeout),) = services, cfgs
-            try:
-                desc = describe_plant(zs, cfg.loop, timeout, stop)
-            except DescribeError as e:
-                print(f"{PROG}: error: {e}", file=sys.stderr)
-                return 1
-            if desc is None:               # stopped while waiting
-                return 0
+            desc = describe_once(PROG, zs, cfg.loop, timeout, stop)
+            if isinstance(desc, int):      # no description (1) or stopped (0)
+                return desc
             try:
                 service.start(desc)
             except ConfigError as e:
