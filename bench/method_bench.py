@@ -105,7 +105,7 @@ def _naive_refit(t, m, c, x0):
     """least_squares with the model integrated by solve_ivp at every evaluation."""
     def sim(p):
         Kp, T, b, D = p
-        u = lambda s: np.interp(s - D, t, m, left=m[0]) if False else m[max(0, np.searchsorted(t, s - D, "right") - 1)]
+        u = lambda s: m[max(0, np.searchsorted(t, s - D, "right") - 1)]  # noqa: E731
         rhs = lambda s, x: [(u(s) - x[0]) / (b * T), (x[0] - x[1]) / T]
         sol = solve_ivp(rhs, (t[0], t[-1]), [m[0], m[0]], t_eval=t, max_step=0.5, rtol=1e-6)
         return c[0] + Kp * (sol.y[1] - m[0])

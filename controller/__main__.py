@@ -18,15 +18,15 @@ shows a traceback).  See :mod:`controller.service` for what is published where.
 """
 from __future__ import annotations
 
-import json
 import signal
 import sys
 import threading
 from pathlib import Path
 
 from schemas import keys, session
-from schemas.cli import (add_site_arguments, arg_type, loop_name, number, open_session,
-                         parse_range, Parser, run_main, site_loops, site_settings, Usage)
+from schemas.cli import (add_site_arguments, arg_type, close_hosted, loop_name, number,
+                         open_session, parse_range, Parser, read_json, run_main,
+                         site_loops, site_settings, Usage)
 
 from .models import SOPDT
 
@@ -69,13 +69,7 @@ def _model_of(d, where: str) -> SOPDT:
 
 
 def _model_file(path: str) -> dict:
-    try:
-        with open(path, encoding="utf-8") as f:
-            d = json.load(f)
-    except OSError as e:
-        raise Usage(f"cannot read model file {path}: {e.strerror}") from None
-    except ValueError as e:
-        raise Usage(f"model file {path} is not JSON: {e}") from None
+    d = read_json(path, "model file")
     if isinstance(d, dict) and "model" in d:
         d = d["model"]
     if isinstance(d, dict) and {"up", "down"} <= set(d):
@@ -201,15 +195,7 @@ def run(argv: list[str] | None = None) -> int:
         run_controllers(services, stop)
         return 0
     finally:
-        try:
-            stop.set()
-            for t in threads:
-                t.join(5)
-            for service in list(services):
-                log(service.loop, "stopping")
-                service.close()
-        finally:
-            zs.close()          # an open session would keep the process alive
+        close_hosted(stop, threads, services, zs, lambda s: log(s.loop, "stopping"))
 
 
 def _config(args, models, plant: dict, zsettings):

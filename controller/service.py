@@ -34,7 +34,7 @@ Transients are recorded by :mod:`controller.transient_log` and learnt from by
 :mod:`controller.learning` (step test, refits in a worker thread from the file read
 back, the adoption checks of :mod:`controller.adapt`).  Threads: Zenoh callbacks
 handle samples and set points under one lock; the caller's thread runs
-:meth:`ControllerService.run` (watchdog, periodic status and flushes); one worker
+:func:`run_controllers` (watchdog, periodic status and flushes); one worker
 thread runs the fits.
 """
 from __future__ import annotations
@@ -469,10 +469,6 @@ class ControllerService(Learning):
                 self._watch(now)
             except Exception as e:
                 self._say(f"internal error in the watchdog: {type(e).__name__}: {e}")
-
-    def run(self, stop: threading.Event) -> None:
-        """Watch the PV and publish status until ``stop`` is set."""
-        run_controllers([self], stop)
 
     def close(self) -> None:
         """Stop taking input, finish the fits, close files, undeclare everything."""

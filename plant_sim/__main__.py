@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import signal
 import sys
 import threading
 
 from schemas import session
 from schemas.cli import (add_site_arguments, loop_name, number, open_session, Parser,
-                         run_main, site_loops, site_settings, Usage)
+                         read_json, run_main, site_loops, site_settings, Usage)
 
 PROG = "python -m plant_sim"
 _CONFIG_DICTS = ("overrides", "zenoh")
@@ -82,13 +81,7 @@ def build_parser() -> Parser:
 
 def _config_argv(path: str, parser: Parser) -> tuple[list[str], dict]:
     """Options from a JSON config file as argv (parsed before the command line)."""
-    try:
-        with open(path, encoding="utf-8") as f:
-            cfg = json.load(f)
-    except OSError as e:
-        raise Usage(f"cannot read config {path}: {e.strerror}") from None
-    except ValueError as e:
-        raise Usage(f"config {path} is not JSON: {e}") from None
+    cfg = read_json(path, "config")
     if not isinstance(cfg, dict):
         raise Usage(f"config {path} must be a JSON object")
     options = {a.dest: a for a in parser._actions if a.option_strings}

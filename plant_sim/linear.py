@@ -16,13 +16,13 @@ companion form of 1/(10s+1)^10 is hopelessly ill conditioned, a bidiagonal casca
 from __future__ import annotations
 
 import math
-from collections import deque
 from typing import Sequence
 
 import numpy as np
 from scipy.linalg import expm
 
 from .base import Plant, Scenario
+from .deadtime import DeadTime
 
 __all__ = ["LinearPlant", "lag_cascade", "second_order", "sopdt"]
 
@@ -230,9 +230,7 @@ class LinearPlant(Plant):
         self.t = 0.0
         x = self._x_per_u * u
         self._x = [float(v) for v in x] if self._unrolled else x
-        # Queue of (arrival time = time applied + dead time, MV), arrival ascending.
-        # _queue[0] is the input the state sees now; later entries are still in transit.
-        self._queue: deque[tuple[float, float]] = deque([(-math.inf, u)])
+        self._queue = DeadTime(self.dead_time, u)
 
     @property
     def state(self) -> np.ndarray:
@@ -241,13 +239,13 @@ class LinearPlant(Plant):
     @property
     def mv(self) -> float:
         """MV applied last (after clipping), MV units."""
-        return self._queue[-1][1]
+        return self._queue.latest
 
     @property
     def pv(self) -> float:
         cx = (self._unrolled[1](self._C_flat, self._x) if self._unrolled
               else float(self.C @ self._x))
-        return cx + self.D * self._queue[0][1] + self.pv_offset
+        return cx + self.D * self._queue.current + self.pv_offset
 
     def step(self, dt: float, mv: float) -> float:
         """Hold ``mv`` (clipped) for ``dt`` s (>= 0); return the PV at the end.
@@ -259,27 +257,9 @@ class LinearPlant(Plant):
             raise ValueError(f"dt must be finite and >= 0 (got {dt})")
         if math.isnan(mv):
             raise ValueError("mv is NaN")
-        u = self.clip(float(mv))
         t0, t1 = self.t, self.t + dt
-        # Times are compared with a tolerance so that arrivals computed along different
-        # float paths (t_applied + dead_time vs accumulated t) coincide.
-        tol = 1e-12 * max(1.0, abs(t1))
-        q = self._queue
-        arrival = t0 + self.dead_time
-        if len(q) > 1 and q[-1][0] >= arrival - tol:
-            q.pop()                      # superseded before it arrived (dt = 0 steps)
-        if u != q[-1][1]:
-            q.append((arrival, u))
-        while len(q) > 1 and q[1][0] <= t0 + tol:
-            q.popleft()                  # already arrived: this is the input in effect
-        tau = t0
-        while len(q) > 1 and q[1][0] < t1 - tol:
-            self._propagate(q[0][1], q[1][0] - tau)
-            tau = q[1][0]
-            q.popleft()                  # trimming keeps the queue <= dead_time/dt + 2
-        self._propagate(q[0][1], t1 - tau)
-        while len(q) > 1 and q[1][0] <= t1 + tol:
-            q.popleft()
+        self._queue.apply(t0, self.clip(float(mv)))
+        self._queue.advance(t0, t1, self._propagate)
         self.t = t1
         return self.pv
 

@@ -397,10 +397,6 @@ class PlantService:
         """Why the service stopped by itself on an error, or None."""
         return self._fatal
 
-    def run(self, stop: threading.Event) -> None:
-        """Serve until ``stop`` is set, the duration is reached or a fatal error."""
-        run_plants([self], stop)
-
     def _tick(self) -> float:
         c = self.cfg
         return min(0.05, c.resend_period / 2, c.mv_timeout / 4, c.status_period / 2)

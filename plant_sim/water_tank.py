@@ -38,13 +38,13 @@ whole number of samples.
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
 from scipy.linalg import expm
 
 from .base import Plant, Scenario
 from .catalog import register
+from .deadtime import DeadTime
 
 __all__ = ["WaterTank"]
 
@@ -204,8 +204,8 @@ class WaterTank(Plant):
         self.t = 0.0
         self._u = u
         self._x = self._x_per_v @ np.array(u + u)
-        # (arrival time, inputs) ascending; _queue[0] is what the delayed copy sees now.
-        self._queue: deque[tuple[float, tuple]] = deque([(-math.inf, u)])
+        # Inputs through the pipe: what the delayed copy of vessel 1 sees.
+        self._queue = DeadTime(self.pipe_delay, u)
 
     @property
     def state(self) -> np.ndarray:
@@ -233,15 +233,7 @@ class WaterTank(Plant):
             raise ValueError("mv is NaN")
         self._apply((self.clip(float(mv)), self._u[1], self._u[2]))
         t0, t1 = self.t, self.t + dt
-        tol = 1e-12 * max(1.0, abs(t1))
-        q, tau = self._queue, t0
-        while len(q) > 1 and q[1][0] < t1 - tol:
-            self._propagate(q[0][1], q[1][0] - tau)
-            tau = q[1][0]
-            q.popleft()
-        self._propagate(q[0][1], t1 - tau)
-        while len(q) > 1 and q[1][0] <= t1 + tol:
-            q.popleft()
+        self._queue.advance(t0, t1, self._propagate)
         self.t = t1
         return self.pv
 
@@ -256,18 +248,7 @@ class WaterTank(Plant):
 
     def _apply(self, u: tuple) -> None:
         """Make ``u = (q, T_in, T_amb)`` the inputs from now; queue their delayed copy."""
-        tol = 1e-12 * max(1.0, abs(self.t))
-        q = self._queue
-        arrival = self.t + self.pipe_delay
-        while len(q) > 1 and q[1][0] <= self.t + tol:
-            q.popleft()                  # already arrived: the input now in effect
-        if len(q) > 1 and q[-1][0] >= arrival - tol:
-            q.pop()                      # superseded before it arrived (dt = 0 steps)
-        if u != q[-1][1]:
-            q.append((arrival, u))
-        if self.pipe_delay == 0:         # nothing in transit: it takes effect at once
-            while len(q) > 1 and q[1][0] <= self.t + tol:
-                q.popleft()
+        self._queue.apply(self.t, u)
         self._u = u
 
     def _propagate(self, delayed: tuple, h: float) -> None:

@@ -7,6 +7,7 @@ exit 1 (``DDC_DEBUG=1`` shows the traceback); never a traceback by default.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -14,7 +15,7 @@ import sys
 from . import keys
 
 __all__ = ["Parser", "Usage", "number", "loop_name", "arg_type", "open_session", "run_main",
-           "parse_range", "add_site_arguments", "site_loops", "site_settings"]
+           "parse_range", "internal_error", "read_json", "add_site_arguments", "site_loops", "site_settings", "close_hosted"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -103,11 +104,29 @@ def run_main(prog: str, run, argv=None) -> int:
     except KeyboardInterrupt:
         return 0
     except Exception as e:                  # a bug: still one line, not a traceback
-        if os.environ.get("DDC_DEBUG"):
-            raise
-        print(f"{prog}: internal error: {type(e).__name__}: {e} "
-              "(DDC_DEBUG=1 shows the traceback)", file=sys.stderr)
-        return 1
+        return internal_error(prog, e)
+
+
+def internal_error(prog: str, e: Exception) -> int:
+    """Say an unexpected error in one line and return exit code 1 (re-raised with its
+    traceback when ``DDC_DEBUG`` is set; call from an ``except`` block)."""
+    if os.environ.get("DDC_DEBUG"):
+        raise e
+    print(f"{prog}: internal error: {type(e).__name__}: {e} "
+          "(DDC_DEBUG=1 shows the traceback)", file=sys.stderr)
+    return 1
+
+
+def read_json(path: str, what: str):
+    """The JSON document in file ``path`` (Usage naming ``what`` if it cannot be read or
+    is not JSON)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except OSError as e:
+        raise Usage(f"cannot read {what} {path}: {e.strerror}") from None
+    except ValueError as e:
+        raise Usage(f"{what} {path} is not JSON: {e}") from None
 
 
 # -- site files: many loops in one process -----------------------------------------------
@@ -182,3 +201,19 @@ def site_settings(args, site, extra=None):
     if site.connect and not (args.listen or args.connect or args.zmode):
         args.zmode, args.connect = "client", [site.connect]
     return session.settings_from_args(args, extra)
+
+
+def close_hosted(stop, threads, services, session, say=None) -> None:
+    """End a service process: set ``stop``, join its start-up ``threads``, close every
+    service (calling ``say(service)`` first), and close the Zenoh ``session`` last
+    whatever failed before (an open session keeps the process alive)."""
+    try:
+        stop.set()
+        for t in threads:
+            t.join(5)
+        for service in list(services):
+            if say is not None:
+                say(service)
+            service.close()
+    finally:
+        session.close()

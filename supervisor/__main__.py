@@ -26,8 +26,8 @@ import sys
 import threading
 
 from schemas import keys, session
-from schemas.cli import (add_site_arguments, open_session, parse_range, Parser, run_main,
-                         site_loops, site_settings, Usage)
+from schemas.cli import (add_site_arguments, close_hosted, open_session, parse_range,
+                         Parser, run_main, site_loops, site_settings, Usage)
 
 from . import options
 
@@ -177,14 +177,7 @@ def run(argv: list[str] | None = None) -> int:
         run_supervisors(services, stop)
         return 0
     finally:
-        try:
-            stop.set()
-            for t in threads:
-                t.join(5)
-            for service in services:
-                service.close()
-        finally:
-            zs.close()
+        close_hosted(stop, threads, services, zs)
 
 
 def main(argv: list[str] | None = None) -> int:

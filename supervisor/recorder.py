@@ -67,7 +67,7 @@ def _say(text: str) -> None:
 class Recorder:
     """Writes decoded messages of one loop into rotated continuous MCAP files.
 
-    Samples wait in the subscriber's Zenoh channel and one thread (:meth:`run`) takes,
+    Samples wait in the subscriber's Zenoh channel and one thread (:func:`run_recorders`) takes,
     decodes and writes them, so the files see the messages in arrival order.  No Python
     callback runs on Zenoh's threads: undeclaring at shutdown (which waits for running
     callbacks, and those for the GIL) cannot deadlock.
@@ -198,10 +198,6 @@ class Recorder:
             except Exception as e:            # a bug on one odd message: count it, go on
                 self._reject(key, "error", f"{type(e).__name__}: {e}")
         return n
-
-    def run(self, sub, stop: threading.Event) -> None:
-        """Write what ``sub`` receives until ``stop`` is set, flushing also when quiet."""
-        run_recorders([(self, sub)], stop)
 
     def summary(self) -> str:
         c = self.counters

@@ -19,7 +19,7 @@ controller is the authority on models: the supervisor only mirrors what it repor
 Concurrency: Zenoh callbacks run on Zenoh's threads; every piece of shared state is
 under one lock, and a request is checked, published and logged under it, so two
 concurrent requests cannot both pass a lock-out.  The schedule / optimizer runs on the
-caller's thread (:meth:`SupervisorService.run`), woken when plant time advances, so a
+caller's thread (:func:`run_supervisors`), woken when plant time advances, so a
 re-solve never delays a reply.
 """
 from __future__ import annotations
@@ -209,6 +209,14 @@ class SupervisorService:
         if say:
             self._say(f"rejected {topic} message ({e.category}, {n} so far): {e.reason[:300]}")
 
+    def _decoded(self, kind: str, sample) -> dict | None:
+        """The ``kind`` message of ``sample``, or None after counting why not."""
+        try:
+            return codec.decode(kind, sample.payload.to_bytes(), self.loop)
+        except WireError as e:
+            self._reject(kind, e)
+            return None
+
     def _advance(self, t) -> None:
         """Plant time moves forward only (a late or repeated message cannot rewind it)."""
         if t is not None and (self.ctx.t is None or t > self.ctx.t):
@@ -223,10 +231,8 @@ class SupervisorService:
             self._say(f"model {'/'.join(changed)} from {why}: {model}")
 
     def _on_status(self, sample) -> None:
-        try:
-            msg = codec.decode("controller_status", sample.payload.to_bytes(), self.loop)
-        except WireError as e:
-            self._reject("controller_status", e)
+        msg = self._decoded("controller_status", sample)
+        if msg is None:
             return
         with self._lock:
             self._advance(msg["t"])
@@ -240,10 +246,8 @@ class SupervisorService:
         self._wake.set()
 
     def _on_model(self, sample) -> None:
-        try:
-            msg = codec.decode("model_update", sample.payload.to_bytes(), self.loop)
-        except WireError as e:
-            self._reject("model_update", e)
+        msg = self._decoded("model_update", sample)
+        if msg is None:
             return
         with self._lock:
             self._advance(msg["t"])
@@ -252,10 +256,8 @@ class SupervisorService:
         self._wake.set()
 
     def _on_pv(self, sample) -> None:
-        try:
-            msg = codec.decode("pv_sample", sample.payload.to_bytes(), self.loop)
-        except WireError as e:
-            self._reject("pv_sample", e)
+        msg = self._decoded("pv_sample", sample)
+        if msg is None:
             return
         with self._lock:
             self._advance(msg["t"])
@@ -350,10 +352,6 @@ class SupervisorService:
                 d.source = origin
                 seq = self._publish(d, origin) if d.status == ACCEPTED else None
                 self._account(d, origin, seq)
-
-    def run(self, stop: threading.Event) -> None:
-        """Serve until ``stop`` is set (requests are answered on Zenoh's threads)."""
-        run_supervisors([self], stop)
 
     def close(self) -> None:
         """Undeclare everything and say what happened."""

@@ -7,10 +7,11 @@ stderr, never a traceback (set ``DDC_DEBUG=1`` to see one).
 """
 from __future__ import annotations
 
-import os
 import sys
 
 from . import demo, down, fit, log, plant, setpoint, sim, status, table, times, up, watch
+from schemas.cli import internal_error
+
 from .common import CliError, Parser
 
 COMMANDS = (times, table, sim, fit, demo, up, status, setpoint, watch, down, plant, log)
@@ -44,11 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         return 0
     except Exception as e:                        # a bug: still one line, not a traceback
-        if os.environ.get("DDC_DEBUG"):
-            raise
-        print(f"ddc {args.command}: internal error: {type(e).__name__}: {e} "
-              "(DDC_DEBUG=1 shows the traceback)", file=sys.stderr)
-        return 1
+        return internal_error(f"ddc {args.command}", e)
 
 
 if __name__ == "__main__":

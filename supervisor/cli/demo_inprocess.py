@@ -23,7 +23,7 @@ from .common import CliError
 from .demo_rows import comparisons, header, row_line, true_model
 
 
-def _plant(args, quiet: bool = False):
+def _plant(args):
     try:
         plant = make_plant(args.plant)
     except KeyError:

@@ -1,8 +1,6 @@
 """Helpers shared by the commands that talk to a running site (up, status, setpoint...)."""
 from __future__ import annotations
 
-import time
-
 from schemas import keys
 from schemas.acl import read_auth_file
 from schemas.session import Settings, open_session
