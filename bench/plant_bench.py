@@ -22,10 +22,14 @@ Run: ``python -m bench.plant_bench [--rounds N] [--seconds S]`` (also part of
   Rounds alternate between the cases so load from elsewhere hits them alike; the median
   and the best round are reported (on a busy machine the best is the least disturbed).
   Target (issue 3): plant lockstep >= 80 % of the bare ping-pong.
+* **pinned placements** (Linux): the three cases again with both processes on one CPU,
+  then on two different CPUs, so that where the scheduler puts them cannot vary
+  between cases (it is most of a round trip's cost on a virtual machine).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import socket
 import statistics
@@ -37,6 +41,7 @@ import time
 LOOP = "bench"
 TARGET_RATIO = 0.80
 _PY = sys.executable
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def free_port() -> int:
@@ -174,18 +179,27 @@ class _Responder:
         self.zs.close()
 
 
-def _measure(kind: str, warmup: float, seconds: float) -> float:
-    """Messages answered per second in one case (``bare``, ``codec`` or ``plant``)."""
+def _pinned(cpu: int | None, module: str, *args: str) -> list[str]:
+    """The command running ``python -m module args`` (on CPU ``cpu`` only, if given)."""
+    if cpu is None:
+        return [_PY, "-m", module, *args]
+    pin = ("import os, runpy, sys; os.sched_setaffinity(0, {%d}); sys.argv = sys.argv[1:]; "
+           "runpy.run_module(sys.argv[0], run_name='__main__', alter_sys=True)" % cpu)
+    return [_PY, "-c", pin, module, *args]
+
+
+def _measure(kind: str, warmup: float, seconds: float, cpu: int | None = None) -> float:
+    """Messages answered per second in one case (``bare``, ``codec`` or ``plant``; the
+    other process on CPU ``cpu`` if given)."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     if kind == "plant":
-        cmd = [_PY, "-m", "plant_sim", "--plant", "normalized", "--loop", LOOP,
-               "--mode", "lockstep", "--listen", ep, "--mv-timeout", "60"]
+        cmd = _pinned(cpu, "plant_sim", "--plant", "normalized", "--loop", LOOP,
+                      "--mode", "lockstep", "--listen", ep, "--mv-timeout", "60")
     else:
-        cmd = [_PY, "-m", "bench.plant_bench", "--pinger", ep] + (
-            ["--codec"] if kind == "codec" else [])
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        cmd = _pinned(cpu, "bench.plant_bench", "--pinger", ep,
+                      *(["--codec"] if kind == "codec" else []))
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=_ROOT)
     resp = None
     try:
         resp = _Responder(ep, "bare" if kind == "bare" else "codec", warmup, seconds)
@@ -228,14 +242,60 @@ def zenoh_rates(rounds: int = 5, seconds: float = 1.0, warmup: float = 0.3) -> l
     return rows
 
 
+def placement_rates(rounds: int = 3, seconds: float = 1.0) -> list[dict]:
+    """Bare ping-pong and plant lockstep with both processes pinned to one CPU, and
+    pinned to two different CPUs (Linux, >= 2 CPUs; else no rows).
+
+    Each placement runs in a child bench process pinned before Zenoh starts, so every
+    thread of the responder is where it says.  On a virtual machine a message that wakes
+    an idle virtual CPU costs far more than one handed to a busy one, so these figures
+    say how much of a lockstep round trip is the transport's wake-ups and how much the
+    work at both ends.
+    """
+    if not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2:
+        return []
+    a, b = sorted(os.sched_getaffinity(0))[:2]
+    rows = []
+    for label, (here, there) in (("one CPU", (a, a)), ("two CPUs", (a, b))):
+        out = subprocess.run(_pinned(here, "bench.plant_bench", "--placement-child", str(there),
+                                     "--rounds", str(rounds), "--seconds", str(seconds)),
+                             capture_output=True, text=True, cwd=_ROOT,
+                             timeout=rounds * 3 * (seconds + 25) + 30)
+        if out.returncode != 0:
+            raise RuntimeError(f"placement {label}: {out.stderr.strip()[-300:]}")
+        got = json.loads(out.stdout.splitlines()[-1])
+        bare = statistics.median(got["bare"])
+        for k, what in (("bare", "bare ping-pong"), ("codec", "ping-pong + codec"),
+                        ("plant", "plant lockstep")):
+            v = statistics.median(got[k])
+            row = {"name": f"{what}, {label}", "value": v, "unit": "steps/s", "us": 1e6 / v,
+                   "rounds": got[k], "placement": label}
+            if k != "bare":
+                row.update(baseline=bare, baseline_name=f"bare ping-pong, {label}")
+            rows.append(row)
+    return rows
+
+
+def _placement_child(cpu: int, rounds: int, seconds: float) -> None:
+    """Alternate the three cases' rounds with the other process on ``cpu``; print JSON."""
+    got = {"bare": [], "codec": [], "plant": []}
+    for _ in range(rounds):
+        for k in got:
+            got[k].append(_measure(k, 0.3, seconds, cpu))
+    print(json.dumps(got))
+
+
 def run(rounds: int = 7, seconds: float = 1.5) -> list[dict]:
-    return codec_costs() + inprocess_rates() + zenoh_rates(rounds, seconds)
+    return (codec_costs() + inprocess_rates() + zenoh_rates(rounds, seconds)
+            + placement_rates())
 
 
 def print_table(rows: list[dict]) -> None:
     print(f"{'benchmark':<42} {'rate':>10} {'per step':>10} {'best':>8} "
           f"{'vs bare (median/best)':>22}  rounds")
     for r in rows:
+        if "placement" in r:
+            continue
         if r["unit"] == "us":             # the codec row
             base = (f"  (baseline {r['baseline_name']}: {r['baseline']:.1f} us)"
                     if "baseline" in r else "")
@@ -253,6 +313,15 @@ def print_table(rows: list[dict]) -> None:
                   f"(median {r['ratio']:.0%}, best {r['ratio_best']:.0%}); plant lockstep is "
                   f"{r['ratio_codec']:.0%} of the ping-pong with the same codec work, i.e. "
                   f"the plant step and service cost the rest.")
+    placed = [r for r in rows if "placement" in r]
+    if placed:
+        print("pinned placements (the same code; a round trip is mostly virtual-CPU wake-ups "
+              "when the two processes sit on different CPUs):")
+        for r in placed:
+            vs = (f"{r['value'] / r['baseline']:.0%} of {r['baseline_name']}"
+                  if "baseline" in r else "")
+            rounds = " ".join(f"{x:.0f}" for x in r["rounds"])
+            print(f"  {r['name']:<40} {r['value']:>8.0f}/s {r['us']:>7.1f} us  {vs:<36} {rounds}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -262,9 +331,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=1.5, help="window per round, s")
     p.add_argument("--pinger", metavar="ENDPOINT", help=argparse.SUPPRESS)
     p.add_argument("--codec", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--placement-child", type=int, metavar="CPU", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.pinger:
         _pinger(args.pinger, args.codec)
+        return 0
+    if args.placement_child is not None:
+        _placement_child(args.placement_child, args.rounds, args.seconds)
         return 0
     print_table(run(args.rounds, args.seconds))
     return 0
