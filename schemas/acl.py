@@ -13,8 +13,9 @@ plant        put ``ddc/L/pv``, ``ddc/L/status/plant``; the ``ddc/L/plant/describ
              queryable and its replies; liveliness ``ddc/L/alive/plant``
 controller   put ``ddc/L/mv``, ``model``, ``event``, ``fit``, ``status/controller``;
              liveliness ``ddc/L/alive/controller``
-supervisor   put ``ddc/L/setpoint``; the ``ddc/L/supervisor/request`` queryable
-             and its replies; liveliness ``ddc/L/alive/supervisor``
+supervisor   put ``ddc/L/setpoint``, ``status/supervisor``; the
+             ``ddc/L/supervisor/request`` queryable and its replies; liveliness
+             ``ddc/L/alive/supervisor``
 recorder     liveliness ``ddc/L/alive/recorder``
 operator     query ``ddc/L/supervisor/request`` (the only way to ask for a set point)
 ===========  ==================================================================
@@ -51,7 +52,7 @@ _WRITES = {
               "liveliness_token": (lambda loop: keys.alive(loop, "plant"),)},
     "controller": {"put": (keys.mv, keys.model, keys.event, keys.fit, keys.controller_status),
                    "liveliness_token": (lambda loop: keys.alive(loop, "controller"),)},
-    "supervisor": {"put": (keys.setpoint,),
+    "supervisor": {"put": (keys.setpoint, keys.supervisor_status),
                    "declare_queryable": (keys.supervisor_request,),
                    "reply": (keys.supervisor_request,),
                    "liveliness_token": (lambda loop: keys.alive(loop, "supervisor"),)},

@@ -10,6 +10,7 @@ One loop (one plant, its controller, its supervisor) owns the subtree ``ddc/<loo
     ddc/<loop>/fit                  fit_result         controller -> anyone
     ddc/<loop>/status/controller    controller_status  controller -> anyone
     ddc/<loop>/status/plant         plant_status       plant -> anyone
+    ddc/<loop>/status/supervisor    supervisor_status  supervisor -> anyone
     ddc/<loop>/plant/describe       queryable: reply plant_description
     ddc/<loop>/supervisor/request   queryable: query setpoint_request, reply setpoint_reply
     ddc/<loop>/alive/<service>      liveliness token while <service> runs
@@ -23,7 +24,8 @@ import re
 
 __all__ = ["ROOT", "NAME_PATTERN", "SERVICES", "TOPICS", "QUERYABLES", "check_loop",
            "check_service", "pv", "mv", "setpoint", "model", "event", "fit",
-           "controller_status", "plant_status", "plant_describe", "supervisor_request",
+           "controller_status", "plant_status", "supervisor_status", "plant_describe",
+           "supervisor_request",
            "alive", "alive_all", "loop_all", "topic_of"]
 
 ROOT = "ddc"
@@ -43,6 +45,7 @@ TOPICS = {
     "fit": "fit_result",
     "status/controller": "controller_status",
     "status/plant": "plant_status",
+    "status/supervisor": "supervisor_status",
 }
 
 #: Queryables: key suffix -> (query payload kind or None, reply kind).
@@ -106,6 +109,10 @@ def controller_status(loop: str) -> str:
 
 def plant_status(loop: str) -> str:
     return _key(loop, "status/plant")
+
+
+def supervisor_status(loop: str) -> str:
+    return _key(loop, "status/supervisor")
 
 
 def plant_describe(loop: str) -> str:

@@ -93,6 +93,8 @@ def build_parser() -> Parser:
                    help="append every request to FILE (JSON Lines)")
     p.add_argument("--describe-timeout", type=_wrap(_positive), default=30.0, metavar="S",
                    help="wall s to wait for the plant's description at start (default 30)")
+    p.add_argument("--status-period", type=_wrap(_positive), default=1.0, metavar="S",
+                   help="wall s between supervisor status messages (default 1)")
     session.add_arguments(p, role="connect")
     add_site_arguments(p)
     # argparse takes "-2.5,60,..." or "-5:5" for an option unless it looks like a plain
@@ -112,14 +114,15 @@ def loop_config(args, request_log: str | None):
                             deadband=args.deadband, model=args.model,
                             schedule=args.schedule, optimizer=args.optimizer,
                             prices=args.price_schedule, resolve_period=args.resolve_period,
-                            request_log=request_log, mv_limits=args.mv_limits)
+                            request_log=request_log, mv_limits=args.mv_limits,
+                            status_period=args.status_period)
 
 
 def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else list(argv))
     if args.site:
         site, loops = site_loops(args, "supervisor", build_parser,
-                                 allow=("request_log", "describe_timeout"))
+                                 allow=("request_log", "describe_timeout", "status_period"))
         logdir = args.request_log
         cfgs = [(loop_config(ns, None if logdir is None else f"{logdir}/{ns.loop}.jsonl"),
                  ns.describe_timeout) for _, ns in loops]

@@ -9,6 +9,8 @@ Wire (``schemas.keys``)::
     in   ddc/<loop>/plant/describe      (query at start)   MV limits, units
     in   ddc/<loop>/supervisor/request  queryable          setpoint_request -> setpoint_reply
     out  ddc/<loop>/setpoint            setpoint           accepted set points only
+    out  ddc/<loop>/status/supervisor   supervisor_status  every status_period and at once
+                                                           after a decision or bad input
     out  ddc/<loop>/alive/supervisor    liveliness token   while running
 
 Plant time is the latest ``t`` seen in a PV sample or controller status, never the wall
@@ -80,6 +82,8 @@ class SupervisorConfig:
     mv_limits : (float, float) or None
         The controller's output limits, MV units, when narrower than the plant's range
         (feasibility is judged with the limits the controller plans with).
+    status_period : float
+        Wall time between supervisor status messages, s.
     """
 
     loop: str
@@ -93,6 +97,11 @@ class SupervisorConfig:
     resolve_period: float = 3600.0
     request_log: str | None = None
     mv_limits: tuple[float, float] | None = None
+    status_period: float = 1.0
+
+
+#: Message kinds the supervisor takes in (its rejected counters are by these).
+_INPUTS = ("controller_status", "model_update", "pv_sample")
 
 
 def _log(msg: str) -> None:
@@ -148,10 +157,18 @@ class SupervisorService:
         self._seq = time.time_ns() // 1_000_000
         self.counters = dict.fromkeys(("requests", "accepted", "previewed", "refused",
                                        "invalid", "published", "auto_refused"), 0)
-        self.rejected: dict[str, dict[str, int]] = {}
+        self.rejected = {k: dict.fromkeys(codec.CATEGORIES, 0) for k in _INPUTS}
         self._reject_logged: dict[tuple[str, str], float] = {}
+        self._last_reject: str | None = None
+        self._last_setpoint: dict | None = None
+        self._last_decision: dict | None = None
         self._waiting_said = False
         self._closed = False
+        self._start_wall = time.monotonic()
+        self._status_seq = 0
+        self._status_soon = True
+        self._next_status = self._start_wall
+        self._pub_status = None
         self._entities = [
             session.declare_subscriber(keys.controller_status(loop), self._on_status),
             session.declare_subscriber(keys.model(loop), self._on_model),
@@ -184,6 +201,7 @@ class SupervisorService:
         loop = self.loop
         self._req_key = keys.supervisor_request(loop)
         self._pub = self.session.declare_publisher(keys.setpoint(loop))
+        self._pub_status = self.session.declare_publisher(keys.supervisor_status(loop))
         self._queryable = self.session.declare_queryable(self._req_key, self._on_request)
         self._token = self.session.liveliness().declare_token(keys.alive(loop, "supervisor"))
         pu, mu = desc["pv_units"] or "-", desc["mv_units"] or "-"
@@ -200,8 +218,10 @@ class SupervisorService:
     def _reject(self, topic: str, e: WireError) -> None:
         now = time.monotonic()
         with self._lock:
-            by = self.rejected.setdefault(topic, {})
-            n = by[e.category] = by.get(e.category, 0) + 1
+            by = self.rejected[topic]
+            n = by[e.category] = by[e.category] + 1
+            self._last_reject = f"{topic}: {e.reason}"[:300]
+            self._status_soon = True
             last = self._reject_logged.get((topic, e.category))
             say = last is None or now - last >= _REJECT_LOG_PERIOD
             if say:
@@ -283,6 +303,8 @@ class SupervisorService:
         self._seq = min(seq + 1, _MAX_SEQ)
         self.counters["published"] += 1
         self.ctx.last_change_t = self.ctx.t
+        self._last_setpoint = {"seq": seq, "r": msg["r"], "source": msg["source"],
+                               "t": self.ctx.t}
         return seq
 
     def _account(self, d: Decision, origin: str, seq: int | None) -> None:
@@ -292,6 +314,10 @@ class SupervisorService:
             self.counters[d.status] += 1
         elif not d.ok:
             self.counters["auto_refused"] += 1
+        self._last_decision = {"origin": origin, "status": d.status, "category": d.category,
+                               "r": d.r, "reason": str(d.reason)[:1000]}
+        self._status_soon = True
+        self._wake.set()                         # the status says so at once
         who = origin + (f" {d.source!r}" if d.source and d.source != origin else "")
         rid = f" id={d.request_id}" if d.request_id else ""
         r = "?" if d.r is None else f"{d.r:g}"
@@ -353,13 +379,63 @@ class SupervisorService:
                 seq = self._publish(d, origin) if d.status == ACCEPTED else None
                 self._account(d, origin, seq)
 
+    # -- status (caller's thread) -----------------------------------------------------------
+
+    def _condition(self) -> str:
+        ctx = self.ctx
+        if self._closed:
+            return "stopped"
+        if self.desc is None or ctx.t is None or not ctx.models or ctx.rest is None:
+            return "waiting"
+        return "busy" if ctx.busy is not None else "ready"
+
+    def status(self) -> dict:
+        """The supervisor_status message now (call with the lock held)."""
+        ctx = self.ctx
+        until = None
+        if ctx.lockout > 0 and ctx.last_change_t is not None:
+            end = ctx.last_change_t + ctx.lockout
+            if ctx.t is None or ctx.t < end:
+                until = end
+        return {"loop": self.loop, "seq": self._status_seq, "t": ctx.t,
+                "wall_time": max(0.0, time.monotonic() - self._start_wall),
+                "condition": self._condition(),
+                "busy": None if ctx.busy is None else str(ctx.busy)[:200],
+                "sources": [o for o, _ in self.sources], "lockout_until": until,
+                "last_setpoint": self._last_setpoint, "last_decision": self._last_decision,
+                "counters": dict(self.counters),
+                "rejected": {k: dict(v) for k, v in self.rejected.items()},
+                "last_reject": self._last_reject}
+
+    def publish_status(self) -> None:
+        """Publish the status now (once the service has started)."""
+        if self._pub_status is None:
+            return
+        with self._lock:
+            msg = self.status()
+            self._status_seq += 1
+            self._status_soon = False
+        try:
+            self._pub_status.put(codec.encode("supervisor_status", msg))
+        except Exception as e:                   # the status is not worth stopping for
+            self._say(f"status publish failed: {type(e).__name__}: {e}")
+
+    def housekeeping(self, now: float) -> None:
+        """Publish the status if it is due (``now``: monotonic wall s)."""
+        if self._status_soon or now >= self._next_status:
+            self.publish_status()
+            self._next_status = now + self.cfg.status_period
+
     def close(self) -> None:
-        """Undeclare everything and say what happened."""
+        """Publish a last status (condition stopped), undeclare everything and say what
+        happened."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-        for ent in (self._token, self._queryable, self._pub, *self._entities):
+        self.publish_status()
+        for ent in (self._token, self._queryable, self._pub, self._pub_status,
+                    *self._entities):
             if ent is None:
                 continue
             try:
@@ -367,7 +443,7 @@ class SupervisorService:
             except Exception:                    # the session may already be closing
                 pass
         c = self.counters
-        bad = {k: sum(v.values()) for k, v in self.rejected.items()}
+        bad = {k: n for k, v in self.rejected.items() if (n := sum(v.values()))}
         self._say(f"stopped: {c['requests']} requests ({c['accepted']} accepted, "
              f"{c['previewed']} previewed, {c['refused']} refused, {c['invalid']} invalid), "
              f"{c['published']} set points published, {c['auto_refused']} schedule/optimizer "
@@ -379,16 +455,20 @@ class SupervisorService:
 def run_supervisors(services: list[SupervisorService], stop: threading.Event) -> None:
     """Run the schedules / optimizers of ``services`` (one process hosting many loops,
     sharing one wake event) until ``stop`` is set: each is polled when plant time
-    advances, at most ~50 times per wall second, and at least every 0.5 s."""
+    advances, at most ~50 times per wall second, and at least every 0.5 s; each
+    publishes its status when due (at least every status period, within ~0.5 s)."""
     wakes = {id(s._wake): s._wake for s in services}
     if len(wakes) != 1:
         raise ValueError("services run together must share one wake event")
     (wake,) = wakes.values()
+    period = min([0.5] + [s.cfg.status_period for s in services])
     while not stop.is_set():
-        wake.wait(0.5)
+        wake.wait(period)
         wake.clear()
         if stop.is_set():
             break
+        now = time.monotonic()
         for s in services:
             s.poll()
+            s.housekeeping(now)
         stop.wait(0.02)

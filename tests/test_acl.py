@@ -56,7 +56,8 @@ def test_acl_config_writes_by_identity_and_per_loop_identities():
     assert cfg["default_permission"] == "deny" and cfg["enabled"] is True
     rules = {r["id"]: r for r in cfg["rules"]}
     assert rules["plant-a/put"]["key_exprs"] == [keys.pv("a"), keys.plant_status("a")]
-    assert rules["supervisor-b/put"]["key_exprs"] == [keys.setpoint("b")]
+    assert rules["supervisor-b/put"]["key_exprs"] == [keys.setpoint("b"),
+                                                     keys.supervisor_status("b")]
     assert rules["operator/query"]["key_exprs"] == [keys.supervisor_request("a"),
                                                    keys.supervisor_request("b")]
     # Every write rule is an ingress allow, and only the supervisor may put set points.

@@ -61,6 +61,14 @@ def test_up_status_setpoint_watch_log_down(site):
             break
         time.sleep(0.5)
     assert files, "no transient file"
+    # The supervisor reports what it decided (its status, as ddc status shows it).
+    code, out, err = ddc("status", "--state", state, "--json")
+    sv = json.loads(out)["supervisor_status"]
+    assert sv["counters"]["accepted"] == 1 and sv["last_setpoint"]["r"] == 0.65, sv
+    assert sv["last_decision"]["status"] == "accepted" and sv["condition"] == "ready"
+    code, out, err = ddc("status", "--state", state)
+    assert "supervisor  ready  requests 1 (1 accepted, 0 refused" in out, out + err
+    assert "bad input   plant 0, controller 0, supervisor 0 rejected" in out, out
     rec = read_record(files[0])
     assert rec["seq"].size > 100 and (rec["seq"] == rec["seq"][0] + range(rec["seq"].size)).all()
     code, out, err = ddc("watch", "--state", state, "--once")
@@ -88,6 +96,9 @@ def test_bad_operator_input_is_rejected_and_nothing_reaches_the_controller(site)
     st = json.loads(out)
     assert st["controller_status"]["mode"] == "REGULATING"
     assert st["controller_status"]["counters"].get("setpoints_accepted", 0) == 0
+    sv = st["supervisor_status"]["counters"]      # refused there, never published
+    assert (sv["accepted"], sv["published"]) == (0, 0) and sv["refused"] >= 1, sv
+    assert st["supervisor_status"]["last_decision"]["category"] == "infeasible"
 
 
 def test_up_fails_cleanly_and_leaves_nothing(tmp_path):

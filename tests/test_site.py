@@ -154,6 +154,7 @@ def _run_site(tmp_path, text: str, names: list[str], changes: dict) -> dict:
         for r in st["loops"]:
             assert set(r["alive"]) == {"plant", "controller", "supervisor", "recorder"}, r
             assert r["controller_status"]["mode"] == "REGULATING"
+            assert r["supervisor_status"]["condition"] in ("waiting", "ready"), r
         seen["status"] = st
         for name in names:
             code, out, err = ddc("setpoint", "--state", str(state), "--loop", name,
@@ -245,6 +246,8 @@ def test_a_site_behind_the_acl_router_works_for_the_right_identities_only(tmp_pa
         st = {r["loop"]: r for r in json.loads(out)["loops"]}
         c = st["FIC01"]["controller_status"]
         assert c["counters"]["setpoints_received"] == 1 and c["sp"] == pytest.approx(0.6)
+        # The ACL lets the supervisor publish its status, and it saw one set point only.
+        assert st["FIC01"]["supervisor_status"]["counters"]["published"] == 1
     finally:
         ddc("down", "--state", str(state))
 

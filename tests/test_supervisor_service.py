@@ -71,10 +71,15 @@ class FakeLoop(Operator):
         self._status = session.declare_publisher(keys.controller_status(loop))
         self._model = session.declare_publisher(keys.model(loop))
         self._pv = session.declare_publisher(keys.pv(loop))
-        self.setpoints = []
+        self.setpoints, self.statuses = [], []
         self._sub = session.declare_subscriber(
             keys.setpoint(loop),
             lambda s: self.setpoints.append(codec.decode("setpoint", s.payload.to_bytes())))
+        # Decoded by the codec: a status that breaks its schema fails the test here.
+        self._sub_status = session.declare_subscriber(
+            keys.supervisor_status(loop),
+            lambda s: self.statuses.append(codec.decode("supervisor_status",
+                                                        s.payload.to_bytes(), loop)))
         self._seq = 0
 
     def _describe(self, query):
@@ -102,8 +107,15 @@ class FakeLoop(Operator):
         self.session.put(key, payload)
 
     def close(self):
-        for e in (self._q, self._status, self._model, self._pv, self._sub):
+        for e in (self._q, self._status, self._model, self._pv, self._sub, self._sub_status):
             e.undeclare()
+
+    def status_where(self, pred, what):
+        """The first supervisor status (newest first) for which ``pred`` holds."""
+        def hit():
+            return next((x for x in reversed(self.statuses) if pred(x)), None)
+        wait_for(lambda: hit() is not None, timeout=10, what=what)
+        return hit()
 
 
 def start(services, router, client, loop, *args, tmp_path=None):
@@ -200,6 +212,50 @@ def test_lockout_refuses_inside_the_window_then_accepts(router, services, client
     assert fake.setpoints[1]["seq"] == fake.setpoints[0]["seq"] + 1
     assert services.stop(p) == 0
     assert len(log_lines(rlog)) == fake.requests
+    fake.close()
+
+
+def test_status_reports_condition_decisions_and_bad_input(router, services, client):
+    fake = FakeLoop(client, "sv7")
+    p, _ = start(services, router, client, "sv7", "--lockout", "30", "--status-period", "0.2")
+    first = fake.status_where(lambda x: True, "a first status")
+    assert first["condition"] == "waiting" and first["sources"] == []
+    assert set(first["counters"].values()) == {0} and first["last_setpoint"] is None
+    assert all(set(v.values()) == {0} for v in first["rejected"].values())
+
+    fake.raw(keys.controller_status("sv7"), b"garbage")         # counted, reported
+    fake.raw(keys.pv("sv7"), b'{"loop": "sv7", "seq": 1, "t": 1e400, "pv": 0.5}')
+    bad = fake.status_where(lambda x: x["rejected"]["pv_sample"]["non_finite"] == 1
+                            and x["rejected"]["controller_status"]["not_json"] == 1,
+                            "the rejected payloads counted")
+    assert bad["last_reject"].startswith(("pv_sample", "controller_status"))
+    assert bad["rejected"]["model_update"] == dict.fromkeys(codec.CATEGORIES, 0)
+
+    fake.model(MODEL)
+    fake.status(10.0)
+    fake.status_where(lambda x: x["condition"] == "ready" and x["t"] == 10.0, "ready")
+    rep = fake.ask(0.6, source="alice")
+    assert rep["status"] == "accepted", rep
+    after = fake.status_where(lambda x: x["counters"]["accepted"] == 1, "the decision")
+    assert after["last_setpoint"] == {"seq": rep["seq"], "r": 0.6, "source": "alice",
+                                      "t": 10.0}
+    assert after["last_decision"]["status"] == "accepted"
+    assert after["last_decision"]["origin"] == "operator"
+    assert after["lockout_until"] == 40.0
+    assert (after["counters"]["requests"], after["counters"]["published"]) == (1, 1)
+
+    assert fake.ask(0.55)["category"] == "lockout"
+    refused = fake.status_where(lambda x: x["counters"]["refused"] == 1, "the refusal")
+    assert refused["last_decision"]["category"] == "lockout"
+    fake.status(12.0, mode="STEP_TEST")
+    busy = fake.status_where(lambda x: x["condition"] == "busy", "busy")
+    assert "step test" in busy["busy"]
+    seqs = [x["seq"] for x in fake.statuses]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+
+    assert services.stop(p) == 0
+    last = fake.status_where(lambda x: x["condition"] == "stopped", "the last status")
+    assert last["counters"]["accepted"] == 1
     fake.close()
 
 

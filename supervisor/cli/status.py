@@ -2,9 +2,9 @@
 mode, condition and model.
 
 ``--json``: for a site of one loop (or with ``--loop``) one object ``{loop, plant,
-endpoint, alive, controller_status, plant_status, processes}``; for a site of several
-loops ``{site, endpoint, processes, loops: [{loop, plant, alive, controller_status,
-plant_status}, ...]}``.  Exit 0 when every process runs and every service of every loop
+endpoint, alive, controller_status, plant_status, supervisor_status, processes}``; for a
+site of several loops ``{site, endpoint, processes, loops: [{loop, plant, alive,
+controller_status, plant_status, supervisor_status}, ...]}``.  Exit 0 when every process runs and every service of every loop
 shown is alive, else 1.
 """
 from __future__ import annotations
@@ -17,7 +17,11 @@ from .common import fmt, print_json
 from .sitecmd import add_state_arg, alive_by_loop, connect, loops_of, pick_loop, site_info, site_of
 
 SERVICES = ("plant", "controller", "supervisor", "recorder")
-KINDS = {"controller_status": keys.controller_status, "plant_status": keys.plant_status}
+KINDS = {"controller_status": keys.controller_status, "plant_status": keys.plant_status,
+         "supervisor_status": keys.supervisor_status}
+#: Who reports rejected wire input, by status kind (the "bad input" figures).
+_REPORTERS = (("plant", "plant_status"), ("controller", "controller_status"),
+              ("supervisor", "supervisor_status"))
 
 
 def add_parser(sub) -> None:
@@ -30,8 +34,8 @@ def add_parser(sub) -> None:
 
 
 def latest_status(session, loops: list[str], wait: float) -> dict[str, dict]:
-    """``{loop: {kind: message}}``: the first controller_status and plant_status of each
-    loop seen within ``wait`` s (returns as soon as every loop has both)."""
+    """``{loop: {kind: message}}``: the first status of each kind of :data:`KINDS` of
+    each loop seen within ``wait`` s (returns as soon as every loop has all of them)."""
     got: dict[str, dict] = {lp: {} for lp in loops}
     lock, done = threading.Lock(), threading.Event()
     complete = [0]
@@ -106,6 +110,18 @@ def run(args) -> int:
     return 0 if ok else 1
 
 
+def _count(x) -> int:
+    """Total of the counters in a ``rejected`` object (flat or by message kind)."""
+    return sum(_count(v) for v in x.values()) if isinstance(x, dict) else int(x)
+
+
+def bad_input(r: dict) -> dict[str, int]:
+    """Rejected wire payloads so far by the service that rejected them (services whose
+    status was seen)."""
+    return {who: _count(r[kind].get("rejected") or {})
+            for who, kind in _REPORTERS if r.get(kind)}
+
+
 def _one(r: dict, want: set[str], wait: float) -> None:
     print(f"loop {r['loop']} ({r['plant']}): alive {', '.join(r['alive']) or 'nothing'}"
           + (f"; missing {', '.join(sorted(want - set(r['alive'])))}"
@@ -121,23 +137,40 @@ def _one(r: dict, want: set[str], wait: float) -> None:
         if model:
             print(f"model       Kp {fmt(model.get('Kp'))}  T {fmt(model.get('T'), 's')}  "
                   f"b {fmt(model.get('b'))}  d {fmt(model.get('d'))}")
-    if not c and not p:
+    s = r.get("supervisor_status")
+    if s:
+        n, last = s["counters"], s.get("last_setpoint")
+        busy = f" ({s['busy']})" if s.get("busy") else ""
+        print(f"supervisor  {s['condition']}{busy}  requests {n['requests']} ({n['accepted']} "
+              f"accepted, {n['refused']} refused, {n['invalid']} invalid)  set points "
+              f"{n['published']}" + (f", last {fmt(last['r'])} from {last['source']}"
+                                     if last else ""))
+    bad = bad_input(r)
+    if bad:
+        last = [x.get("last_reject") for x in (p, c, s) if x and x.get("last_reject")]
+        print("bad input   " + ", ".join(f"{who} {n}" for who, n in bad.items())
+              + (f" rejected (latest: {last[-1][:120]})" if any(bad.values()) and last
+                 else " rejected"))
+    if not c and not p and not s:
         print(f"no status messages within {wait:g} s")
 
 
 def _table(rows: list[dict], want: set[str], wait: float) -> None:
     order = [s for s in SERVICES if s in want]
     print(f"{'loop':<14} {'plant':<13} {'alive':<6} {'cond':<8} {'mode':<11} "
-          f"{'SP':>10} {'PV':>10} {'MV':>10} {'t, s':>10}  model Kp, T")
+          f"{'SP':>10} {'PV':>10} {'MV':>10} {'t, s':>10} {'bad':>5}  model Kp, T")
     for r in rows:
         alive = "".join(s[0].upper() if s in r["alive"] else "-" for s in order)
         c, p = r.get("controller_status") or {}, r.get("plant_status") or {}
         m = (c.get("models") or {}).get("up") or {}
         cond = c.get("condition") or ("?" if not p else p.get("condition", "?"))
         model = f"{fmt(m.get('Kp'))}, {fmt(m.get('T'))}" if m else "-"
+        bad = bad_input(r)
+        bad = str(sum(bad.values())) if bad else "-"
         print(f"{r['loop']:<14} {str(r['plant']):<13} {alive:<6} {cond:<8} "
               f"{str(c.get('mode', '-')):<11} {fmt(c.get('sp')):>10} {fmt(c.get('pv', p.get('pv'))):>10} "
-              f"{fmt(c.get('mv', p.get('mv'))):>10} {fmt(p.get('t', c.get('t'))):>10}  {model}")
+              f"{fmt(c.get('mv', p.get('mv'))):>10} {fmt(p.get('t', c.get('t'))):>10} "
+              f"{bad:>5}  {model}")
     silent = [r["loop"] for r in rows if not r.get("controller_status")]
     if silent:
         print(f"no controller status within {wait:g} s from: {', '.join(silent[:10])}"
