@@ -4,12 +4,13 @@
         [--optimizer reactor [--price-schedule T:VALUE:COST,...] [--resolve-period S]]
         [--pv-range LO:HI] [--deadband X] [--lockout S] [--model KP,T,B,D[,A]]
         [--request-log FILE] [--describe-timeout S] [--listen ...] [--connect ...]
-        [--zmode peer|client] [--mv-limits LO:HI]
-    python -m supervisor --site FILE [--group NAME | --loops A,B] [zenoh options]
+        [--zmode peer|client] [--mv-limits LO:HI] [--status-period S]
+    python -m supervisor --site FILE [--group NAME | --loops A,B] [--status-period S]
+        [zenoh options]
 
 ``--site`` supervises several loops of a site file (:mod:`schemas.sitefile`) in this one
 process, on one Zenoh session (request logs: ``--request-log`` is then a directory,
-one ``<loop>.jsonl`` file per loop).
+one ``<loop>.jsonl`` file per loop; ``--status-period`` applies to every loop).
 
 Times (schedule, lock-out, re-solve period) are plant simulated seconds.  Values may
 start with a minus sign (``--pv-range -5:5``, ``--model -2.5,60,0.3,0.1``).  Exit codes: 0 stopped (SIGTERM

@@ -26,6 +26,7 @@ re-solve never delays a reply.
 """
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -45,6 +46,8 @@ __all__ = ["SupervisorConfig", "SupervisorService", "run_supervisors", "Describe
 
 _MAX_SEQ = 2**53 - 1
 _REJECT_LOG_PERIOD = 5.0     # wall s between log lines about one kind of bad wire input
+_STATUS_GAP = 0.1            # wall s: fewest between two statuses sent early (a flood of
+                             # bad input must not become a flood of statuses)
 
 
 
@@ -168,6 +171,8 @@ class SupervisorService:
         self._status_seq = 0
         self._status_soon = True
         self._next_status = self._start_wall
+        self._last_status_wall = -math.inf
+        self._said_condition: str | None = None
         self._pub_status = None
         self._entities = [
             session.declare_subscriber(keys.controller_status(loop), self._on_status),
@@ -226,6 +231,7 @@ class SupervisorService:
             say = last is None or now - last >= _REJECT_LOG_PERIOD
             if say:
                 self._reject_logged[(topic, e.category)] = now
+        self._wake.set()                         # the status says so at once
         if say:
             self._say(f"rejected {topic} message ({e.category}, {n} so far): {e.reason[:300]}")
 
@@ -395,11 +401,12 @@ class SupervisorService:
         until = None
         if ctx.lockout > 0 and ctx.last_change_t is not None:
             end = ctx.last_change_t + ctx.lockout
-            if ctx.t is None or ctx.t < end:
+            if (ctx.t is None or ctx.t < end) and math.isfinite(end):
                 until = end
+        self._said_condition = condition = self._condition()
         return {"loop": self.loop, "seq": self._status_seq, "t": ctx.t,
                 "wall_time": max(0.0, time.monotonic() - self._start_wall),
-                "condition": self._condition(),
+                "condition": condition,
                 "busy": None if ctx.busy is None else str(ctx.busy)[:200],
                 "sources": [o for o, _ in self.sources], "lockout_until": until,
                 "last_setpoint": self._last_setpoint, "last_decision": self._last_decision,
@@ -421,9 +428,15 @@ class SupervisorService:
             self._say(f"status publish failed: {type(e).__name__}: {e}")
 
     def housekeeping(self, now: float) -> None:
-        """Publish the status if it is due (``now``: monotonic wall s)."""
-        if self._status_soon or now >= self._next_status:
+        """Publish the status if it is due (``now``: monotonic wall s): every status
+        period, and early (at most every 0.1 s) after a decision, rejected input or a
+        change of condition."""
+        with self._lock:
+            soon = self._status_soon or self._condition() != self._said_condition
+        if ((soon and now - self._last_status_wall >= _STATUS_GAP)
+                or now >= self._next_status):
             self.publish_status()
+            self._last_status_wall = now
             self._next_status = now + self.cfg.status_period
 
     def close(self) -> None:
@@ -433,15 +446,18 @@ class SupervisorService:
             if self._closed:
                 return
             self._closed = True
-        self.publish_status()
-        for ent in (self._token, self._queryable, self._pub, self._pub_status,
-                    *self._entities):
-            if ent is None:
-                continue
-            try:
-                ent.undeclare()
-            except Exception:                    # the session may already be closing
-                pass
+        # Inputs first, so that nothing is decided after the last status says what was.
+        def undeclare(*entities):
+            for ent in entities:
+                if ent is not None:
+                    try:
+                        ent.undeclare()
+                    except Exception:            # the session may already be closing
+                        pass
+        undeclare(self._queryable, *self._entities)
+        self.publish_status()                    # under the lock: after any decision
+        undeclare(self._pub_status, self._token, self._pub)
+        self._pub_status = None
         c = self.counters
         bad = {k: n for k, v in self.rejected.items() if (n := sum(v.values()))}
         self._say(f"stopped: {c['requests']} requests ({c['accepted']} accepted, "

@@ -217,7 +217,9 @@ def test_lockout_refuses_inside_the_window_then_accepts(router, services, client
 
 def test_status_reports_condition_decisions_and_bad_input(router, services, client):
     fake = FakeLoop(client, "sv7")
-    p, _ = start(services, router, client, "sv7", "--lockout", "30", "--status-period", "0.2")
+    # A status period far longer than the test: every status below is one sent at once,
+    # after bad input, a change of condition or a decision.
+    p, _ = start(services, router, client, "sv7", "--lockout", "30", "--status-period", "600")
     first = fake.status_where(lambda x: True, "a first status")
     assert first["condition"] == "waiting" and first["sources"] == []
     assert set(first["counters"].values()) == {0} and first["last_setpoint"] is None

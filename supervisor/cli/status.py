@@ -115,10 +115,10 @@ def _count(x) -> int:
     return sum(_count(v) for v in x.values()) if isinstance(x, dict) else int(x)
 
 
-def bad_input(r: dict) -> dict[str, int]:
+def bad_input(r: dict) -> dict[str, int | None]:
     """Rejected wire payloads so far by the service that rejected them (services whose
-    status was seen)."""
-    return {who: _count(r[kind].get("rejected") or {})
+    status was seen; None when a status does not carry its counters)."""
+    return {who: None if r[kind].get("rejected") is None else _count(r[kind]["rejected"])
             for who, kind in _REPORTERS if r.get(kind)}
 
 
@@ -147,10 +147,12 @@ def _one(r: dict, want: set[str], wait: float) -> None:
                                      if last else ""))
     bad = bad_input(r)
     if bad:
-        last = [x.get("last_reject") for x in (p, c, s) if x and x.get("last_reject")]
-        print("bad input   " + ", ".join(f"{who} {n}" for who, n in bad.items())
-              + (f" rejected (latest: {last[-1][:120]})" if any(bad.values()) and last
-                 else " rejected"))
+        print("bad input   " + ", ".join(f"{who} {'?' if n is None else n}"
+                                         for who, n in bad.items()) + " rejected")
+        for who, kind in _REPORTERS:             # each service's own latest reason
+            why = (r.get(kind) or {}).get("last_reject")
+            if bad.get(who) and why:
+                print(f"            {who}: {why[:120]}")
     if not c and not p and not s:
         print(f"no status messages within {wait:g} s")
 
@@ -166,7 +168,7 @@ def _table(rows: list[dict], want: set[str], wait: float) -> None:
         cond = c.get("condition") or ("?" if not p else p.get("condition", "?"))
         model = f"{fmt(m.get('Kp'))}, {fmt(m.get('T'))}" if m else "-"
         bad = bad_input(r)
-        bad = str(sum(bad.values())) if bad else "-"
+        bad = ("?" if None in bad.values() else str(sum(bad.values()))) if bad else "-"
         print(f"{r['loop']:<14} {str(r['plant']):<13} {alive:<6} {cond:<8} "
               f"{str(c.get('mode', '-')):<11} {fmt(c.get('sp')):>10} {fmt(c.get('pv', p.get('pv'))):>10} "
               f"{fmt(c.get('mv', p.get('mv'))):>10} {fmt(p.get('t', c.get('t'))):>10} "
