@@ -2,7 +2,8 @@
 
     python -m controller --loop NAME (--model KP,T,B,D[,A] | --model-file FILE.json |
         --identify) [--per-direction] [--runs DIR] [--pv-timeout S] [--failsafe MV]
-        [--step-size FRAC] [--mv-limits LO:HI] [--tuning robust|tight|TAU_C]
+        [--step-size FRAC] [--step-direction mid|up|down] [--step-return optimal|step]
+        [--mv-limits LO:HI] [--tuning robust|tight|TAU_C]
         [--describe-timeout S] [--listen ..] [--connect ..] [--zmode ..]
     python -m controller --site FILE [--group NAME | --loops A,B] [zenoh options]
 
@@ -110,6 +111,10 @@ def build_parser() -> Parser:
                    help="--identify: MV step as a fraction of the MV span (default 0.1)")
     p.add_argument("--step-direction", choices=("mid", "up", "down"), default="mid",
                    help="--identify: step the MV towards mid-range (default), up or down")
+    p.add_argument("--step-return", choices=("optimal", "step"), default="optimal",
+                   help="--identify: back to the pre-test PV by a minimum-time change "
+                        "(default) or by stepping the MV back (identifies the other "
+                        "direction too; safer on a strongly nonlinear plant)")
     p.add_argument("--rel-rms-limit", type=fraction, metavar="FRAC",
                    help="refits: largest residual RMS as a fraction of the excursion "
                         "(default 0.02; 0.05 suits a nonlinear plant such as the reactor)")
@@ -213,6 +218,7 @@ def _config(args, models, plant: dict, zsettings):
                         per_direction=args.per_direction, runs=Path(args.runs),
                         pv_timeout=args.pv_timeout, failsafe=args.failsafe,
                         step_size=args.step_size, step_direction=args.step_direction,
+                        step_return=args.step_return,
                         rel_rms_limit=args.rel_rms_limit, mv_limits=args.mv_limits,
                         tau_c=args.tuning)
     what = ("identifying the model by a step test" if args.identify else

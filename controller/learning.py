@@ -22,17 +22,20 @@ STEP_MIN, STEP_MAX = 200, 20000
 class Learning:
     """Step test, refits and model updates (see the module docstring)."""
 
-    def _start_step_test(self) -> None:
+    def _start_step_test(self, dm: float | None = None) -> None:
         """Step the MV by ``step_size`` of its span from rest: towards mid-range, or up
-        or down as ``step_direction`` says (a nonlinear plant's model depends on it)."""
+        or down as ``step_direction`` says (a nonlinear plant's model depends on it).
+        ``dm`` (MV units) given: the step back of ``step_return = "step"``."""
         ctl = self.ctl
-        span = self.mv_max - self.mv_min
-        mid = 0.5 * (self.mv_max + self.mv_min)
-        sign = {"up": 1.0, "down": -1.0}.get(self.cfg.step_direction,
-                                             1.0 if ctl.mv <= mid else -1.0)
-        dm = sign * self.cfg.step_size * span
+        back = dm is not None
+        if not back:
+            span = self.mv_max - self.mv_min
+            mid = 0.5 * (self.mv_max + self.mv_min)
+            sign = {"up": 1.0, "down": -1.0}.get(self.cfg.step_direction,
+                                                 1.0 if ctl.mv <= mid else -1.0)
+            dm = sign * self.cfg.step_size * span
         ctl.start_step_test(dm, STEP_MAX * self.dt, STEP_MIN * self.dt)
-        self._ident = "step"
+        self._ident = "step_back" if back else "step"
         self._open_log(ctl.pv, None)
         self._emit({"kind": "step_test_started", "t": ctl.t, "dm": dm, "m0": ctl.mv,
                     "c0": ctl.pv})
@@ -49,8 +52,8 @@ class Learning:
                 self.ctl.set_manual(ev["m0"])
             return
         if ev["kind"] == "step_test_done":
-            self._ident = "fitting"
-            self._worker.submit(lambda: self._identify_job(ev, msg["seq"], lg))
+            self._ident = state = "fitting_back" if self._ident == "step_back" else "fitting"
+            self._worker.submit(lambda: self._identify_job(ev, msg["seq"], lg, state))
             return
         tr = ev["transient"]
         self._worker.submit(lambda: self._refit_job(tr, msg["seq"], lg))
@@ -77,15 +80,19 @@ class Learning:
                              r0=tr.r0, r=tr.r, m0=tr.m_ref, model0=tr.model,
                              revised=revised)
 
-    def _identify_job(self, ev: dict, event_seq: int, lg: TransientLog) -> None:
-        """Identify the model from the step test's file; then back to the pre-test PV."""
+    def _identify_job(self, ev: dict, event_seq: int, lg: TransientLog, state: str) -> None:
+        """Identify the model from the step test's file; then back to the pre-test PV
+        (``state``: ``fitting`` for the first step, ``fitting_back`` for the step back)."""
         model, fit, why, _ = adapt.identify_file(lg.path, ev["c0"], self.mv_max,
                                                  self.mv_min, self.loop,
                                                  self.cfg.rel_rms_limit)
         with self._lock:
             self.counters["identifications"] += 1
-            if self._ident != "fitting":         # the plant restarted meanwhile
+            if self._ident != state:             # the plant restarted meanwhile
                 lg.close()
+                return
+            if state == "fitting_back":
+                self._step_back_done(ev, model, fit, why, event_seq, lg)
                 return
             if model is not None:
                 self.ctl.set_model(model)
@@ -97,10 +104,40 @@ class Learning:
                 why += f"; holding the pre-test MV {ev['m0']:.6g} in MANUAL"
             self._finish_fit(fit, lg, "identify", model is not None, why, event_seq,
                              model, "both", m0=ev["m0"], r0=ev["c0"])
-            if model is not None:                # back to the pre-test PV, time-optimally
-                res = self.ctl.request_setpoint(ev["c0"])
-                self._say(f"returning to the pre-test PV {ev['c0']:.6g}: {res.status}")
-                self._handle_events(self.ctl.pop_events())
+            if model is None:
+                return
+            if self.cfg.step_return == "step":   # back by the reverse step, open loop
+                self._ident_c0 = ev["c0"]
+                self._say(f"stepping the MV back to {ev['m0']:.6g} (identifies the other "
+                          f"direction; the PV returns to {ev['c0']:.6g} without a "
+                          f"minimum-time move on a one-direction model)")
+                self._start_step_test(-ev["dm"])
+                return
+            res = self.ctl.request_setpoint(ev["c0"])    # back time-optimally
+            self._say(f"returning to the pre-test PV {ev['c0']:.6g}: {res.status}")
+            self._handle_events(self.ctl.pop_events())
+
+    def _step_back_done(self, ev, model, fit, why, event_seq, lg) -> None:
+        """The step back has been fitted (lock held): with ``per_direction`` its model is
+        adopted for the direction it moved the PV; then regulate at the pre-test PV."""
+        direction = None
+        if model is not None:
+            direction = "up" if model.Kp * ev["dm"] > 0 else "down"
+        adopt = model is not None and self.cfg.per_direction
+        if adopt:
+            self.ctl.set_model(model, direction)
+            self.ctl.retune_pid()
+        elif model is not None:
+            why += "; not adopted: one model for both directions (no --per-direction)"
+        else:
+            why += "; the first step's model stays for both directions"
+        self._finish_fit(fit, lg, "identify", adopt, why, event_seq, model,
+                         direction or "both", m0=ev["m0"], r0=ev["c0"])
+        self._ident = None
+        c0 = self._ident_c0
+        self.ctl.set_auto(c0)                    # bumpless: the PID takes the rest
+        self._say(f"identified; regulating at the pre-test PV {c0:.6g}")
+        self._handle_events(self.ctl.pop_events())
 
     def _finish_fit(self, fit: dict, lg, source, adopt, why, event_seq, model, applies_to,
                     **kw) -> None:

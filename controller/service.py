@@ -73,6 +73,11 @@ class ServiceConfig:
     ``models`` is ``{"up": SOPDT, "down": SOPDT}``, or None with ``identify``.
     ``step_size`` is the step test's MV step as a fraction of the MV span and
     ``step_direction`` its sign (``mid``: towards mid-range, ``up``, ``down``).
+    ``step_return`` is how the PV goes back after the step test: ``optimal`` (a
+    minimum-time change planned with the model just identified, itself refitted) or
+    ``step`` (the MV stepped back open loop and held until settled: a second step test
+    that identifies the other direction, for a plant whose dynamics differ by direction
+    so much that a minimum-time move on one direction's model could overshoot badly).
     ``rel_rms_limit`` relaxes the refit's poor-fit test for a nonlinear plant (None:
     the refit's default; see :data:`controller.refit.NONLINEAR_REL_RMS_LIMIT`).
     ``mv_limits`` are the controller's output limits ``(lo, hi)``, MV units, inside the
@@ -90,6 +95,7 @@ class ServiceConfig:
     failsafe: float | None = None
     step_size: float = 0.1
     step_direction: str = "mid"
+    step_return: str = "optimal"
     rel_rms_limit: float | None = None
     mv_limits: tuple[float, float] | None = None
     tau_c: float | str = DEFAULT_TAU_C
@@ -137,6 +143,7 @@ class ControllerService(Learning):
         self.last_reject: str | None = None
         # --identify: "preroll" -> "step" -> "fitting" -> None (done) or "failed".
         self._ident = "preroll" if cfg.identify else None
+        self._ident_c0: float | None = None   # PV before the step test (step_return "step")
         placeholder = SOPDT(1.0, PREROLL * self.dt)   # only until identified
         self.ctl = self._new_controller(
             cfg.models or {"up": placeholder, "down": placeholder}, self._plant_mv)
@@ -436,7 +443,8 @@ class ControllerService(Learning):
                  "mv_max": self.mv_max, **self.units, "last_fit": self.last_fit,
                  "log_file": None if self._log is None else str(self._log.path)}
         msg = wire.status_message(ctl.status(), condition=self.condition,
-                                  identifying=self._ident in ("preroll", "step", "fitting"),
+                                  identifying=self._ident in ("preroll", "step", "fitting",
+                                                              "step_back", "fitting_back"),
                                   models_known=self._ident is None, extra=extra)
         self._status_seq += 1
         self._send("controller_status", "status", msg, self._status_seq, [self._log])

@@ -404,6 +404,34 @@ def test_identify_by_step_test_then_return_to_the_pre_test_pv(router, services, 
     assert services.stop(ctl) == 0 and not bus.errors
 
 
+def test_identify_with_step_return_step_identifies_both_directions_open_loop(
+        router, services, client, tmp_path):
+    """``--step-return step``: the MV is stepped back and held (no minimum-time move on a
+    one-direction model); the step back identifies the other direction."""
+    loop = "Lf"
+    bus = Bus(client, loop)
+    start_plant(services, router, loop)
+    ctl = start_controller(services, router, loop, tmp_path, "--identify", "--step-return",
+                           "step", "--per-direction")
+    first, back = bus.wait_n("model_update", 2, timeout=60)[:2]
+    assert (first["source"], first["direction"]) == ("identify", "both")
+    assert (back["source"], back["direction"]) == ("identify", "down")   # MV back: PV down
+    for u in (first, back):
+        m = SOPDT.from_dict(u["model"])
+        assert (m.Kp, m.T, m.b, m.d) == pytest.approx((1.0, 20.0, 0.5, 0.1), rel=0.05)
+    s1, s2 = bus.events("step_test_done")
+    assert s1["dm"] == pytest.approx(0.1) and s2["dm"] == pytest.approx(-0.1)
+    assert s2["m0"] == pytest.approx(s1["m0"] + 0.1) and s1["settled"] and s2["settled"]
+    st = bus.wait_status(lambda s: s["mode"] == "REGULATING" and not s.get("identifying"))
+    assert st["sp"] == pytest.approx(s1["c0"])              # regulating at the pre-test PV
+    for d, u in (("up", first), ("down", back)):              # each direction its own
+        assert SOPDT.from_dict(st["models"][d]) == SOPDT.from_dict(u["model"]).normalized()
+    assert not bus.events("transient_started")               # no bang-bang on the way back
+    modes = {c["mode"] for c in bus.get("mv_command") if "mode" in c}
+    assert "BANG1" not in modes and {"STEP_TEST", "REGULATING"} <= modes
+    assert services.stop(ctl) == 0 and not bus.errors
+
+
 # -- (f) the command line -----------------------------------------------------------------
 
 def _run(*args, timeout=20):

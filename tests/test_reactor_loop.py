@@ -158,3 +158,18 @@ def test_robust_tuning_rule_and_refit_limit_option():
     strict = refit(t, m, c, rel_rms_limit=1e-4)
     assert not strict.accepted and "0.01% of excursion" in strict.reason, strict.reason
     assert refit(t, m, c).reason.startswith("fit accepted")                # 2 %: fine here
+
+
+def test_a_model_identified_in_the_direction_of_the_change_overshoots_less():
+    """Why ``--step-return step`` with ``--per-direction``: a step test that cooled the
+    reactor gives a model too slow for heating, and the first increase planned with it
+    overshoots about twice as far as one planned with the model of a heating step."""
+    over = {}
+    for sign in (-1, 1):                          # coolant down (heats), coolant up (cools)
+        model, _ = identify_by_step_test(make_plant("reactor"), LOW, HIGH, DT, 3000.0,
+                                         size=0.05, direction=sign,
+                                         rel_rms_limit=NONLINEAR_REL_RMS_LIMIT)
+        (row,) = run_campaign(make_plant("reactor"), [HIGH], model, DT, per_direction=True,
+                              rel_rms_limit=NONLINEAR_REL_RMS_LIMIT)
+        over[sign] = row.figures["overshoot_pct"]
+    assert over[-1] < 0.7 * over[1], over
