@@ -113,8 +113,9 @@ def build_parser() -> Parser:
                    help="--identify: step the MV towards mid-range (default), up or down")
     p.add_argument("--step-return", choices=("optimal", "step"), default="optimal",
                    help="--identify: back to the pre-test PV by a minimum-time change "
-                        "(default) or by stepping the MV back (identifies the other "
-                        "direction too; safer on a strongly nonlinear plant)")
+                        "(default) or by stepping the MV back: a second step test, whose "
+                        "model is adopted for its direction with --per-direction (safer "
+                        "on a strongly nonlinear plant)")
     p.add_argument("--rel-rms-limit", type=fraction, metavar="FRAC",
                    help="refits: largest residual RMS as a fraction of the excursion "
                         "(default 0.02; 0.05 suits a nonlinear plant such as the reactor)")

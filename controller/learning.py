@@ -47,13 +47,16 @@ class Learning:
         file ``lg`` has just been flushed."""
         if lg.error:                             # nothing trustworthy to read back
             self._say(f"no fit: {lg.error}")
-            if ev["kind"] == "step_test_done":
+            if ev["kind"] == "step_test_done" and self._ident == "step_back":
+                self._regulate_after_identification("the step back's file failed")
+            elif ev["kind"] == "step_test_done":
                 self._ident = "failed"
                 self.ctl.set_manual(ev["m0"])
             return
         if ev["kind"] == "step_test_done":
             self._ident = state = "fitting_back" if self._ident == "step_back" else "fitting"
-            self._worker.submit(lambda: self._identify_job(ev, msg["seq"], lg, state))
+            gen = self._ident_gen
+            self._worker.submit(lambda: self._identify_job(ev, msg["seq"], lg, state, gen))
             return
         tr = ev["transient"]
         self._worker.submit(lambda: self._refit_job(tr, msg["seq"], lg))
@@ -80,15 +83,19 @@ class Learning:
                              r0=tr.r0, r=tr.r, m0=tr.m_ref, model0=tr.model,
                              revised=revised)
 
-    def _identify_job(self, ev: dict, event_seq: int, lg: TransientLog, state: str) -> None:
+    def _identify_job(self, ev: dict, event_seq: int, lg: TransientLog, state: str,
+                      gen: int) -> None:
         """Identify the model from the step test's file; then back to the pre-test PV
-        (``state``: ``fitting`` for the first step, ``fitting_back`` for the step back)."""
-        model, fit, why, _ = adapt.identify_file(lg.path, ev["c0"], self.mv_max,
+        (``state``: ``fitting`` for the first step, ``fitting_back`` for the step back;
+        ``gen``: the identification it belongs to)."""
+        back = state == "fitting_back"
+        c_back = self._ident_c0 if back else ev["c0"]   # where the loop is to end up
+        model, fit, why, _ = adapt.identify_file(lg.path, c_back, self.mv_max,
                                                  self.mv_min, self.loop,
                                                  self.cfg.rel_rms_limit)
         with self._lock:
             self.counters["identifications"] += 1
-            if self._ident != state:             # the plant restarted meanwhile
+            if self._ident != state or self._ident_gen != gen:   # started over meanwhile
                 lg.close()
                 return
             if state == "fitting_back":
@@ -98,13 +105,14 @@ class Learning:
                 self.ctl.set_model(model)
                 self.ctl.retune_pid()
                 self._ident = None
+                self._ident_first = model
             else:
                 self._ident = "failed"
                 self.ctl.set_manual(ev["m0"])
                 why += f"; holding the pre-test MV {ev['m0']:.6g} in MANUAL"
             self._finish_fit(fit, lg, "identify", model is not None, why, event_seq,
                              model, "both", m0=ev["m0"], r0=ev["c0"])
-            if model is None:
+            if model is None or self._closing:
                 return
             if self.cfg.step_return == "step":   # back by the reverse step, open loop
                 self._ident_c0 = ev["c0"]
@@ -119,25 +127,52 @@ class Learning:
 
     def _step_back_done(self, ev, model, fit, why, event_seq, lg) -> None:
         """The step back has been fitted (lock held): with ``per_direction`` its model is
-        adopted for the direction it moved the PV; then regulate at the pre-test PV."""
-        direction = None
-        if model is not None:
-            direction = "up" if model.Kp * ev["dm"] > 0 else "down"
-        adopt = model is not None and self.cfg.per_direction
-        if adopt:
+        adopted for the direction the PV moved (measured, not the fit's gain sign),
+        provided its gain has the first step's sign; then regulate at the pre-test PV."""
+        rec_c = ev["record"][2]
+        direction = "up" if rec_c.size and rec_c[-1] > ev["c0"] else "down"
+        first = self._ident_first
+        adopt = False
+        if model is None:
+            why += "; the first step's model stays for both directions"
+        elif not self.cfg.per_direction:
+            why = f"not adopted: one model for both directions (no --per-direction); {why}"
+        elif first is not None and (model.Kp > 0) != (first.Kp > 0):
+            why = (f"not adopted: its gain {model.Kp:.4g} has not the sign of the first "
+                   f"step's {first.Kp:.4g}; {why}")
+        else:
+            adopt = True
             self.ctl.set_model(model, direction)
             self.ctl.retune_pid()
-        elif model is not None:
-            why += "; not adopted: one model for both directions (no --per-direction)"
-        else:
-            why += "; the first step's model stays for both directions"
         self._finish_fit(fit, lg, "identify", adopt, why, event_seq, model,
-                         direction or "both", m0=ev["m0"], r0=ev["c0"])
+                         direction if adopt else "both", m0=ev["m0"], r0=ev["c0"])
+        self._regulate_after_identification("identified")
+
+    def _regulate_after_identification(self, why: str) -> None:
+        """End a step-return identification (lock held): REGULATING at the pre-test PV,
+        bumpless (the PID takes what the step back left)."""
         self._ident = None
         c0 = self._ident_c0
-        self.ctl.set_auto(c0)                    # bumpless: the PID takes the rest
-        self._say(f"identified; regulating at the pre-test PV {c0:.6g}")
+        self.ctl.set_auto(c0)
+        self._say(f"{why}; regulating at the pre-test PV {c0:.6g}")
         self._handle_events(self.ctl.pop_events())
+
+    def _end_identification_on_failsafe(self) -> None:
+        """The watchdog put the loop in MANUAL at its fail-safe MV (lock held): a step
+        test cannot go on from there.  With a model already identified (the step back)
+        it is kept and the loop waits for a set point like any loop after a trip;
+        without one, identification starts over when samples come back."""
+        if self._ident not in ("step", "fitting", "step_back", "fitting_back"):
+            return
+        self._ident_gen += 1                     # a fit still running is dropped
+        if self._ident in ("step_back", "fitting_back"):
+            self._ident = None
+            self._say("identification ended by the fail-safe: the first step's model stays")
+        else:
+            self._ident = "preroll"
+            self._preroll.clear()
+            self._say("identification interrupted by the fail-safe: it starts over when "
+                      "samples return")
 
     def _finish_fit(self, fit: dict, lg, source, adopt, why, event_seq, model, applies_to,
                     **kw) -> None:

@@ -141,9 +141,14 @@ class ControllerService(Learning):
         self.rejected = {k: dict.fromkeys(codec.CATEGORIES, 0)
                          for k in ("pv_sample", "setpoint")}
         self.last_reject: str | None = None
-        # --identify: "preroll" -> "step" -> "fitting" -> None (done) or "failed".
+        # --identify: "preroll" -> "step" -> "fitting" [-> "step_back" -> "fitting_back"
+        # with step_return "step"] -> None (done) or "failed".  A fit finishing after the
+        # identification started over (plant restart, fail-safe) is dropped: _ident_gen.
         self._ident = "preroll" if cfg.identify else None
+        self._ident_gen = 0
         self._ident_c0: float | None = None   # PV before the step test (step_return "step")
+        self._ident_first = None              # the first step's model (step_return "step")
+        self._closing = False
         placeholder = SOPDT(1.0, PREROLL * self.dt)   # only until identified
         self.ctl = self._new_controller(
             cfg.models or {"up": placeholder, "down": placeholder}, self._plant_mv)
@@ -332,6 +337,7 @@ class ControllerService(Learning):
         """Start the mode logic afresh from the next sample (bumpless: set point = its
         PV, MV = what the plant holds), abandoning any transient."""
         self._abort(why)
+        self._ident_gen += 1
         if self._ident is not None:
             self._ident = "preroll"
         self.ctl = self._new_controller(self.ctl.models, self.ctl.mv if held is None
@@ -445,7 +451,9 @@ class ControllerService(Learning):
         msg = wire.status_message(ctl.status(), condition=self.condition,
                                   identifying=self._ident in ("preroll", "step", "fitting",
                                                               "step_back", "fitting_back"),
-                                  models_known=self._ident is None, extra=extra)
+                                  models_known=self._ident in (None, "step_back",
+                                                               "fitting_back"),
+                                  extra=extra)
         self._status_seq += 1
         self._send("controller_status", "status", msg, self._status_seq, [self._log])
         self._last_mode = ctl.mode
@@ -464,6 +472,7 @@ class ControllerService(Learning):
                 self._abort("PV timeout: fail-safe")
                 self.ctl.set_manual(self.cfg.failsafe)
                 self._say(f"fail-safe: MANUAL at MV {self.cfg.failsafe:.6g}")
+                self._end_identification_on_failsafe()
             self._status_soon = True
         if self._log is not None:
             self._log.flush_idle()
@@ -480,6 +489,7 @@ class ControllerService(Learning):
 
     def close(self) -> None:
         """Stop taking input, finish the fits, close files, undeclare everything."""
+        self._closing = True                     # a fit finishing now starts nothing
         for s in self._subs:
             _quiet(s.undeclare)
         self._worker.close()
