@@ -315,8 +315,9 @@ def print_table(rows: list[dict]) -> None:
                   f"the plant step and service cost the rest.")
     placed = [r for r in rows if "placement" in r]
     if placed:
-        print("pinned placements (the same code; a round trip is mostly virtual-CPU wake-ups "
-              "when the two processes sit on different CPUs):")
+        print("pinned placements (the same code; on different CPUs a round trip is mostly "
+              "virtual-CPU wake-ups, which vary from run to run; on one CPU the figures "
+              "repeat):")
         for r in placed:
             vs = (f"{r['value'] / r['baseline']:.0%} of {r['baseline_name']}"
                   if "baseline" in r else "")
