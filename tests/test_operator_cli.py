@@ -73,6 +73,7 @@ def test_up_status_setpoint_watch_log_down(site):
     assert rec["seq"].size > 100 and (rec["seq"] == rec["seq"][0] + range(rec["seq"].size)).all()
     code, out, err = ddc("watch", "--state", state, "--once")
     assert code == 0 and "PV" in out and "mode" in out, out + err
+    assert "supervisor ready  last SP 0.65 from ddc" in out, out     # via the supervisor
     procs = pids(site)
     code, out, err = ddc("down", "--state", state)
     assert code == 0, out + err

@@ -34,8 +34,9 @@ def sparkline(values, width: int = 60) -> str:
     return "".join(BARS[min(len(BARS) - 1, int((x - lo) / span * len(BARS)))] for x in v)
 
 
-def render(loop: str, desc: dict, ctl: dict | None, plant: dict | None, trend) -> str:
-    """One frame as text (pure: tested without a terminal)."""
+def render(loop: str, desc: dict, ctl: dict | None, plant: dict | None, trend,
+           sup: dict | None = None) -> str:
+    """One frame as text (pure: no terminal needed)."""
     pu, mu = desc.get("pv_units", ""), desc.get("mv_units", "")
     lines = [f"ddc watch  {loop} ({desc.get('name', '?')})" +
              (f"   t = {ctl['t']:.1f} s" if ctl and ctl.get("t") is not None else "")]
@@ -61,6 +62,15 @@ def render(loop: str, desc: dict, ctl: dict | None, plant: dict | None, trend) -
     if plant:
         lines.append(f"  plant {plant.get('mode', '')} {plant.get('condition', '')}  "
                      f"MV held {fmt(plant.get('mv'), mu)}")
+    if sup:
+        last, dec = sup.get("last_setpoint"), sup.get("last_decision")
+        line = f"  supervisor {sup.get('condition', '?')}"
+        if last:
+            line += f"  last SP {fmt(last.get('r'), pu)} from {last.get('source')}"
+        if dec:
+            line += (f"  last decision {dec.get('status')}"
+                     + (f" ({dec['category']})" if dec.get("category") else ""))
+        lines.append(line)
     if trend:
         lines.append(f"  PV trend {min(trend):.4g} .. {max(trend):.4g} {pu}")
         lines.append(f"  {sparkline(trend)}")
@@ -72,7 +82,7 @@ def run(args) -> int:
     info = site_info(site)
     loop = pick_loop(info, args.loop)
     session = connect(info)
-    state = {"ctl": None, "plant": None}
+    state = {"ctl": None, "plant": None, "sup": None}
     trend = deque(maxlen=600)
     lock = threading.Lock()
     desc = {}
@@ -97,16 +107,28 @@ def run(args) -> int:
 
     subs = [session.declare_subscriber(keys.controller_status(loop), cb("controller_status", "ctl")),
             session.declare_subscriber(keys.plant_status(loop), cb("plant_status", "plant")),
+            session.declare_subscriber(keys.supervisor_status(loop),
+                                       cb("supervisor_status", "sup")),
             session.declare_subscriber(keys.pv(loop), cb("pv_sample", "pv"))]
     try:
         if args.once:
+            # At least a second of trend; then until every status has come (each service
+            # sends one at least every second), at most 3 s.
+            start = time.monotonic()
             time.sleep(max(args.interval, 1.0))
+            while time.monotonic() - start < 3.0:
+                with lock:
+                    if all(state.values()):
+                        break
+                time.sleep(0.05)
             with lock:
-                print(render(loop, desc, state["ctl"], state["plant"], list(trend)))
+                print(render(loop, desc, state["ctl"], state["plant"], list(trend),
+                             state["sup"]))
             return 0
         while True:
             with lock:
-                frame = render(loop, desc, state["ctl"], state["plant"], list(trend))
+                frame = render(loop, desc, state["ctl"], state["plant"], list(trend),
+                               state["sup"])
             sys.stdout.write("\x1b[H\x1b[2J" + frame + "\n  (Ctrl-C to quit)\n")
             sys.stdout.flush()
             time.sleep(args.interval)
