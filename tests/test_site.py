@@ -252,6 +252,75 @@ def test_a_site_behind_the_acl_router_works_for_the_right_identities_only(tmp_pa
         ddc("down", "--state", str(state))
 
 
+def test_per_loop_identities_keep_one_loops_plant_off_another_loops_keys(tmp_path):
+    """``ddc up --users --acl-per-loop`` on a per-loop site: every loop process runs as
+    ``role-LOOP``; the site works, and TIC01's plant identity cannot publish a PV sample
+    on FIC01 (the router drops it: a reader of FIC01's PV never sees it)."""
+    from schemas import codec, keys
+    from schemas.acl import read_auth_file, usernames
+    from schemas.session import Settings, open_session
+
+    text, names = _site_text(1, 1, processes="per-loop")
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(text.replace("speed = 50", "speed = 20"))
+    users = tmp_path / "users.txt"
+    users.write_text("".join(f"{u}:pw-{u}-TEST\n" for u in usernames(names, per_loop=True)))
+    state = tmp_path / "state"
+    code, out, err = ddc("up", "--config", str(cfg), "--state", str(state), "--users",
+                         str(users), "--acl-per-loop", timeout=180)
+    assert code == 0, out + err
+    try:
+        info = json.loads((state / "site.json").read_text())
+        assert "--acl-per-loop" in info["commands"]["router"]
+        assert any(str(state / "auth" / "plant-FIC01.auth") in a
+                   for a in info["commands"]["plant-FIC01"])
+        code, out, err = ddc("setpoint", "--state", str(state), "--loop", "FIC01", "0.6")
+        assert code == 0 and out.startswith("accepted"), out + err
+
+        def session_of(name):
+            user, password = read_auth_file(str(state / "auth" / f"{name}.auth"))
+            return open_session(Settings("client", connect=[info["endpoint"]], user=user,
+                                         password=password))
+        seen = []
+        reader = session_of("operator")
+        sub = reader.declare_subscriber(keys.pv("FIC01"), lambda s: seen.append(
+            codec.decode("pv_sample", s.payload.to_bytes())))
+        intruder = session_of("plant-TIC01")
+        try:
+            time.sleep(1.0)
+            for _ in range(5):
+                intruder.put(keys.pv("FIC01"), codec.encode("pv_sample", {
+                    "loop": "FIC01", "seq": 2**52, "t": 1e6, "pv": 99.0}))
+                time.sleep(0.2)
+            time.sleep(1.0)
+        finally:
+            intruder.close()
+            sub.undeclare()
+            reader.close()
+        assert seen, "the operator reads FIC01's samples"
+        assert not [m for m in seen if m["seq"] == 2**52], "another loop's plant got through"
+    finally:
+        ddc("down", "--state", str(state))
+
+
+def test_acl_per_loop_is_refused_where_it_cannot_hold(tmp_path):
+    text, _ = _site_text(1, 1)                       # shared: one process, many loops
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(text)
+    users = ROOT / "deploy" / "zenoh" / "users.txt"
+    code, out, err = ddc("up", "--config", str(cfg), "--state", str(tmp_path / "s"),
+                         "--users", str(users), "--acl-per-loop")
+    assert code != 0 and "per-loop" in err and len(err.strip().splitlines()) == 1, err
+    code, out, err = ddc("up", "--config", str(cfg), "--state", str(tmp_path / "s"),
+                         "--acl-per-loop")
+    assert code != 0 and "--users" in err, err
+    cfg.write_text(_site_text(1, 1, processes="per-loop")[0])
+    code, out, err = ddc("up", "--config", str(cfg), "--state", str(tmp_path / "s"),
+                         "--users", str(users), "--acl-per-loop")       # no plant-TIC01
+    assert code != 0 and "plant-TIC01" in err, err
+    assert not list((tmp_path / "s" / "pids").glob("*.pid"))
+
+
 def test_a_hosting_process_starts_each_loop_when_its_plant_answers_and_waits_for_the_rest(
         router, services, client, tmp_path):
     """A controller (and supervisor) host of two loops whose second plant is missing:

@@ -61,6 +61,10 @@ def add_parser(sub) -> None:
                         "recorder and operator (deploy/zenoh/users.txt): the router then "
                         "authenticates every client and applies the site ACL; each service "
                         "and the operator commands use their role's identity")
+    p.add_argument("--acl-per-loop", action="store_true",
+                   help="with --users and a per-loop site: the plant, controller and "
+                        "supervisor of loop L are the users plant-L, controller-L, "
+                        "supervisor-L, so one loop's processes cannot write another's keys")
     p.add_argument("--supervisor-args", default=None,
                    help="extra arguments for the supervisor, quoted (single loop only)")
     p.set_defaults(run=run)
@@ -188,28 +192,31 @@ def commands(site: sitefile.SiteSpec, site_file: str | None, runs: str, requests
     return cmds
 
 
-def _auth(users_file: str, auth_dir: Path) -> dict[str, str]:
-    """One ``user:password`` file per role in ``auth_dir`` (mode 600) from the users file;
-    ``{role: path}``."""
+def _auth(users_file: str, auth_dir: Path, loops: list[str],
+          per_loop: bool = False) -> dict[str, str]:
+    """One ``user:password`` file per identity the ACL of ``loops`` names (a role, or
+    ``role-LOOP`` with ``per_loop``) in ``auth_dir`` (mode 600) from the users file;
+    ``{user name: path}``."""
     from schemas import acl
 
     try:
         users = acl.read_users(users_file)
     except (OSError, ValueError) as e:
         raise CliError(f"--users {users_file}: {getattr(e, 'strerror', None) or e}")
-    missing = [r for r in acl.ROLES if r not in users]
+    names = acl.usernames(loops, per_loop)
+    missing = acl.missing_users(users, loops, per_loop)
     if missing:
         raise CliError(f"--users {users_file}: no password for {', '.join(missing)} "
-                       f"(needs {', '.join(acl.ROLES)})")
+                       f"(needs {', '.join(names)})")
     auth_dir.mkdir(parents=True, exist_ok=True)
     auth_dir.chmod(0o700)
     out = {}
-    for role in acl.ROLES:
-        path = auth_dir / f"{role}.auth"
+    for name in names:
+        path = auth_dir / f"{name}.auth"
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(fd, "w") as f:
-            f.write(f"{role}:{users[role]}\n")
-        out[role] = str(path)
+            f.write(f"{name}:{users[name]}\n")
+        out[name] = str(path)
     return out
 
 
@@ -227,9 +234,17 @@ def run(args) -> int:
     loops = [lp.name for lp in site_spec.loops]
     router = ["-m", "supervisor.router", "--listen", endpoint]
     auth = None
+    per_loop = bool(args.acl_per_loop)
+    if per_loop and not args.users:
+        raise CliError("--acl-per-loop needs --users FILE")
+    if per_loop and site_spec.processes != "per-loop":
+        raise CliError("--acl-per-loop needs a site of one process per service and loop "
+                       "(processes = \"per-loop\"): a process hosting several loops has "
+                       "one identity")
     if args.users:
-        auth = _auth(args.users, site.dir / "auth")
+        auth = _auth(args.users, site.dir / "auth", loops, per_loop)
         router += ["--users", str(Path(args.users).resolve()), "--acl", ",".join(loops)]
+        router += ["--acl-per-loop"] if per_loop else []
     site_file = None
     if args.config:         # the services read a frozen copy: editing the file later
         site_file = str((site.dir / "site.toml").resolve())   # changes nothing running
@@ -238,8 +253,11 @@ def run(args) -> int:
     cmds = commands(site_spec, site_file, runs, requests, zargs,
                     (args.supervisor_args or "").split())
     if auth:
-        for name, argv in cmds.items():
-            argv += ["--auth-file", auth[name.split("-", 1)[0]]]
+        from schemas import acl
+        for name, argv in cmds.items():         # name: SERVICE, SERVICE-GROUP, SERVICE-LOOP
+            role, _, rest = name.partition("-")
+            loop = rest or (loops[0] if len(loops) == 1 else None)
+            argv += ["--auth-file", auth[acl.username(role, loop, per_loop)]]
     site.write_info({"site": site_spec.name, "config": site_file, "loops": loops,
                      "loop": loops[0], "plants": {lp.name: lp.plant for lp in site_spec.loops},
                      "plant": site_spec.loops[0].plant, "processes": site_spec.processes,
