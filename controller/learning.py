@@ -160,19 +160,19 @@ class Learning:
     def _end_identification_on_failsafe(self) -> None:
         """The watchdog put the loop in MANUAL at its fail-safe MV (lock held): a step
         test cannot go on from there.  With a model already identified (the step back)
-        it is kept and the loop waits for a set point like any loop after a trip;
-        without one, identification starts over when samples come back."""
-        if self._ident not in ("step", "fitting", "step_back", "fitting_back"):
+        it is kept and the loop waits for a set point like any loop after a trip.
+        Without one identification fails: a new step test from the fail-safe jump would
+        start from a PV still moving, and fit nonsense (a gain of the wrong sign)."""
+        if self._ident not in ("preroll", "step", "fitting", "step_back", "fitting_back"):
             return
         self._ident_gen += 1                     # a fit still running is dropped
         if self._ident in ("step_back", "fitting_back"):
             self._ident = None
             self._say("identification ended by the fail-safe: the first step's model stays")
         else:
-            self._ident = "preroll"
-            self._preroll.clear()
-            self._say("identification interrupted by the fail-safe: it starts over when "
-                      "samples return")
+            self._ident = "failed"
+            self._say("identification interrupted by the fail-safe: no model; holding "
+                      "the fail-safe MV (restart the controller, or give it --model)")
 
     def _finish_fit(self, fit: dict, lg, source, adopt, why, event_seq, model, applies_to,
                     **kw) -> None:

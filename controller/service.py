@@ -489,7 +489,8 @@ class ControllerService(Learning):
 
     def close(self) -> None:
         """Stop taking input, finish the fits, close files, undeclare everything."""
-        self._closing = True                     # a fit finishing now starts nothing
+        with self._lock:
+            self._closing = True                 # a fit finishing now starts nothing
         for s in self._subs:
             _quiet(s.undeclare)
         self._worker.close()

@@ -173,6 +173,7 @@ class SupervisorService:
         self._next_status = self._start_wall
         self._last_status_wall = -math.inf
         self._said_condition: str | None = None
+        self._status_failing = False
         self._pub_status = None
         self._entities = [
             session.declare_subscriber(keys.controller_status(loop), self._on_status),
@@ -340,9 +341,14 @@ class SupervisorService:
             payload = query.payload
             data = None if payload is None else payload.to_bytes()
             with self._lock:
-                d = validate_request(data, self.ctx)
-                seq = self._publish(d, "operator") if d.status == ACCEPTED else None
-                self._account(d, "operator", seq)
+                if self._closed:                 # undeclaring does not wait for callbacks
+                    d = Decision(REFUSED, "the supervisor is stopping: nothing published",
+                                 "stopping")
+                    seq = None
+                else:
+                    d = validate_request(data, self.ctx)
+                    seq = self._publish(d, "operator") if d.status == ACCEPTED else None
+                    self._account(d, "operator", seq)
                 reply = reply_message(d, self.loop, seq=seq, t=self.ctx.t)
             query.reply(self._req_key, codec.encode("setpoint_reply", reply))
         except Exception as e:                   # a bug: still answer, never a hang
@@ -403,10 +409,9 @@ class SupervisorService:
             end = ctx.last_change_t + ctx.lockout
             if (ctx.t is None or ctx.t < end) and math.isfinite(end):
                 until = end
-        self._said_condition = condition = self._condition()
         return {"loop": self.loop, "seq": self._status_seq, "t": ctx.t,
                 "wall_time": max(0.0, time.monotonic() - self._start_wall),
-                "condition": condition,
+                "condition": self._condition(),
                 "busy": None if ctx.busy is None else str(ctx.busy)[:200],
                 "sources": [o for o, _ in self.sources], "lockout_until": until,
                 "last_setpoint": self._last_setpoint, "last_decision": self._last_decision,
@@ -420,12 +425,20 @@ class SupervisorService:
             return
         with self._lock:
             msg = self.status()
-            self._status_seq += 1
             self._status_soon = False
         try:
             self._pub_status.put(codec.encode("supervisor_status", msg))
         except Exception as e:                   # the status is not worth stopping for
-            self._say(f"status publish failed: {type(e).__name__}: {e}")
+            with self._lock:
+                self._status_soon = True         # what it said is still to be said
+                failing, self._status_failing = self._status_failing, True
+            if not failing:
+                self._say(f"status publish failed: {type(e).__name__}: {e}")
+            return
+        with self._lock:
+            self._status_seq += 1
+            self._said_condition = msg["condition"]
+            self._status_failing = False
 
     def housekeeping(self, now: float) -> None:
         """Publish the status if it is due (``now``: monotonic wall s): every status

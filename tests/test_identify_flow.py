@@ -190,15 +190,31 @@ def test_a_failsafe_trip_during_the_step_back_ends_identification(rig):
     assert r.events("transient_started"), r.events("setpoint_refused")
 
 
-def test_a_failsafe_trip_before_any_model_starts_identification_over(rig):
+def test_a_failsafe_trip_before_any_model_fails_identification_safely(rig):
+    """No new step test from the fail-safe jump (its PV is still moving: the fit of such
+    a record gave a gain of the wrong sign); the loop holds the fail-safe MV."""
     r = rig(failsafe=0.2)
     r.until(lambda: r.svc._ident == "fitting")
     r.svc.watch(time.monotonic() + 60)
     r.worker.run_all()                                      # the fit lands after the trip
-    assert r.svc._ident == "preroll" and not r.msgs("/model")
+    assert r.svc._ident == "failed" and not r.msgs("/model")
+    r.step(400)
     assert r.svc.ctl.mode == "MANUAL" and r.svc.ctl.mv == 0.2
-    r.until(lambda: r.svc._ident == "fitting")            # a new step test from 0.2
-    assert r.events("step_test_started")[-1]["m0"] == pytest.approx(0.2)
+    assert len(r.events("step_test_started")) == 1          # no second step test
+    r.setpoint(0.4, 1)
+    r.step(2)
+    assert not r.events("transient_started")
+    assert "identification failed" in json.dumps(r.events("setpoint_refused")[-1])
+
+
+def test_a_failsafe_trip_during_the_preroll_fails_identification_too(rig):
+    r = rig(failsafe=0.2)
+    r.step(10)
+    assert r.svc._ident == "preroll"
+    r.svc.watch(time.monotonic() + 60)
+    r.step(400)
+    assert r.svc._ident == "failed" and not r.events("step_test_started")
+    assert r.svc.ctl.mv == 0.2
 
 
 def test_closing_while_the_first_fit_runs_starts_no_step_back(rig, tmp_path):

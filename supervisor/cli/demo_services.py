@@ -106,7 +106,7 @@ def run(args) -> int:
             if optimizer else f"set points {', '.join(f'{c:g}' for c in changes)} {plant.pv_units}")
     print(f"timeopt-ddc demo: {plant.name} over Zenoh (lockstep, loopback), dt {dt:g} s, {what}")
     up_args = argparse.Namespace(
-        state=state, config=None, users=None, plant=args.plant, loop=loop, lockstep=True, speed=None, dt=args.dt,
+        state=state, config=None, users=None, acl_per_loop=False, plant=args.plant, loop=loop, lockstep=True, speed=None, dt=args.dt,
         model=args.model, identify=args.model is None, per_direction=optimizer,
         noise=args.noise, runs=str(runs), port=None, timeout=60.0,
         supervisor_args=(f"--optimizer reactor --price-schedule {REACTOR_PRICES}"

@@ -62,6 +62,8 @@ def render(loop: str, desc: dict, ctl: dict | None, plant: dict | None, trend,
     if plant:
         lines.append(f"  plant {plant.get('mode', '')} {plant.get('condition', '')}  "
                      f"MV held {fmt(plant.get('mv'), mu)}")
+    if ctl is not None and not sup:
+        lines.append("  supervisor: no status")
     if sup:
         last, dec = sup.get("last_setpoint"), sup.get("last_decision")
         line = f"  supervisor {sup.get('condition', '?')}"
@@ -112,8 +114,8 @@ def run(args) -> int:
             session.declare_subscriber(keys.pv(loop), cb("pv_sample", "pv"))]
     try:
         if args.once:
-            # At least a second of trend; then until every status has come (each service
-            # sends one at least every second), at most 3 s.
+            # At least a second of trend; then until every status has come (by default
+            # each service sends one at least every second), at most 3 s.
             start = time.monotonic()
             time.sleep(max(args.interval, 1.0))
             while time.monotonic() - start < 3.0:
