@@ -218,20 +218,30 @@ def _measure(kind: str, warmup: float, seconds: float, cpu: int | None = None) -
             proc.wait()
 
 
+CASES = ("bare", "codec", "plant")
+
+
+def _alternating(rounds: int, seconds: float, warmup: float = 0.3,
+                 cpu: int | None = None) -> dict[str, list[float]]:
+    """``{case: [rate per round]}``, the cases of :data:`CASES` alternating round by
+    round (the other process on CPU ``cpu`` if given)."""
+    got = {k: [] for k in CASES}
+    for _ in range(rounds):
+        for k in CASES:
+            got[k].append(_measure(k, warmup, seconds, cpu))
+    return got
+
+
 def zenoh_rates(rounds: int = 5, seconds: float = 1.0, warmup: float = 0.3) -> list[dict]:
     """Rates of the three Zenoh cases over alternating rounds (median and best)."""
-    cases = ("bare", "codec", "plant")
-    got = {k: [] for k in cases}
-    for _ in range(rounds):
-        for k in cases:
-            got[k].append(_measure(k, warmup, seconds))
+    got = _alternating(rounds, seconds, warmup)
     names = {"bare": "Zenoh bare ping-pong (2 processes)",
              "codec": "Zenoh ping-pong + codec at both ends",
              "plant": "plant lockstep over Zenoh (normalized)"}
     med = {k: statistics.median(v) for k, v in got.items()}
     best = {k: max(v) for k, v in got.items()}
     rows = []
-    for k in cases:
+    for k in CASES:
         row = {"name": names[k], "value": med[k], "unit": "steps/s", "us": 1e6 / med[k],
                "best": best[k], "rounds": got[k], "ratio": med[k] / med["bare"],
                "ratio_best": best[k] / best["bare"]}
@@ -278,11 +288,7 @@ def placement_rates(rounds: int = 3, seconds: float = 1.0) -> list[dict]:
 
 def _placement_child(cpu: int, rounds: int, seconds: float) -> None:
     """Alternate the three cases' rounds with the other process on ``cpu``; print JSON."""
-    got = {"bare": [], "codec": [], "plant": []}
-    for _ in range(rounds):
-        for k in got:
-            got[k].append(_measure(k, 0.3, seconds, cpu))
-    print(json.dumps(got))
+    print(json.dumps(_alternating(rounds, seconds, cpu=cpu)))
 
 
 def run(rounds: int = 7, seconds: float = 1.5) -> list[dict]:

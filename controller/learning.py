@@ -12,11 +12,15 @@ from __future__ import annotations
 from . import adapt, wire
 from .transient_log import TransientLog
 
-__all__ = ["Learning", "STEP_MIN", "STEP_MAX"]
+__all__ = ["Learning", "STEP_MIN", "STEP_MAX", "IDENTIFYING", "MODEL_KNOWN"]
 
 #: Step test duration bounds, in sample periods: at least long enough that noise alone
 #: cannot look settled, at most long enough for any plant sampled at T/100 or faster.
 STEP_MIN, STEP_MAX = 200, 20000
+#: ``_ident`` states while identification runs (set points are refused), and those of
+#: them in which the first step's model is already adopted (the step back).
+IDENTIFYING = ("preroll", "step", "fitting", "step_back", "fitting_back")
+MODEL_KNOWN = ("step_back", "fitting_back")
 
 
 class Learning:
@@ -45,21 +49,25 @@ class Learning:
     def _submit_fit(self, ev: dict, msg: dict, lg: TransientLog) -> None:
         """Queue the fit of a finished record (``ev``, published as ``msg``) whose
         file ``lg`` has just been flushed."""
-        if lg.error:                             # nothing trustworthy to read back
+        if ev["kind"] != "step_test_done":
+            if lg.error:                         # nothing trustworthy to read back
+                self._say(f"no fit: {lg.error}")
+            else:
+                tr = ev["transient"]
+                self._worker.submit(lambda: self._refit_job(tr, msg["seq"], lg))
+            return
+        back = self._ident == "step_back"
+        if lg.error:
             self._say(f"no fit: {lg.error}")
-            if ev["kind"] == "step_test_done" and self._ident == "step_back":
+            if back:
                 self._regulate_after_identification("the step back's file failed")
-            elif ev["kind"] == "step_test_done":
+            else:
                 self._ident = "failed"
                 self.ctl.set_manual(ev["m0"])
             return
-        if ev["kind"] == "step_test_done":
-            self._ident = state = "fitting_back" if self._ident == "step_back" else "fitting"
-            gen = self._ident_gen
-            self._worker.submit(lambda: self._identify_job(ev, msg["seq"], lg, state, gen))
-            return
-        tr = ev["transient"]
-        self._worker.submit(lambda: self._refit_job(tr, msg["seq"], lg))
+        self._ident = state = "fitting_back" if back else "fitting"
+        gen = self._ident_gen
+        self._worker.submit(lambda: self._identify_job(ev, msg["seq"], lg, state, gen))
 
     def _refit_job(self, tr, event_seq: int, lg: TransientLog) -> None:
         """Refit transient ``tr`` from its file, starting from the model it used."""
@@ -98,7 +106,7 @@ class Learning:
             if self._ident != state or self._ident_gen != gen:   # started over meanwhile
                 lg.close()
                 return
-            if state == "fitting_back":
+            if back:
                 self._step_back_done(ev, model, fit, why, event_seq, lg)
                 return
             if model is not None:
@@ -163,10 +171,10 @@ class Learning:
         it is kept and the loop waits for a set point like any loop after a trip.
         Without one identification fails: a new step test from the fail-safe jump would
         start from a PV still moving, and fit nonsense (a gain of the wrong sign)."""
-        if self._ident not in ("preroll", "step", "fitting", "step_back", "fitting_back"):
+        if self._ident not in IDENTIFYING:
             return
         self._ident_gen += 1                     # a fit still running is dropped
-        if self._ident in ("step_back", "fitting_back"):
+        if self._ident in MODEL_KNOWN:
             self._ident = None
             self._say("identification ended by the fail-safe: the first step's model stays")
         else:

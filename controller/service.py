@@ -51,7 +51,7 @@ from schemas.query import describe_plant  # noqa: F401  (re-exported)
 from schemas.codec import WireError
 
 from . import adapt, wire
-from .learning import Learning
+from .learning import IDENTIFYING, MODEL_KNOWN, Learning
 from .models import SOPDT
 from .modes import TimeOptimalController
 from .transient_log import TransientLog
@@ -449,11 +449,9 @@ class ControllerService(Learning):
                  "mv_max": self.mv_max, **self.units, "last_fit": self.last_fit,
                  "log_file": None if self._log is None else str(self._log.path)}
         msg = wire.status_message(ctl.status(), condition=self.condition,
-                                  identifying=self._ident in ("preroll", "step", "fitting",
-                                                              "step_back", "fitting_back"),
-                                  models_known=self._ident in (None, "step_back",
-                                                               "fitting_back"),
-                                  extra=extra)
+                                  identifying=self._ident in IDENTIFYING,
+                                  models_known=self._ident is None
+                                  or self._ident in MODEL_KNOWN, extra=extra)
         self._status_seq += 1
         self._send("controller_status", "status", msg, self._status_seq, [self._log])
         self._last_mode = ctl.mode

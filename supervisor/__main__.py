@@ -20,31 +20,20 @@ line on stderr (``DDC_DEBUG=1`` shows a traceback).
 """
 from __future__ import annotations
 
-import argparse
 import re
 import signal
 import sys
 import threading
 
 from schemas import keys, session
-from schemas.cli import (add_site_arguments, close_hosted, open_session, parse_range,
-                         Parser, run_main, site_loops, site_settings, Usage)
+from schemas.cli import (add_site_arguments, arg_type, close_hosted, open_session,
+                         parse_range, Parser, run_main, site_loops, site_settings, Usage)
 
 from . import options
 
 PROG = "python -m supervisor"
 
 
-
-
-def _wrap(parse):
-    def typed(text: str):
-        try:
-            return parse(text)
-        except ValueError as e:
-            raise argparse.ArgumentTypeError(str(e)) from None
-    typed.__name__ = parse.__name__
-    return typed
 
 
 def _nonneg(text: str) -> float:
@@ -65,36 +54,36 @@ def build_parser() -> Parser:
     p = Parser(prog=PROG, description="Supervisor of one loop: publishes set points on "
                 "ddc/<loop>/setpoint from a schedule, the reactor optimizer and validated "
                 "operator requests (queryable ddc/<loop>/supervisor/request).")
-    p.add_argument("--loop", type=_wrap(keys.check_loop),
+    p.add_argument("--loop", type=arg_type(keys.check_loop),
                    help="loop name: 1-64 of A-Z a-z 0-9 _ - (required without --site)")
-    p.add_argument("--schedule", type=_wrap(options.parse_schedule), metavar="T:SP,...",
+    p.add_argument("--schedule", type=arg_type(options.parse_schedule), metavar="T:SP,...",
                    help="timed set points: plant s and PV units")
     p.add_argument("--optimizer", choices=("reactor",),
                    help="steady-state economic optimizer choosing the set point")
-    p.add_argument("--price-schedule", type=_wrap(options.parse_price_schedule),
+    p.add_argument("--price-schedule", type=arg_type(options.parse_price_schedule),
                    metavar="T:VALUE:COST,...",
                    help="optimizer prices from plant time T s: product value $/mol, "
                         "coolant cost $/cc (default: constant default prices)")
-    p.add_argument("--resolve-period", type=_wrap(_positive), default=3600.0, metavar="S",
+    p.add_argument("--resolve-period", type=arg_type(_positive), default=3600.0, metavar="S",
                    help="optimizer re-solve period, plant s (default 3600)")
-    p.add_argument("--deadband", type=_wrap(_nonneg), metavar="X",
+    p.add_argument("--deadband", type=arg_type(_nonneg), metavar="X",
                    help="smallest optimizer set-point move published, PV units "
                         "(default: the optimizer's, 0.5 K)")
-    p.add_argument("--pv-range", type=_wrap(options.parse_range), metavar="LO:HI",
+    p.add_argument("--pv-range", type=arg_type(options.parse_range), metavar="LO:HI",
                    help="operator set points allowed, PV units (default: any feasible)")
-    p.add_argument("--lockout", type=_wrap(_nonneg), default=0.0, metavar="S",
+    p.add_argument("--lockout", type=arg_type(_nonneg), default=0.0, metavar="S",
                    help="ramp lock-out: refuse requests for S plant s after a change "
                         "(default 0: none)")
-    p.add_argument("--model", type=_wrap(options.parse_model), metavar="KP,T,B,D[,A]",
+    p.add_argument("--model", type=arg_type(options.parse_model), metavar="KP,T,B,D[,A]",
                    help="initial model until the controller reports one")
-    p.add_argument("--mv-limits", type=_wrap(lambda t: parse_range(t, "MV limits")),
+    p.add_argument("--mv-limits", type=arg_type(lambda t: parse_range(t, "MV limits")),
                    metavar="LO:HI", help="the controller's output limits when narrower than "
                    "the plant's MV range (feasibility is judged with them)")
     p.add_argument("--request-log", metavar="FILE",
                    help="append every request to FILE (JSON Lines)")
-    p.add_argument("--describe-timeout", type=_wrap(_positive), default=30.0, metavar="S",
+    p.add_argument("--describe-timeout", type=arg_type(_positive), default=30.0, metavar="S",
                    help="wall s to wait for the plant's description at start (default 30)")
-    p.add_argument("--status-period", type=_wrap(_positive), default=1.0, metavar="S",
+    p.add_argument("--status-period", type=arg_type(_positive), default=1.0, metavar="S",
                    help="wall s between supervisor status messages (default 1)")
     session.add_arguments(p, role="connect")
     add_site_arguments(p)

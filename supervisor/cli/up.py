@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from plant_sim.catalog import plant_names
-from schemas import sitefile
+from schemas import acl, sitefile
 
 from .common import CliError, positive
 from .sim import model_arg
@@ -197,8 +197,6 @@ def _auth(users_file: str, auth_dir: Path, loops: list[str],
     """One ``user:password`` file per identity the ACL of ``loops`` names (a role, or
     ``role-LOOP`` with ``per_loop``) in ``auth_dir`` (mode 600) from the users file;
     ``{user name: path}``."""
-    from schemas import acl
-
     try:
         users = acl.read_users(users_file)
     except (OSError, ValueError) as e:
@@ -253,7 +251,6 @@ def run(args) -> int:
     cmds = commands(site_spec, site_file, runs, requests, zargs,
                     (args.supervisor_args or "").split())
     if auth:
-        from schemas import acl
         for name, argv in cmds.items():         # name: SERVICE, SERVICE-GROUP, SERVICE-LOOP
             role, _, rest = name.partition("-")
             loop = rest or (loops[0] if len(loops) == 1 else None)

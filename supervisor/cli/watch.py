@@ -112,6 +112,9 @@ def run(args) -> int:
             session.declare_subscriber(keys.supervisor_status(loop),
                                        cb("supervisor_status", "sup")),
             session.declare_subscriber(keys.pv(loop), cb("pv_sample", "pv"))]
+    def frame() -> str:                      # call with the lock held
+        return render(loop, desc, state["ctl"], state["plant"], list(trend), state["sup"])
+
     try:
         if args.once:
             # At least a second of trend; then until every status has come (by default
@@ -124,14 +127,12 @@ def run(args) -> int:
                         break
                 time.sleep(0.05)
             with lock:
-                print(render(loop, desc, state["ctl"], state["plant"], list(trend),
-                             state["sup"]))
+                print(frame())
             return 0
         while True:
             with lock:
-                frame = render(loop, desc, state["ctl"], state["plant"], list(trend),
-                               state["sup"])
-            sys.stdout.write("\x1b[H\x1b[2J" + frame + "\n  (Ctrl-C to quit)\n")
+                text = frame()
+            sys.stdout.write("\x1b[H\x1b[2J" + text + "\n  (Ctrl-C to quit)\n")
             sys.stdout.flush()
             time.sleep(args.interval)
     except KeyboardInterrupt:
