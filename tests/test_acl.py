@@ -449,7 +449,11 @@ def test_real_plant_controller_supervisor_run_through_the_acl_router(acl_router,
                                     if e["kind"] == "transient_started"], timeout=20,
                            what="transient_started")
         assert [e["r"] for e in started] == [0.6]
-        assert [json.loads(s)["r"] for s in seen["setpoint"]] == [0.6]
+        # Each subscriber's callback runs on its own thread, so the set point can be
+        # delivered to this watcher after the controller's event: wait for it too.
+        setpoints = wait_for(lambda: [json.loads(s)["r"] for s in seen["setpoint"]],
+                             timeout=5, what="the supervisor's set point")
+        assert setpoints == [0.6]
         for kind, payload in (("pv", pv), ("mv", mv)):
             assert seen[kind] and b"rogue" not in seen[kind] and payload not in seen[kind]
 
