@@ -195,7 +195,10 @@ class Inbox:
         """Wait until ``writer``'s puts on ``key`` arrive (declarations have propagated)."""
         wait_for(lambda: writer.put(key, b"ready") or b"ready" in self.got, timeout=10,
                  what=f"a first put on {key}")
-        time.sleep(0.1)                    # the rest of the ready burst
+        # One writer, one subscriber: delivery is in order, so once this marker is in,
+        # the rest of the ready burst is too (a fixed sleep could end before it).
+        writer.put(key, b"ready-end")
+        wait_for(lambda: b"ready-end" in self.got, timeout=10, what=f"the end of {key}'s burst")
         self.got.clear()
 
 
@@ -459,10 +462,13 @@ def test_real_plant_controller_supervisor_run_through_the_acl_router(acl_router,
 
         # Statuses published after all that: the controller received one set point (the
         # supervisor's) and rejected nothing; the plant rejected no MV payload.
-        n_ctl, n_plant = len(seen["status/controller"]), len(seen["status/plant"])
-        wait_for(lambda: len(seen["status/controller"]) > n_ctl
-                 and len(seen["status/plant"]) > n_plant, timeout=10, what="fresh statuses")
-        ctl, plant = (json.loads(seen[k][-1]) for k in ("status/controller", "status/plant"))
+        # (A status sent just before the set point arrived can still be queued on its
+        # callback thread, so wait for one that has counted it.)
+        n_plant = len(seen["status/plant"])
+        ctl = wait_for(lambda: (lambda s: s if s["counters"]["setpoints_received"] else None)(
+            json.loads(seen["status/controller"][-1])), timeout=10, what="a fresh status")
+        wait_for(lambda: len(seen["status/plant"]) > n_plant, timeout=10, what="plant status")
+        plant = json.loads(seen["status/plant"][-1])
         assert ctl["counters"]["setpoints_received"] == 1, ctl["counters"]
         assert all(v == 0 for k in ctl["rejected"].values() for v in k.values()), ctl["rejected"]
         assert all(v == 0 for v in plant["rejected"].values()), plant["rejected"]

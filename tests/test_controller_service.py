@@ -139,7 +139,8 @@ def test_three_changes_from_a_wrong_model_reach_the_optimum_and_files_refit_alik
         fit = bus.wait_n("fit_result", i + 1)[i]
         if i < 2:       # at rest for a major time constant before the next change
             bus.wait_status(lambda s: s["t"] >= fit["t"] + 20.0)
-    fits, done = bus.get("fit_result"), bus.events("transient_done")
+    fits = bus.get("fit_result")
+    done = bus.wait_n("transient_event", 3, kind="transient_done")
     assert [f["adopted"] for f in fits[:2]] == [True, True]          # two refits
 
     for f, d in zip(fits, done):
@@ -240,7 +241,7 @@ def test_malformed_setpoints_and_samples_are_rejected_counted_and_change_nothing
                         and sum(s["rejected"]["pv_sample"].values()) == 2)
     assert s["rejected"]["pv_sample"] == {"not_json": 1, "schema": 0, "non_finite": 0,
                                           "wrong_loop": 1}
-    (refused,) = bus.events("setpoint_refused")
+    (refused,) = bus.wait_n("transient_event", 1, kind="setpoint_refused")
     assert refused["r"] == 5.0 and "MV limits" in refused["reason"]
     # Nothing changed: still regulating at the first PV, no transient, loop running.
     s = bus.wait_status(lambda s: s["t"] > before["t"] + 5.0)
@@ -273,8 +274,13 @@ def test_watchdog_bad_on_lost_samples_resumes_and_the_crashed_file_recovers(
     bus.hook = hook
     bus.setpoint(0.65)
     wait_for(lambda: "BANG2" in stamps, 20, what="t2")
-    time.sleep(0.1)                       # the plant is frozen mid-transient now
-    pv = bus.get("pv_sample")[-1]         # the sample it waits behind, answered already
+
+    def frozen():                         # the sample the frozen plant waits behind,
+        last = bus.get("pv_sample")[-1]   # answered already, and no newer one for 0.1 s
+        time.sleep(0.1)
+        answered = any(m["seq"] == last["seq"] for m in bus.get("mv_command"))
+        return last if answered and bus.get("pv_sample")[-1] == last else None
+    pv = wait_for(frozen, 5, interval=0, what="the plant frozen mid-transient")
     bus.pub_pv.put(codec.encode("pv_sample", dict(pv, resent=True)))
     bus.pub_pv.put(codec.encode("pv_sample", dict(pv, seq=pv["seq"] - 5, t=pv["t"] - 0.5)))
     sent = time.monotonic()
@@ -312,7 +318,7 @@ def test_watchdog_bad_on_lost_samples_resumes_and_the_crashed_file_recovers(
     start_plant(services, router, loop)
     s = bus.wait_status(lambda s: s["condition"] == "OK" and s["counters"]["plant_restarts"])
     assert s["mode"] == "REGULATING" and s["sp"] == pytest.approx(0.5)
-    first = bus.get("mv_command")[k]      # taken over at the new plant's own rest MV
+    first = bus.wait_n("mv_command", k + 1)[k]   # taken over at the new plant's rest MV
     assert first["seq"] == 0 and first["mv"] == pytest.approx(0.5, abs=1e-12)
     assert s["counters"]["transients_aborted"] == 1
     wait_for(lambda: file_events(path, "transient_aborted"), 5, what="aborted event in file")
@@ -385,7 +391,7 @@ def test_identify_by_step_test_then_return_to_the_pre_test_pv(router, services, 
     assert ident["source"] == "identify" and ident["direction"] == "both"
     m = SOPDT.from_dict(ident["model"])
     assert (m.Kp, m.T, m.b, m.d) == pytest.approx((1.0, 20.0, 0.5, 0.1), rel=0.05)
-    (step,) = bus.events("step_test_done")
+    (step,) = bus.wait_n("transient_event", 1, kind="step_test_done")
     assert step["dm"] == pytest.approx(0.1) and step["settled"]
     rec = read_record(step["file"])
     assert np.array_equal(np.diff(rec["seq"]), np.ones(rec["seq"].size - 1))
@@ -419,7 +425,7 @@ def test_identify_with_step_return_step_identifies_both_directions_open_loop(
     for u in (first, back):
         m = SOPDT.from_dict(u["model"])
         assert (m.Kp, m.T, m.b, m.d) == pytest.approx((1.0, 20.0, 0.5, 0.1), rel=0.05)
-    s1, s2 = bus.events("step_test_done")
+    s1, s2 = bus.wait_n("transient_event", 2, kind="step_test_done")
     assert s1["dm"] == pytest.approx(0.1) and s2["dm"] == pytest.approx(-0.1)
     assert s2["m0"] == pytest.approx(s1["m0"] + 0.1) and s1["settled"] and s2["settled"]
     st = bus.wait_status(lambda s: s["mode"] == "REGULATING" and not s.get("identifying"))

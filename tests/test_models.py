@@ -39,7 +39,7 @@ def test_response_from_state_agrees_with_propagation(model):
     tau = np.linspace(0, 3 * n.T, 50)
     y = response_from_state(model, s0, tau, tu, u)
     for k, tk in enumerate(tau):
-        s, tprev = s0, 0.0
+        s = s0
         for j in range(len(tu)):
             end = tu[j + 1] if j + 1 < len(tu) else np.inf
             if tk > tu[j]:

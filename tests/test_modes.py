@@ -1,5 +1,4 @@
 """The controller's mode logic driven sample by sample against exact plants."""
-import math
 
 import numpy as np
 import pytest

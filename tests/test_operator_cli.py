@@ -1,7 +1,6 @@
 """The operator's view, end to end: ddc up, status, setpoint, watch, log, down -- real
 services over real Zenoh on loopback, each test with its own state directory."""
 import json
-import signal
 import subprocess
 import sys
 import time

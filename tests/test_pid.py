@@ -304,7 +304,7 @@ def test_simc_closed_loop_set_point_step(model, h, r0, r, m0, limits):
     plant = ExactPlant(model, h, m0=m0, c0=r0)
     pid.set_auto(0.0, plant.pv(), r=r0, u_now=m0)
     pid.setpoint = r                                        # the step acts in AUTO
-    theta, slow = model.dead_time, model.T + model.dead_time
+    slow = model.T + model.dead_time
     ts, ys, us = run_loop(pid, plant, r, 10 * slow)
     step = r - r0
 

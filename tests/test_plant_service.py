@@ -392,8 +392,7 @@ def test_realtime_timeout_goes_to_failsafe_and_back():
         assert st["mv_source"] == "failsafe" and st["mv"] == 0.2
         assert st["counters"]["timeouts"] == 1 and st["counters"]["stalls"] == 0
         n_before = len(ctl.samples)
-        time.sleep(0.2)
-        assert len(ctl.samples) > n_before + 20          # time keeps running on fail-safe
+        assert ctl.wait(lambda: len(ctl.samples) > n_before + 20, 2)   # time runs on
         answering.set()
         t_resume = time.monotonic()
         assert ctl.wait(lambda: any(w > t_resume and m.get("mv_applied") == 0.7
@@ -476,7 +475,7 @@ def test_config_file(tmp_path, capsys):
 # -- (e) realtime ------------------------------------------------------------------------
 
 def test_realtime_rate_and_deadline_report():
-    speed, dt, duration = 50.0, 0.2, 100.0        # 250 samples/s for 2 s of wall time
+    speed, dt, duration = 50.0, 0.2, 150.0        # 250 samples/s for 3 s of wall time
     with plant_process("--mode", "realtime", "--speed", speed, "--dt", dt,
                        "--duration", duration, "--status-period", 0.5) as p, \
             zsession(p.endpoint) as zs:
@@ -488,7 +487,8 @@ def test_realtime_rate_and_deadline_report():
     seqs = [m["seq"] for _, m in samples]
     # The plant's clock runs from its start, so the controller may join a little after
     # the first samples; from then on it gets every one, once, in order.
-    assert seqs == list(range(seqs[0], int(duration / dt) + 1)) and seqs[0] < 250
+    # (Joined within 1.6 s, so that at least 1.4 s of wall time measures the rate.)
+    assert seqs == list(range(seqs[0], int(duration / dt) + 1)) and seqs[0] < 400
     t = np.array([m["t"] for _, m in samples])
     np.testing.assert_allclose(np.diff(t), dt, atol=1e-9)
     wall = np.array([w for w, _ in samples])
@@ -580,7 +580,10 @@ def test_hosted_plants_are_phased_isolated_and_keep_latency_histograms():
         assert 0.004 < float(np.median(lags)) < 0.010, np.median(lags)
         # Late answers are counted; histograms total the steps and the in-time MVs.
         st0, st1 = last_status["h0"], last_status["h1"]
-        assert st1["counters"]["mv_late"] >= 10 and st0["counters"]["mv_late"] <= 2
+        # (h0 answers at once, but a stall of the machine longer than the 20 ms period
+        # makes one of its MVs late, so allow 5 % of them.)
+        assert st1["counters"]["mv_late"] >= 10
+        assert st0["counters"]["mv_late"] <= 0.05 * st0["counters"]["samples"]
         for st in (st0, st1):
             assert len(st["lateness_hist"]) == len(LATENCY_BINS)
             assert sum(st["lateness_hist"]) == st["counters"]["samples"] - 1

@@ -183,7 +183,7 @@ def test_kill_9_loses_at_most_a_flush_and_recover_makes_it_valid(services, route
     wait_for(lambda: len(messages(tmp_path)) == 5, timeout=5, what="the idle flush")
     sent_at = []
     i = 5
-    end = time.monotonic() + 1.0
+    end = time.monotonic() + 1.5
     while time.monotonic() < end:
         put(client, *pv(i))
         sent_at.append((i, time.monotonic()))
@@ -197,7 +197,9 @@ def test_kill_9_loses_at_most_a_flush_and_recover_makes_it_valid(services, route
     seqs = [m.msg["seq"] for m in read_messages(f)]
     assert seqs == list(range(len(seqs)))
     # Everything sent more than a flush (0.1 s) + delivery slack before the kill is in.
-    must = [s for s, t in sent_at if t < killed - 0.1 - 0.15]
+    # (0.4 s of slack: on an idle machine the newest sample on disk is 0.10-0.11 s old,
+    # but a loaded CI machine can stall the recorder for a while.)
+    must = [s for s, t in sent_at if t < killed - 0.1 - 0.4]
     assert must and seqs[-1] >= must[-1], (seqs[-1], must[-1], i)
     out = tmp_path / "fixed.mcap"
     assert ddc(["log", "recover", str(f), "-o", str(out)]) == 0

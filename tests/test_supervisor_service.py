@@ -6,7 +6,6 @@ model_update and pv_sample.  The supervisor's set points are collected from
 ddc/<loop>/setpoint.
 """
 import json
-import math
 import signal
 import time
 
@@ -337,13 +336,18 @@ def test_no_plant_exits_1_and_optimizer_needs_the_reactor(router, services, clie
     fake.close()
 
 
-def test_sigterm_while_waiting_for_the_plant_exits_0(router, services):
+def test_sigterm_while_waiting_for_the_plant_exits_0(router, services, client):
+    asked = []                      # a plant that hears the description query, never answers
+    q = client.declare_queryable(keys.plant_describe("sv7"), lambda query: asked.append(1))
     p = services.start("-m", "supervisor", "--loop", "sv7", *router.client_args,
                        name="supervisor")
-    time.sleep(1.5)
+    # The supervisor asks only once its session is open, after its SIGTERM handler is in
+    # (a fixed sleep could signal a slow start before the handler exists).
+    wait_for(lambda: asked or p.poll() is not None, 20, what="the plant description query")
     assert p.poll() is None
     p.send_signal(signal.SIGTERM)
     assert p.wait(10) == 0
+    q.undeclare()
 
 
 def test_real_services_an_accepted_request_starts_a_transient(router, services, client,
