@@ -3,7 +3,7 @@
     python -m controller --loop NAME (--model KP,T,B,D[,A] | --model-file FILE.json |
         --identify) [--per-direction] [--runs DIR] [--pv-timeout S] [--failsafe MV]
         [--step-size FRAC] [--step-direction mid|up|down] [--step-return optimal|step]
-        [--mv-limits LO:HI] [--tuning robust|tight|TAU_C]
+        [--mv-limits LO:HI] [--tuning robust|tight|TAU_C] [--switch-timing sample|average]
         [--describe-timeout S] [--listen ..] [--connect ..] [--zmode ..]
     python -m controller --site FILE [--group NAME | --loops A,B] [zenoh options]
 
@@ -30,6 +30,7 @@ from schemas.cli import (add_site_arguments, arg_type, close_hosted, loop_name, 
                          site_loops, site_settings, Usage)
 
 from .models import SOPDT
+from .modes import SWITCH_TIMINGS
 
 PROG = "python -m controller"
 
@@ -126,6 +127,11 @@ def build_parser() -> Parser:
                    metavar="robust|tight|TAU_C",
                    help="PID tuning: SIMC with the robust (default) or tight closed-loop "
                         "time constant, or TAU_C in s")
+    p.add_argument("--switch-timing", choices=SWITCH_TIMINGS, default="sample",
+                   help="the MV over the sample period that contains a switch: the old "
+                        "bound until the next sample (default, the paper's; on/off "
+                        "final control elements) or the planned MV's time-average over "
+                        "it (exact to first order in dt: for a coarse dt)")
     p.add_argument("--describe-timeout", type=positive, default=30.0, metavar="S",
                    help="wall s to wait for the plant's description at start (default 30)")
     session.add_arguments(p, role="connect")
@@ -221,12 +227,13 @@ def _config(args, models, plant: dict, zsettings):
                         step_size=args.step_size, step_direction=args.step_direction,
                         step_return=args.step_return,
                         rel_rms_limit=args.rel_rms_limit, mv_limits=args.mv_limits,
-                        tau_c=args.tuning)
+                        tau_c=args.tuning, switch_timing=args.switch_timing)
     what = ("identifying the model by a step test" if args.identify else
             f"model {models['up']}" if models["up"] == models["down"] else
             f"models up {models['up']} / down {models['down']}")
     log(args.loop, f"plant {plant['name']} (MV [{lo:g}, {hi:g}], dt {plant['dt']:g} s, "
-                   f"{plant['mode']}); {what}; tuning {args.tuning}; runs "
+                   f"{plant['mode']}); {what}; tuning {args.tuning}; switch timing "
+                   f"{args.switch_timing}; runs "
                    f"{Path(args.runs) / args.loop}; zenoh {zsettings.mode} connect "
                    f"{zsettings.connect}")
     return cfg

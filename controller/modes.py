@@ -18,12 +18,27 @@ Modes::
 
 Switching convention and its error
 ----------------------------------
-The MV can change only at samples (it is held between them).  A switch planned at ``ts``
-(after the transient's time zero) happens at the first sample ``t >= ts``; so each of
-t2, t4 and t5 is applied late by less than one sample period ``h``.  A late switch leaves
-the lags a little off the target; to first order the PV at t5 misses ``r`` by at most
-about ``|Kp| (K - k) h / T`` (and the slope is off by up to ``|Kp| (K - k) h / (b T^2)``),
-which the PID removes after the hand-off.  Choose ``h`` well below ``b T``.
+The MV can change only at samples (it is held between them).  The mode changes at the
+first sample ``t >= ts`` after a switch planned at ``ts``.  What the MV does over the
+sample period that contains a switch is ``switch_timing``:
+
+* ``"sample"`` (default; the paper's DDC convention and the only choice for an on/off
+  final control element): the MV stays on the old bound until that sample, so each of
+  t2 and t4 is applied late by less than one sample period ``h``.  To first order the PV at t5 then
+  misses ``r`` by up to about ``|Kp| (K - k) h / T`` (and the slope by up to
+  ``|Kp| (K - k) h / (b T^2)``), which the PID removes after the hand-off.
+* ``"average"``: that one period holds the time-average of the planned MV over
+  it, a value between the two levels, so the MV's integral over every period is the
+  planned one.  The first-order error cancels; what is left is of order ``h^2``, which
+  matters when ``h`` is not small against the second bang.  On the second-order plant
+  at h = 1 s (second bang ~3 s) it cuts the first change's overshoot from 4.5 % to
+  0.02 % and its 2 % settling time from 47 s to 18 s (``ddc sim --plant second-order
+  --auto --dt 1 [--switch-timing average]``).  It is not the default because on the
+  nonlinear reactor (dt 1 s, eight refitted changes) it lowered most overshoots but a
+  change that settled fast closed its record before the slow drift that followed: the
+  next change started 0.8 K short of its set point and took 173 s to settle, not 83 s.
+
+Either way choose ``h`` well below ``b T``; t5 (the hand-off) is taken at a sample.
 
 Records
 -------
@@ -55,6 +70,7 @@ __all__ = ["TimeOptimalController", "Transient", "REGULATING", "BANG1", "BANG2",
 
 REGULATING, BANG1, BANG2, HOLD, MANUAL = "REGULATING", "BANG1", "BANG2", "HOLD", "MANUAL"
 STEP_TEST = "STEP_TEST"
+SWITCH_TIMINGS = ("sample", "average")
 REST_MAX_SAMPLES = 5000     # cap on the rest-point history (samples)
 UP, DOWN = "up", "down"
 
@@ -97,6 +113,14 @@ class Transient:
     def record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return np.array(self.t), np.array(self.mv), np.array(self.pv)
 
+    def mean_mv(self, t: float, h: float) -> float:
+        """Time-average (MV units) over ``[t, t + h]`` of the planned MV: the first bound
+        before t2, the second to t4, ``mf`` after."""
+        a = min(max(self.t2, t), t + h)
+        b = min(max(self.t4, t), t + h)
+        return ((a - t) * self.first_bound + (b - a) * self.second_bound
+                + (t + h - b) * self.mf) / h
+
 
 class TimeOptimalController:
     """Time-optimum set-point changes with PID regulation in between.
@@ -135,13 +159,19 @@ class TimeOptimalController:
     tau_c : float or {"robust", "tight"}
         Closed-loop time constant (s) or rule for the default PID and :meth:`retune_pid`
         (:mod:`controller.tuning`; default the robust rule).
+    switch_timing : {"sample", "average"}
+        The MV over a sample period that contains t2 or t4 (module docstring):
+        ``"sample"`` (default) the old bound until the next sample, as an on/off final
+        control element must; ``"average"`` the planned MV's time-average over the
+        period, which needs ``dt``.
     """
 
     def __init__(self, model, mv_min: float, mv_max: float, pid: PID | None = None, *,
                  dt: float = 0.0, preroll: int = 10, settle_band: float = 0.02,
                  settle_time: float | None = None, max_after_t5: float | None = None,
                  mv0: float | None = None, setpoint: float | None = None,
-                 handoff: bool = True, tau_c: float | str | None = DEFAULT_TAU_C) -> None:
+                 handoff: bool = True, tau_c: float | str | None = DEFAULT_TAU_C,
+                 switch_timing: str = "sample") -> None:
         models = model if isinstance(model, dict) else {UP: model, DOWN: model}
         for m in models.values():
             why = m.problem()
@@ -149,12 +179,18 @@ class TimeOptimalController:
                 raise ValueError(f"invalid model: {why}")
         if not mv_max > mv_min:
             raise ValueError(f"need mv_max > mv_min (got {mv_max}, {mv_min})")
+        if switch_timing not in SWITCH_TIMINGS:
+            raise ValueError(f"switch_timing must be one of {SWITCH_TIMINGS}, "
+                             f"not {switch_timing!r}")
+        if switch_timing == "average" and not dt > 0:
+            raise ValueError("switch_timing 'average' needs the sample period dt > 0")
         self.models: dict[str, SOPDT] = {UP: models[UP].normalized(),
                                          DOWN: models[DOWN].normalized()}
         self.mv_min, self.mv_max = float(mv_min), float(mv_max)
         closed_loop_tc(self.models[UP], tau_c, dt=dt)     # ValueError on a bad tau_c
         self.tau_c = tau_c
         self.dt = float(dt)
+        self.switch_timing = switch_timing
         self.pid = pid or pid_from_model(self.tuning_model(), mv_min, mv_max, tau_c, dt=dt)
         self.preroll, self.settle_band = int(preroll), float(settle_band)
         self.handoff = bool(handoff)
@@ -395,10 +431,12 @@ class TimeOptimalController:
             self.pid.set_auto(t, pv, tr.r, tr.mf)
             self._emit("handoff", planned=tr.t5, pv=pv)
             return self.pid.output
-        if self.mode == BANG1:
-            return self.pid.track(t, pv, tr.first_bound)
-        if self.mode == BANG2:
-            return self.pid.track(t, pv, tr.second_bound)
+        if self.mode in (BANG1, BANG2):
+            u, ts = ((tr.first_bound, tr.t2) if self.mode == BANG1
+                     else (tr.second_bound, tr.t4))
+            if self.switch_timing == "average" and t + self.dt > ts + eps:
+                u = tr.mean_mv(t, self.dt)    # this period contains the switch
+            return self.pid.track(t, pv, u)
         if self.mode == HOLD:                 # (without hand-off the record may be closed)
             return self.pid.track(t, pv, tr.mf if tr is not None else self.mv)
         if self.mode == MANUAL:

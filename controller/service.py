@@ -83,7 +83,10 @@ class ServiceConfig:
     ``mv_limits`` are the controller's output limits ``(lo, hi)``, MV units, inside the
     plant's physical range (None: the plant's range): the bang-bang bounds and the PID's
     clamp.  ``tau_c`` is the PID tuning rule (:func:`controller.tuning.simc`: "robust",
-    "tight" or a closed-loop time constant in s).
+    "tight" or a closed-loop time constant in s).  ``switch_timing`` is the MV over a
+    sample period that contains a switch: ``sample`` (the old bound until the next
+    sample, the paper's convention) or ``average`` (the planned MV's time-average over
+    it); see :mod:`controller.modes`.
     """
 
     loop: str
@@ -99,6 +102,7 @@ class ServiceConfig:
     rel_rms_limit: float | None = None
     mv_limits: tuple[float, float] | None = None
     tau_c: float | str = DEFAULT_TAU_C
+    switch_timing: str = "sample"
 
 
 def log(loop: str, text: str) -> None:
@@ -173,7 +177,8 @@ class ControllerService(Learning):
 
     def _new_controller(self, models: dict, mv0: float, old=None) -> TimeOptimalController:
         ctl = TimeOptimalController(dict(models), self.mv_min, self.mv_max, dt=self.dt,
-                                    preroll=PREROLL, mv0=mv0, tau_c=self.cfg.tau_c)
+                                    preroll=PREROLL, mv0=mv0, tau_c=self.cfg.tau_c,
+                                    switch_timing=self.cfg.switch_timing)
         if old is not None:                 # counters are totals since start
             ctl.counters = old.counters
         if self._ident is not None:         # hold the MV still until the step test

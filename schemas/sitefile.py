@@ -130,6 +130,7 @@ LOOP_KEYS = {
     "step_size": ("controller", "--step-size", _scalar),
     "step_direction": ("controller", "--step-direction", _scalar),
     "step_return": ("controller", "--step-return", _scalar),
+    "switch_timing": ("controller", "--switch-timing", _scalar),
     "rel_rms_limit": ("controller", "--rel-rms-limit", _scalar),
     "pv_range": ("supervisor", "--pv-range", _pair),
     "schedule": ("supervisor", "--schedule", lambda v, w: _rows(v, 2, w)),

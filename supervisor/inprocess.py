@@ -77,7 +77,8 @@ def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
                policy: str, t2: float | None = None, t4: float | None = None,
                model: SOPDT | None = None, handoff: bool = True,
                dead_time: float | None = None,
-               tau_c: float | str | None = DEFAULT_TAU_C) -> Run:
+               tau_c: float | str | None = DEFAULT_TAU_C,
+               switch_timing: str = "sample") -> Run:
     """Simulate the change ``r0 -> r`` under one policy.
 
     Parameters
@@ -99,6 +100,10 @@ def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
         it has one, else 0).
     tau_c : float or {"robust", "tight"}
         The PID's closed-loop time constant or rule (:mod:`controller.tuning`).
+    switch_timing : {"average", "sample"}
+        ``auto``: the MV over a sample period containing a switch
+        (:class:`~controller.modes.TimeOptimalController`).  ``programmed`` always
+        switches at the first sample at or after t2 and t4, as by hand.
     """
     m0 = rest_mv(plant, r0)
     plant.reset(m0)
@@ -156,7 +161,7 @@ def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
     if policy != "auto":
         raise ValueError(f"unknown policy {policy!r}")
     ctl = TimeOptimalController(model, k, K, dt=dt, mv0=m0, setpoint=r0, handoff=handoff,
-                                preroll=PREROLL, tau_c=tau_c)
+                                preroll=PREROLL, tau_c=tau_c, switch_timing=switch_timing)
     events = []
 
     def decide(t, y):
@@ -253,7 +258,8 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
                  per_direction: bool = False, max_samples: int = 2_000_000,
                  on_row=None, rel_rms_limit: float | None = None,
                  tau_c: float | str | None = DEFAULT_TAU_C,
-                 retune: bool = True) -> list[CampaignRow]:
+                 retune: bool = True,
+                 switch_timing: str = "sample") -> list[CampaignRow]:
     """A series of set-point changes on one continuously running plant, refitting the
     model after every transient (the product's adaptive loop, in process).
 
@@ -268,12 +274,14 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
     ``model0`` is one SOPDT or ``{"up": ..., "down": ...}``; ``rel_rms_limit`` goes to
     every refit (:func:`controller.refit.refit`; a nonlinear plant needs more than the
     default, :data:`controller.refit.NONLINEAR_REL_RMS_LIMIT`); ``tau_c`` is the PID's
-    tuning rule (:mod:`controller.tuning`).
+    tuning rule (:mod:`controller.tuning`); ``switch_timing`` the MV over a sample period
+    that contains a switch (:class:`~controller.modes.TimeOptimalController`).
     """
     m0 = rest_mv(plant, plant.pv)
     plant.reset(m0)
     ctl = TimeOptimalController(model0, plant.mv_min, plant.mv_max, dt=dt, mv0=m0,
-                                setpoint=plant.pv, preroll=PREROLL, tau_c=tau_c)
+                                setpoint=plant.pv, preroll=PREROLL, tau_c=tau_c,
+                                switch_timing=switch_timing)
     rows: list[CampaignRow] = []
     todo = list(setpoints)
     # Wait at least a major time constant at rest between changes, as a supervisor

@@ -35,7 +35,9 @@ def test_refits_converge_with_measurement_noise(seed):
     rows = run_campaign(plant, [0.65, 0.5, 0.65], WRONG, DT)
     assert all(r.adopted for r in rows)
     m = SOPDT.from_dict(rows[2].fit)
-    assert (m.Kp, m.T, m.b, m.d) == pytest.approx((1.0, 20.0, 0.5, 0.1), rel=0.05)
+    # The noise alone moves the worst parameter by 0.1-5.7 % (seeds 1-20, measured with
+    # either switch timing; the starting model is 30-100 % off): 8 % is its spread.
+    assert (m.Kp, m.T, m.b, m.d) == pytest.approx((1.0, 20.0, 0.5, 0.1), rel=0.08)
     best = optimum(rows[2].r0, rows[2].r)
     assert rows[2].figures["settling_10"] <= 1.05 * best["settling_10"]
     assert rows[2].figures["overshoot_pct"] < 3.0

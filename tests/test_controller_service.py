@@ -510,3 +510,27 @@ def test_retune_pid_is_bumpless_and_matches_the_simc_tuning():
     # Next sample: one step of integral action, 2.5e-4 (an unabsorbed change of Kc
     # would bump the MV by (Kc_new - Kc_old) x 0.01, about 0.05).
     assert abs(ctl.on_sample(30 * DT, 0.51) - mv[-1]) < 1e-3
+
+
+@pytest.mark.parametrize("timing", ["sample", "average"])
+def test_switch_timing_reaches_the_mvs_the_service_sends(tmp_path, timing):
+    """``switch_timing`` (``--switch-timing``, site key ``switch_timing``) is what the
+    service's MV commands do over the periods holding t2 and t4: stay on a bound, or
+    hold a value between the levels there and only there (the real service class, driven
+    sample by sample in process; see test_identify_flow)."""
+    from test_identify_flow import Rig
+
+    r = Rig(tmp_path, identify=False, models={"up": TRUE, "down": TRUE},
+            switch_timing=timing)
+    r.step(50)
+    r.setpoint(0.65, 1)
+    r.until(lambda: r.events("handoff"))
+    (started,) = r.events("transient_started")
+    plan = started["plan"]
+    mvs = [m for m in r.msgs("/mv") if m.get("mode") in ("BANG1", "BANG2")]
+    levels = {plan["first_bound"], plan["second_bound"], plan["mf"]}
+    between = [m for m in mvs if all(abs(m["mv"] - v) > 1e-12 for v in levels)]
+    assert len(mvs) > 100
+    assert len(between) == (0 if timing == "sample" else 2), between
+    for m in between:          # the period [t, t + dt] contains a switch
+        assert any(m["t"] < started["t"] + plan[k] < m["t"] + Rig.DT for k in ("t2", "t4"))

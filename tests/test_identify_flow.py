@@ -76,9 +76,9 @@ class Rig:
 
     def __init__(self, tmp, **cfg):
         self.session = _Session()
+        cfg = {"models": None, "identify": True, **cfg}
         self.svc = ControllerService(
-            self.session, ServiceConfig(loop="L", models=None, identify=True,
-                                        runs=Path(tmp), **cfg),
+            self.session, ServiceConfig(loop="L", runs=Path(tmp), **cfg),
             {"mv_min": 0.0, "mv_max": 1.0, "dt": self.DT, "pv_units": "", "mv_units": "",
              "mv": 0.5, "t": 0.0})
         self.svc._worker = self.worker = _Worker()

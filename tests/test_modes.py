@@ -37,7 +37,7 @@ def setup(model=EQ8, m0=0.5, dt=0.1, **kw):
 
 def test_sequence_switches_at_first_sample_at_or_after_plan_and_hands_off_bumplessly():
     dt = 0.1
-    plant, ctl = setup(dt=dt)
+    plant, ctl = setup(dt=dt, switch_timing="sample")
     t, pv, mv, modes, events = drive(plant, ctl, dt, 1200, at={50: 0.65})
     ref = switching_times(EQ8, 0.5, 0.65, 1, 0)
     t0 = t[50]
@@ -57,10 +57,48 @@ def test_sequence_switches_at_first_sample_at_or_after_plan_and_hands_off_bumple
     assert "transient_done" in kinds
 
 
+def test_average_switch_timing_keeps_the_planned_mv_integral_and_lands_on_r():
+    """switch_timing "average": the period containing t2 (t4) holds the time-average of
+    the planned MV over it, so the MV's integral is the planned one at every sample; the
+    PV at t5 is then far closer to r than with switches taken at the next sample."""
+    for dt in (1.0, 0.5, 0.25):                 # coarse: the second bang is ~3 s
+        runs = {}
+        for timing in ("sample", "average"):
+            plant, ctl = setup(dt=dt, switch_timing=timing)
+            n0 = int(round(10 / dt))
+            t, pv, mv, modes, _ = drive(plant, ctl, dt, n0 + int(round(40 / dt)),
+                                        at={n0: 0.65})
+            i5 = next(i for i in range(n0 + 1, len(modes)) if modes[i] == REGULATING)
+            runs[timing] = (t, pv, mv, modes, n0, i5)
+        ref = switching_times(EQ8, 0.5, 0.65, 1, 0)
+        t, pv, mv, modes, n0, i5 = runs["average"]
+        assert modes == runs["sample"][3]       # the modes change at the same samples
+        # The planned MV (1 to t2, 0 to t4, mf after) integrated from the change to the
+        # end of each period, against the held MV's integral: equal at every period.
+        tau = t[n0 + 1:i5 + 1] - t[n0]
+        planned = (np.minimum(tau, ref.t2) + ref.mf * np.maximum(tau - ref.t4, 0.0))
+        held = np.cumsum(mv[n0:i5]) * dt
+        np.testing.assert_allclose(held, planned, atol=1e-9)
+        between = (mv[n0:i5] > 0) & (mv[n0:i5] < 1) & (np.abs(mv[n0:i5] - ref.mf) > 1e-12)
+        assert 1 <= between.sum() <= 2          # only the periods that hold a switch
+        err = abs(pv[i5] - 0.65)
+        err_sample = abs(runs["sample"][1][runs["sample"][5]] - 0.65)
+        bound = abs(EQ8.Kp) * 1.0 * dt / EQ8.T  # the sampled switches' first-order bound
+        assert err < 0.01 * bound and err < err_sample / 5, (dt, err, err_sample)
+
+
+def test_average_switch_timing_needs_the_sample_period():
+    with pytest.raises(ValueError, match="dt"):
+        TimeOptimalController(EQ8, 0.0, 1.0, switch_timing="average")
+    with pytest.raises(ValueError, match="switch_timing"):
+        TimeOptimalController(EQ8, 0.0, 1.0, dt=0.1, switch_timing="late")
+    assert TimeOptimalController(EQ8, 0.0, 1.0).switch_timing == "sample"   # the default
+
+
 def test_error_at_t5_shrinks_with_the_sample_period():
     errs = []
     for dt in (0.4, 0.1, 0.025):
-        plant, ctl = setup(dt=dt)
+        plant, ctl = setup(dt=dt, switch_timing="sample")
         n0 = int(round(5 / dt))
         t, pv, _, modes, _ = drive(plant, ctl, dt, n0 + int(round(25 / dt)), at={n0: 0.65})
         i5 = next(i for i in range(n0 + 1, len(modes)) if modes[i] == REGULATING)

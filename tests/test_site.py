@@ -54,6 +54,7 @@ def test_defaults_apply_and_loop_values_win_and_reach_the_right_service():
         name = "B"
         tuning = 40
         identify = true
+        switch_timing = "average"
         schedule = [[600, 72.0], [1800, 70.5]]
         group = "east"
     """, "t.toml")
@@ -63,6 +64,7 @@ def test_defaults_apply_and_loop_values_win_and_reach_the_right_service():
     assert "--mv-limits=-1.0:1.5" in a.args["supervisor"]          # both plan with them
     assert a.args["plant"] == ["--loop", "A", "--plant=water-tank"]
     assert "--tuning=40" in b.args["controller"] and "--identify" in b.args["controller"]
+    assert "--switch-timing=average" in b.args["controller"]
     assert "--schedule=600:72.0,1800:70.5" in b.args["supervisor"]
     assert (a.group, b.group) == ("main", "east") and site.groups() == ["east", "main"]
     assert site.clock_args() == ["--mode", "realtime", "--speed", "5.0"]
@@ -357,6 +359,7 @@ def test_a_hosting_process_starts_each_loop_when_its_plant_answers_and_waits_for
     ('mv_limits = [0.5, 2.5]', "outside the plant's MV range"),
     ('failsafe = 3.0', "outside the MV limits"),
     ('identify = false', "needs a model"),
+    ('switch_timing = "late"', "switch-timing"),
 ])
 def test_check_site_catches_what_only_a_running_service_would(extra, words):
     from supervisor.cli.common import CliError

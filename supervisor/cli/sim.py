@@ -3,6 +3,7 @@ from __future__ import annotations
 
 
 from controller.models import SOPDT
+from controller.modes import SWITCH_TIMINGS
 from plant_sim.catalog import make_plant, plant_names
 from plant_sim.noise import Disturbed
 from supervisor.inprocess import identify_by_step_test, run_change
@@ -35,6 +36,10 @@ def add_parser(sub) -> None:
                    help="model for --auto/--pid/--handoff pid (default: identified by a step test)")
     p.add_argument("--handoff", choices=("none", "pid"), help="after t5: hold the final MV "
                    "open loop or hand over to the PID (default: pid with --auto, else none)")
+    p.add_argument("--switch-timing", choices=SWITCH_TIMINGS, default="sample",
+                   help="--auto: the MV over the sample period containing a switch, the "
+                        "old bound until the next sample (default) or the planned MV's "
+                        "time-average (--t2/--t4 always switch at samples)")
     p.add_argument("--dt", type=positive, help="sample period, s (plant default)")
     p.add_argument("--duration", type=positive, help="run length after the change, s")
     p.add_argument("--noise", type=finite, default=0.0, help="PV measurement noise SD, PV units")
@@ -84,7 +89,8 @@ def run(args) -> int:
         if model is None and (policy in ("auto", "pid") or handoff):
             model, ident = identify_by_step_test(plant, r0, r, dt, duration)
         result = run_change(plant, r0, r, dt, duration, policy=policy, t2=args.t2,
-                            t4=args.t4, model=model, handoff=handoff)
+                            t4=args.t4, model=model, handoff=handoff,
+                            switch_timing=args.switch_timing)
     except ValueError as e:
         raise CliError(str(e), code=1) from None
     figs = result.metrics()
