@@ -205,7 +205,10 @@ class TimeOptimalController:
         self._recent: deque = deque(maxlen=max(1, self.preroll))
         # Longer history for the rest point: a PID output jittering on measurement noise
         # needs a time constant's worth of samples to average out (see _rest_point).
+        # Only samples of the current REGULATING or MANUAL stretch: a change asked for
+        # soon after a transient must not average that transient's PV and MV.
         self._rest: deque = deque(maxlen=REST_MAX_SAMPLES)
+        self._rest_mode: str | None = None
         self._events: list[dict] = []
         self.counters = {"samples": 0, "rejected_samples": 0, "setpoints_accepted": 0,
                          "setpoints_refused": 0, "replans": 0, "transients": 0}
@@ -350,7 +353,11 @@ class TimeOptimalController:
             self._start(t, r)
         self.mv = self._advance(t, pv)
         self._recent.append((t, self.mv, pv))
-        self._rest.append((t, self.mv, pv))
+        if self.mode != self._rest_mode:      # a new stretch: what came before is no rest
+            self._rest.clear()
+            self._rest_mode = self.mode
+        if self.mode in (REGULATING, MANUAL):
+            self._rest.append((t, self.mv, pv))
         self._record(t, pv)
         return self.mv
 
@@ -359,7 +366,10 @@ class TimeOptimalController:
         """Mean PV and MV over the last ``T`` s (at least the pre-roll), the rest point
         a change from REGULATING is planned from.  Its MV error becomes an error in
         ``mf`` and so a PV offset after the transient: averaging over a major time
-        constant keeps that well below the noise of a single sample."""
+        constant keeps that well below the noise of a single sample.  The window
+        never reaches back past the start of the current REGULATING (or MANUAL)
+        stretch, so a change asked for soon after the last one's hand-off is not
+        planned from an average that includes that transient."""
         if not self._rest:
             return self.pv, self.mv
         window = max(m.T for m in self.models.values())

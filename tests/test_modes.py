@@ -133,6 +133,23 @@ def test_setpoint_changed_mid_transient_replans_from_state():
     assert plan["first_bound"] == 0.0                             # heading back down first
 
 
+def test_a_change_soon_after_a_hand_off_is_planned_from_the_rest_after_it():
+    """The rest point (mean PV and MV over up to T s) starts at the hand-off: a change
+    asked for 3 s after it is planned from r and mf, not from an average that reaches
+    back into the bang-bang (which gave a PV of 0.582 here)."""
+    dt = 0.1
+    plant, ctl = setup(dt=dt)
+    modes = drive(plant, ctl, dt, 400, at={50: 0.65})[3]
+    i5 = next(i for i in range(51, len(modes)) if modes[i] == REGULATING)
+    n = i5 + int(round(3.0 / dt))              # 3 s after t5, well inside T = 20 s
+    plant, ctl = setup(dt=dt)                  # again, with the second change at n
+    _, _, _, _, events = drive(plant, ctl, dt, n + 5, at={50: 0.65, n: 0.5})
+    _, second = [e for _, e in events if e["kind"] == "transient_started"]
+    assert second["r0"] == pytest.approx(0.65, abs=2e-3)
+    assert second["m0"] == pytest.approx(0.65, abs=1e-2)   # mf of 0.65 (Kp = 1); the PID
+    # is still settling the MV 3 s after t5
+
+
 def test_infeasible_setpoint_is_refused_and_regulation_goes_on():
     plant, ctl = setup()
     drive(plant, ctl, 0.1, 20)
