@@ -3,7 +3,7 @@
     python -m controller --loop NAME (--model KP,T,B,D[,A] | --model-file FILE.json |
         --identify) [--per-direction] [--runs DIR] [--pv-timeout S] [--failsafe MV]
         [--step-size FRAC] [--step-direction mid|up|down] [--step-return optimal|step]
-        [--mv-limits LO:HI] [--tuning robust|tight|TAU_C] [--switch-timing sample|average]
+        [--mv-limits LO:HI] [--tuning robust|tight|TAU_C] [--switch-timing average|sample]
         [--describe-timeout S] [--listen ..] [--connect ..] [--zmode ..]
     python -m controller --site FILE [--group NAME | --loops A,B] [zenoh options]
 
@@ -127,11 +127,11 @@ def build_parser() -> Parser:
                    metavar="robust|tight|TAU_C",
                    help="PID tuning: SIMC with the robust (default) or tight closed-loop "
                         "time constant, or TAU_C in s")
-    p.add_argument("--switch-timing", choices=SWITCH_TIMINGS, default="sample",
-                   help="the MV over the sample period that contains a switch: the old "
-                        "bound until the next sample (default, the paper's; on/off "
-                        "final control elements) or the planned MV's time-average over "
-                        "it (exact to first order in dt: for a coarse dt)")
+    p.add_argument("--switch-timing", choices=SWITCH_TIMINGS, default="average",
+                   help="the MV over the sample period that contains a switch: the "
+                        "planned MV's time-average over it (default; exact to first "
+                        "order in dt) or the old bound until the next sample (the "
+                        "paper's; for on/off final control elements)")
     p.add_argument("--describe-timeout", type=positive, default=30.0, metavar="S",
                    help="wall s to wait for the plant's description at start (default 30)")
     session.add_arguments(p, role="connect")

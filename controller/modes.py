@@ -22,21 +22,20 @@ The MV can change only at samples (it is held between them).  The mode changes a
 first sample ``t >= ts`` after a switch planned at ``ts``.  What the MV does over the
 sample period that contains a switch is ``switch_timing``:
 
-* ``"sample"`` (default; the paper's DDC convention and the only choice for an on/off
-  final control element): the MV stays on the old bound until that sample, so each of
+* ``"sample"`` (the paper's DDC convention and the only choice for an on/off final
+  control element): the MV stays on the old bound until that sample, so each of
   t2 and t4 is applied late by less than one sample period ``h``.  To first order the PV at t5 then
   misses ``r`` by up to about ``|Kp| (K - k) h / T`` (and the slope by up to
   ``|Kp| (K - k) h / (b T^2)``), which the PID removes after the hand-off.
-* ``"average"``: that one period holds the time-average of the planned MV over
+* ``"average"`` (default): that one period holds the time-average of the planned MV over
   it, a value between the two levels, so the MV's integral over every period is the
   planned one.  The first-order error cancels; what is left is of order ``h^2``, which
   matters when ``h`` is not small against the second bang.  On the second-order plant
   at h = 1 s (second bang ~3 s) it cuts the first change's overshoot from 4.5 % to
   0.02 % and its 2 % settling time from 47 s to 18 s (``ddc sim --plant second-order
-  --auto --dt 1 [--switch-timing average]``).  It is not the default because on the
-  nonlinear reactor (dt 1 s, eight refitted changes) it lowered most overshoots but a
-  change that settled fast closed its record before the slow drift that followed: the
-  next change started 0.8 K short of its set point and took 173 s to settle, not 83 s.
+  --auto --dt 1 --switch-timing sample|average``).  On the reactor (dt 1 s, eight
+  refitted changes from the step-test model) the overshoots after the first are
+  0-1.2 %, against 0-10.5 % with ``"sample"``.
 
 Either way choose ``h`` well below ``b T``; t5 (the hand-off) is taken at a sample.
 
@@ -70,7 +69,7 @@ __all__ = ["TimeOptimalController", "Transient", "REGULATING", "BANG1", "BANG2",
 
 REGULATING, BANG1, BANG2, HOLD, MANUAL = "REGULATING", "BANG1", "BANG2", "HOLD", "MANUAL"
 STEP_TEST = "STEP_TEST"
-SWITCH_TIMINGS = ("sample", "average")
+SWITCH_TIMINGS = ("average", "sample")
 REST_MAX_SAMPLES = 5000     # cap on the rest-point history (samples)
 UP, DOWN = "up", "down"
 
@@ -159,11 +158,11 @@ class TimeOptimalController:
     tau_c : float or {"robust", "tight"}
         Closed-loop time constant (s) or rule for the default PID and :meth:`retune_pid`
         (:mod:`controller.tuning`; default the robust rule).
-    switch_timing : {"sample", "average"}
+    switch_timing : {"average", "sample"}
         The MV over a sample period that contains t2 or t4 (module docstring):
-        ``"sample"`` (default) the old bound until the next sample, as an on/off final
-        control element must; ``"average"`` the planned MV's time-average over the
-        period, which needs ``dt``.
+        ``"average"`` (default) the planned MV's time-average over the period, which
+        needs ``dt``; ``"sample"`` the old bound until the next sample, as an on/off
+        final control element must.
     """
 
     def __init__(self, model, mv_min: float, mv_max: float, pid: PID | None = None, *,
@@ -171,7 +170,7 @@ class TimeOptimalController:
                  settle_time: float | None = None, max_after_t5: float | None = None,
                  mv0: float | None = None, setpoint: float | None = None,
                  handoff: bool = True, tau_c: float | str | None = DEFAULT_TAU_C,
-                 switch_timing: str = "sample") -> None:
+                 switch_timing: str = "average") -> None:
         models = model if isinstance(model, dict) else {UP: model, DOWN: model}
         for m in models.values():
             why = m.problem()
@@ -183,7 +182,8 @@ class TimeOptimalController:
             raise ValueError(f"switch_timing must be one of {SWITCH_TIMINGS}, "
                              f"not {switch_timing!r}")
         if switch_timing == "average" and not dt > 0:
-            raise ValueError("switch_timing 'average' needs the sample period dt > 0")
+            raise ValueError("switch_timing 'average' needs the sample period dt > 0 "
+                             "(or switch_timing='sample')")
         self.models: dict[str, SOPDT] = {UP: models[UP].normalized(),
                                          DOWN: models[DOWN].normalized()}
         self.mv_min, self.mv_max = float(mv_min), float(mv_max)

@@ -84,9 +84,9 @@ class ServiceConfig:
     plant's physical range (None: the plant's range): the bang-bang bounds and the PID's
     clamp.  ``tau_c`` is the PID tuning rule (:func:`controller.tuning.simc`: "robust",
     "tight" or a closed-loop time constant in s).  ``switch_timing`` is the MV over a
-    sample period that contains a switch: ``sample`` (the old bound until the next
-    sample, the paper's convention) or ``average`` (the planned MV's time-average over
-    it); see :mod:`controller.modes`.
+    sample period that contains a switch: ``average`` (the planned MV's time-average
+    over it) or ``sample`` (the old bound until the next sample, the paper's convention,
+    for an on/off final control element); see :mod:`controller.modes`.
     """
 
     loop: str
@@ -102,7 +102,7 @@ class ServiceConfig:
     rel_rms_limit: float | None = None
     mv_limits: tuple[float, float] | None = None
     tau_c: float | str = DEFAULT_TAU_C
-    switch_timing: str = "sample"
+    switch_timing: str = "average"
 
 
 def log(loop: str, text: str) -> None:

@@ -78,7 +78,7 @@ def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
                model: SOPDT | None = None, handoff: bool = True,
                dead_time: float | None = None,
                tau_c: float | str | None = DEFAULT_TAU_C,
-               switch_timing: str = "sample") -> Run:
+               switch_timing: str = "average") -> Run:
     """Simulate the change ``r0 -> r`` under one policy.
 
     Parameters
@@ -259,7 +259,7 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
                  on_row=None, rel_rms_limit: float | None = None,
                  tau_c: float | str | None = DEFAULT_TAU_C,
                  retune: bool = True,
-                 switch_timing: str = "sample") -> list[CampaignRow]:
+                 switch_timing: str = "average") -> list[CampaignRow]:
     """A series of set-point changes on one continuously running plant, refitting the
     model after every transient (the product's adaptive loop, in process).
 

@@ -89,10 +89,10 @@ def test_average_switch_timing_keeps_the_planned_mv_integral_and_lands_on_r():
 
 def test_average_switch_timing_needs_the_sample_period():
     with pytest.raises(ValueError, match="dt"):
-        TimeOptimalController(EQ8, 0.0, 1.0, switch_timing="average")
+        TimeOptimalController(EQ8, 0.0, 1.0)                # "average" is the default
     with pytest.raises(ValueError, match="switch_timing"):
         TimeOptimalController(EQ8, 0.0, 1.0, dt=0.1, switch_timing="late")
-    assert TimeOptimalController(EQ8, 0.0, 1.0).switch_timing == "sample"   # the default
+    TimeOptimalController(EQ8, 0.0, 1.0, switch_timing="sample")   # needs no dt
 
 
 def test_error_at_t5_shrinks_with_the_sample_period():

@@ -36,10 +36,10 @@ def add_parser(sub) -> None:
                    help="model for --auto/--pid/--handoff pid (default: identified by a step test)")
     p.add_argument("--handoff", choices=("none", "pid"), help="after t5: hold the final MV "
                    "open loop or hand over to the PID (default: pid with --auto, else none)")
-    p.add_argument("--switch-timing", choices=SWITCH_TIMINGS, default="sample",
+    p.add_argument("--switch-timing", choices=SWITCH_TIMINGS, default="average",
                    help="--auto: the MV over the sample period containing a switch, the "
-                        "old bound until the next sample (default) or the planned MV's "
-                        "time-average (--t2/--t4 always switch at samples)")
+                        "planned MV's time-average (default) or the old bound until the "
+                        "next sample (--t2/--t4 always switch at samples)")
     p.add_argument("--dt", type=positive, help="sample period, s (plant default)")
     p.add_argument("--duration", type=positive, help="run length after the change, s")
     p.add_argument("--noise", type=finite, default=0.0, help="PV measurement noise SD, PV units")
