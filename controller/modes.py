@@ -65,7 +65,7 @@ from .switching import SwitchingResult, switching_times
 from .tuning import DEFAULT_TAU_C, closed_loop_tc, pid_from_model, simc
 
 __all__ = ["TimeOptimalController", "Transient", "REGULATING", "BANG1", "BANG2", "HOLD",
-           "MANUAL", "STEP_TEST"]
+           "MANUAL", "STEP_TEST", "SWITCH_TIMINGS"]
 
 REGULATING, BANG1, BANG2, HOLD, MANUAL = "REGULATING", "BANG1", "BANG2", "HOLD", "MANUAL"
 STEP_TEST = "STEP_TEST"
@@ -135,11 +135,15 @@ class TimeOptimalController:
         The regulating controller; default SIMC-tuned from the model
         (:func:`controller.tuning.pid_from_model`; with two direction models, from the one
         giving the smaller controller gain, see :meth:`tuning_model`).
-    dt : float, optional
-        Nominal sample period (s), only for the default PID tuning's sample-time allowance.
+    dt : float
+        Nominal sample period (s): the default PID tuning's sample-time allowance, and
+        the period ``switch_timing="average"`` (the default, which needs it) averages
+        the planned MV over.  That assumes the next sample comes ``dt`` later: a plant
+        sampled faster than its declared ``dt`` should use ``"sample"``.
     preroll : int
-        Samples kept before each change; their mean is the rest point and they open the
-        transient's record (so a refit sees the process at rest first).
+        Samples kept before each change: they open the transient's record (so a refit
+        sees the process at rest first), and the rest point a change is planned from
+        averages at least this many when the loop has been at rest that long.
     settle_band : float
         Fraction of ``|r - r0|`` the PV must stay within after t5 for the transient to be
         complete.
@@ -363,20 +367,20 @@ class TimeOptimalController:
 
     # ------------------------------------------------------------------ internals
     def _rest_point(self) -> tuple[float, float]:
-        """Mean PV and MV over the last ``T`` s (at least the pre-roll), the rest point
-        a change from REGULATING is planned from.  Its MV error becomes an error in
-        ``mf`` and so a PV offset after the transient: averaging over a major time
-        constant keeps that well below the noise of a single sample.  The window
-        never reaches back past the start of the current REGULATING (or MANUAL)
-        stretch, so a change asked for soon after the last one's hand-off is not
-        planned from an average that includes that transient."""
+        """Mean PV and MV over the last ``T`` s (at least ``preroll`` samples), the rest
+        point a change from REGULATING is planned from.  Its MV error becomes an error
+        in ``mf`` and so a PV offset after the transient: averaging over a major time
+        constant keeps that well below the noise of a single sample.  The window never
+        reaches back past the start of the current REGULATING (or MANUAL) stretch, so
+        a change asked for soon after the last one's hand-off is planned from the few
+        samples since, not from an average that includes that transient."""
         if not self._rest:
             return self.pv, self.mv
         window = max(m.T for m in self.models.values())
-        t_now = self._rest[-1][0]
-        rows = [x for x in self._rest if x[0] >= t_now - window] or list(self._recent)
-        if len(rows) < len(self._recent):
-            rows = list(self._recent)
+        stretch = list(self._rest)
+        rows = [x for x in stretch if x[0] >= stretch[-1][0] - window]
+        if len(rows) < self.preroll:
+            rows = stretch[-self.preroll:]
         _, mv, pv = zip(*rows)
         return float(np.mean(pv)), float(np.mean(mv))
 

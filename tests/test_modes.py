@@ -115,15 +115,19 @@ def test_pid_does_not_integrate_during_the_transient():
     assert P + I + D == pytest.approx(1.0)                       # I back-calculated, not wound up
 
 
-def test_setpoint_changed_mid_transient_replans_from_state():
+@pytest.mark.parametrize("timing", ["sample", "average"])
+def test_setpoint_changed_mid_transient_replans_from_state(timing):
     dt = 0.05
-    plant, ctl = setup(dt=dt)
+    plant, ctl = setup(dt=dt, switch_timing=timing)
     t, pv, mv, modes, events = drive(plant, ctl, dt, 2400, at={100: 0.65, 300: 0.40})
     replans = [e for _, e in events if e["kind"] == "replanned"]
     assert len(replans) == 1 and replans[0]["r"] == 0.40
     i5 = next(i for i in range(301, len(modes)) if modes[i] == REGULATING)
     plan = replans[0]["plan"]
-    assert abs(pv[i5] - 0.40) < abs(EQ8.Kp) * 2 * dt / EQ8.T * 2
+    # Sampled switches: within twice their first-order bound (two plans); averaged,
+    # far inside it (measured 1e-7 here, 4e-5 at dt 0.5).
+    bound = abs(EQ8.Kp) * 2 * dt / EQ8.T * 2
+    assert abs(pv[i5] - 0.40) < (bound if timing == "sample" else 0.01 * bound)
     assert abs(pv[-1] - 0.40) < 1e-3
     # One transient covers both changes; the record holds every sample in order.
     done = [e["transient"] for _, e in events if e["kind"] == "transient_done"]
@@ -133,21 +137,23 @@ def test_setpoint_changed_mid_transient_replans_from_state():
     assert plan["first_bound"] == 0.0                             # heading back down first
 
 
-def test_a_change_soon_after_a_hand_off_is_planned_from_the_rest_after_it():
+@pytest.mark.parametrize("after", [1, 5, 6])
+def test_a_change_soon_after_a_hand_off_is_planned_from_the_rest_after_it(after):
     """The rest point (mean PV and MV over up to T s) starts at the hand-off: a change
-    asked for 3 s after it is planned from r and mf, not from an average that reaches
-    back into the bang-bang (which gave a PV of 0.582 here)."""
-    dt = 0.1
+    asked for ``after`` samples after it (fewer than the pre-roll of 10, or 3 s) is
+    planned from about r and mf, not from samples that reach back into the bang-bang
+    (which gave a PV of 0.56-0.58 here: the second bang lasts 3 s, the pre-roll 5 s)."""
+    dt = 0.5
     plant, ctl = setup(dt=dt)
-    modes = drive(plant, ctl, dt, 400, at={50: 0.65})[3]
-    i5 = next(i for i in range(51, len(modes)) if modes[i] == REGULATING)
-    n = i5 + int(round(3.0 / dt))              # 3 s after t5, well inside T = 20 s
+    modes = drive(plant, ctl, dt, 200, at={20: 0.65})[3]
+    i5 = next(i for i in range(21, len(modes)) if modes[i] == REGULATING)
+    n = i5 + after                             # at most 3 s after t5, inside T = 20 s
     plant, ctl = setup(dt=dt)                  # again, with the second change at n
-    _, _, _, _, events = drive(plant, ctl, dt, n + 5, at={50: 0.65, n: 0.5})
+    _, _, _, _, events = drive(plant, ctl, dt, n + 5, at={20: 0.65, n: 0.5})
     _, second = [e for _, e in events if e["kind"] == "transient_started"]
     assert second["r0"] == pytest.approx(0.65, abs=2e-3)
     assert second["m0"] == pytest.approx(0.65, abs=1e-2)   # mf of 0.65 (Kp = 1); the PID
-    # is still settling the MV 3 s after t5
+    # is still settling the MV after t5
 
 
 def test_infeasible_setpoint_is_refused_and_regulation_goes_on():
