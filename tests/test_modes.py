@@ -87,6 +87,21 @@ def test_average_switch_timing_keeps_the_planned_mv_integral_and_lands_on_r():
         assert err < 0.01 * bound and err < err_sample / 5, (dt, err, err_sample)
 
 
+@pytest.mark.parametrize("spacing", [0.5, 1.5])
+def test_average_switch_timing_follows_the_actual_sample_spacing(spacing):
+    """A plant sampled every ``spacing`` s though the controller was told dt = 1 s: the
+    averaged switch uses the spacing of the samples themselves, so the PV at t5 stays
+    far inside the sampled-switch bound (planned with the declared dt it was 12 % of
+    the bound at 0.5 s)."""
+    plant, ctl = setup(dt=1.0)
+    n0 = int(round(10 / spacing))
+    t, pv, _, modes, _ = drive(plant, ctl, spacing, n0 + int(round(40 / spacing)),
+                               at={n0: 0.65})
+    i5 = next(i for i in range(n0 + 1, len(modes)) if modes[i] == REGULATING)
+    bound = abs(EQ8.Kp) * 1.0 * spacing / EQ8.T
+    assert abs(pv[i5] - 0.65) < 0.01 * bound, (abs(pv[i5] - 0.65), bound)
+
+
 def test_average_switch_timing_needs_the_sample_period():
     with pytest.raises(ValueError, match="dt"):
         TimeOptimalController(EQ8, 0.0, 1.0)                # "average" is the default
