@@ -23,22 +23,21 @@ first sample ``t >= ts`` after a switch planned at ``ts``.  What the MV does ove
 sample period that contains a switch is ``switch_timing``:
 
 * ``"sample"`` (the paper's DDC convention and the only choice for an on/off final
-  control element): the MV stays on the old bound until that sample, so each of
-  t2 and t4 is applied late by less than one sample period ``h``.  To first order the PV at t5 then
-  misses ``r`` by up to about ``|Kp| (K - k) h / T`` (and the slope by up to
+  control element): the MV stays on the old bound until that sample, so each of t2 and
+  t4 is applied late by less than one sample period ``h``.  To first order the PV at t5
+  then misses ``r`` by up to about ``|Kp| (K - k) h / T`` (and the slope by up to
   ``|Kp| (K - k) h / (b T^2)``), which the PID removes after the hand-off.
 * ``"average"`` (default): that one period holds the time-average of the planned MV over
   it, a value between the two levels, so the MV's integral over every period is the
-  planned one.  The period is the median of the last few sample spacings (``dt`` at
-  the very first samples), so a plant sampled at other than its declared ``dt``, or
-  with jitter, is still served: with +-30 % jitter the PV error at t5 was 9x smaller
-  than with ``"sample"`` (median of 20 seeds).  The first-order error cancels; what is left is of order ``h^2``, which
-  matters when ``h`` is not small against the second bang.  On the second-order plant
-  at h = 1 s (second bang ~3 s) it cuts the first change's overshoot from 4.5 % to
-  0.02 % and its 2 % settling time from 47 s to 18 s (``ddc sim --plant second-order
-  --auto --dt 1 --switch-timing sample|average``).  On the reactor (dt 1 s, eight
-  refitted changes from the step-test model) the overshoots after the first are
-  0-1.2 %, against 0-10.5 % with ``"sample"``.
+  planned one, and the first-order error cancels (PV at t5 within 3.1e-5 of ``r`` at
+  h = 0.25-1 s in the tests, against up to 7e-3 with ``"sample"``).  The period is the median of the last few sample spacings (``dt`` at the very first
+  samples), so a plant sampled at other than its declared ``dt``, or with jitter, is
+  served too (+-30 % jitter: PV error at t5 9x smaller than with ``"sample"``, median
+  of 20 seeds).  On the second-order plant at h = 1 s (second bang ~3 s) it cuts the
+  first change's overshoot from 4.5 % to 0.02 % and its 2 % settling time from 47 s to
+  18 s (``ddc sim --plant second-order --auto --dt 1 --switch-timing sample|average``);
+  on the reactor (dt 1 s, eight refitted changes from the step-test model) the
+  overshoots after the first are 0-1.2 %, against 0-10.5 % with ``"sample"``.
 
 Either way choose ``h`` well below ``b T``; t5 (the hand-off) is taken at a sample.
 
