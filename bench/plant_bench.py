@@ -322,8 +322,8 @@ def print_table(rows: list[dict]) -> None:
     placed = [r for r in rows if "placement" in r]
     if placed:
         print("pinned placements (the same code; on different CPUs a round trip is mostly "
-              "virtual-CPU wake-ups, which vary from run to run; on one CPU the figures "
-              "repeat):")
+              "virtual-CPU wake-ups, which vary from run to run; on one CPU they vary "
+              "less, but still between sessions):")
         for r in placed:
             vs = (f"{r['value'] / r['baseline']:.0%} of {r['baseline_name']}"
                   if "baseline" in r else "")
