@@ -30,7 +30,7 @@ from schemas.cli import (add_site_arguments, arg_type, close_hosted, loop_name, 
                          site_loops, site_settings, Usage)
 
 from .models import SOPDT
-from .modes import SWITCH_TIMINGS
+from .modes import DEFAULT_SWITCH_TIMING, SWITCH_TIMINGS
 
 PROG = "python -m controller"
 
@@ -127,7 +127,7 @@ def build_parser() -> Parser:
                    metavar="robust|tight|TAU_C",
                    help="PID tuning: SIMC with the robust (default) or tight closed-loop "
                         "time constant, or TAU_C in s")
-    p.add_argument("--switch-timing", choices=SWITCH_TIMINGS, default="average",
+    p.add_argument("--switch-timing", choices=SWITCH_TIMINGS, default=DEFAULT_SWITCH_TIMING,
                    help="the MV over the sample period that contains a switch: the "
                         "planned MV's time-average over it (default; exact to first "
                         "order in dt) or the old bound until the next sample (the "

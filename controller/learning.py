@@ -49,21 +49,18 @@ class Learning:
     def _submit_fit(self, ev: dict, msg: dict, lg: TransientLog) -> None:
         """Queue the fit of a finished record (``ev``, published as ``msg``) whose
         file ``lg`` has just been flushed."""
-        if ev["kind"] != "step_test_done":
-            if lg.error:                         # nothing trustworthy to read back
-                self._say(f"no fit: {lg.error}")
-            else:
-                tr = ev["transient"]
-                self._worker.submit(lambda: self._refit_job(tr, msg["seq"], lg))
-            return
-        back = self._ident == "step_back"
-        if lg.error:
+        step, back = ev["kind"] == "step_test_done", self._ident == "step_back"
+        if lg.error:                             # nothing trustworthy to read back
             self._say(f"no fit: {lg.error}")
-            if back:
+            if step and back:
                 self._regulate_after_identification("the step back's file failed")
-            else:
+            elif step:
                 self._ident = "failed"
                 self.ctl.set_manual(ev["m0"])
+            return
+        if not step:
+            tr = ev["transient"]
+            self._worker.submit(lambda: self._refit_job(tr, msg["seq"], lg))
             return
         self._ident = state = "fitting_back" if back else "fitting"
         gen = self._ident_gen

@@ -55,6 +55,7 @@ a clock or does I/O.
 from __future__ import annotations
 
 import math
+import statistics
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -67,11 +68,12 @@ from .switching import SwitchingResult, switching_times
 from .tuning import DEFAULT_TAU_C, closed_loop_tc, pid_from_model, simc
 
 __all__ = ["TimeOptimalController", "Transient", "REGULATING", "BANG1", "BANG2", "HOLD",
-           "MANUAL", "STEP_TEST", "SWITCH_TIMINGS"]
+           "MANUAL", "STEP_TEST", "SWITCH_TIMINGS", "DEFAULT_SWITCH_TIMING"]
 
 REGULATING, BANG1, BANG2, HOLD, MANUAL = "REGULATING", "BANG1", "BANG2", "HOLD", "MANUAL"
 STEP_TEST = "STEP_TEST"
 SWITCH_TIMINGS = ("average", "sample")
+DEFAULT_SWITCH_TIMING = "average"
 REST_MAX_SAMPLES = 5000     # cap on the rest-point history (samples)
 SPACINGS = 5                # sample spacings the held period is estimated from
 UP, DOWN = "up", "down"
@@ -177,7 +179,7 @@ class TimeOptimalController:
                  settle_time: float | None = None, max_after_t5: float | None = None,
                  mv0: float | None = None, setpoint: float | None = None,
                  handoff: bool = True, tau_c: float | str | None = DEFAULT_TAU_C,
-                 switch_timing: str = "average") -> None:
+                 switch_timing: str = DEFAULT_SWITCH_TIMING) -> None:
         models = model if isinstance(model, dict) else {UP: model, DOWN: model}
         for m in models.values():
             why = m.problem()
@@ -375,7 +377,9 @@ class TimeOptimalController:
         missed sample) does not skew the averaged switch; ``dt`` before the second
         sample."""
         ts = [x[0] for x in self._recent][-SPACINGS:] + [t]
-        return float(np.median(np.diff(ts))) if len(ts) > 1 else self.dt
+        if len(ts) < 2:
+            return self.dt
+        return statistics.median(b - a for a, b in zip(ts, ts[1:]))
 
     def _rest_point(self) -> tuple[float, float]:
         """Mean PV and MV over the last ``T`` s (at least ``preroll`` samples), the rest
@@ -459,9 +463,10 @@ class TimeOptimalController:
         if self.mode in (BANG1, BANG2):
             u, ts = ((tr.first_bound, tr.t2) if self.mode == BANG1
                      else (tr.second_bound, tr.t4))
-            h = self._period(t)
-            if self.switch_timing == "average" and t + h > ts + eps:
-                u = tr.mean_mv(t, h)          # this period contains the switch
+            if self.switch_timing == "average":
+                h = self._period(t)
+                if t + h > ts + eps:          # this period contains the switch
+                    u = tr.mean_mv(t, h)
             return self.pid.track(t, pv, u)
         if self.mode == HOLD:                 # (without hand-off the record may be closed)
             return self.pid.track(t, pv, tr.mf if tr is not None else self.mv)

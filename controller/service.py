@@ -49,11 +49,12 @@ from pathlib import Path
 from schemas import codec, keys
 from schemas.query import describe_plant  # noqa: F401  (re-exported)
 from schemas.codec import WireError
+from schemas.session import undeclare
 
 from . import adapt, wire
 from .learning import IDENTIFYING, MODEL_KNOWN, Learning
 from .models import SOPDT
-from .modes import TimeOptimalController
+from .modes import DEFAULT_SWITCH_TIMING, TimeOptimalController
 from .transient_log import TransientLog
 from .tuning import DEFAULT_TAU_C
 
@@ -102,7 +103,7 @@ class ServiceConfig:
     rel_rms_limit: float | None = None
     mv_limits: tuple[float, float] | None = None
     tau_c: float | str = DEFAULT_TAU_C
-    switch_timing: str = "average"
+    switch_timing: str = DEFAULT_SWITCH_TIMING
 
 
 def log(loop: str, text: str) -> None:
@@ -494,14 +495,15 @@ class ControllerService(Learning):
         """Stop taking input, finish the fits, close files, undeclare everything."""
         with self._lock:
             self._closing = True                 # a fit finishing now starts nothing
-        for s in self._subs:
-            _quiet(s.undeclare)
+        undeclare(*self._subs)
         self._worker.close()
         with self._lock:
             self._abort("controller stopped")
-            _quiet(self._publish_status)
-        for p in (self._token, *self._pub.values()):
-            _quiet(p.undeclare)
+            try:
+                self._publish_status()
+            except Exception:           # the session may already be closing
+                pass
+        undeclare(self._token, *self._pub.values())
 
 
 def run_controllers(services: list[ControllerService], stop: threading.Event) -> None:
@@ -512,10 +514,3 @@ def run_controllers(services: list[ControllerService], stop: threading.Event) ->
         now = time.monotonic()
         for s in list(services):
             s.watch(now)
-
-
-def _quiet(action) -> None:
-    try:
-        action()
-    except Exception:                   # the session may already be closing
-        pass

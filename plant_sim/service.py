@@ -41,6 +41,7 @@ import numpy as np
 
 from schemas import codec, keys
 from schemas.codec import WireError
+from schemas.session import undeclare
 
 from .base import Plant
 
@@ -454,13 +455,12 @@ class PlantService:
             if self._closed:
                 return
             self._closed = self._done = True
-        for action in (self.publish_status, self._token.undeclare, self._sub_mv.undeclare,
-                       self._queryable.undeclare, self._pub_pv.undeclare,
-                       self._pub_status.undeclare):
-            try:
-                action()
-            except Exception:           # the session may already be closing
-                pass
+        try:
+            self.publish_status()
+        except Exception:               # the session may already be closing
+            pass
+        undeclare(self._token, self._sub_mv, self._queryable, self._pub_pv,
+                  self._pub_status)
 
 
 def run_plants(services: list[PlantService], stop: threading.Event) -> None:

@@ -25,8 +25,9 @@ from dataclasses import dataclass, field
 
 from .acl import check_credential, client_auth, read_auth_file
 
-__all__ = ["DEFAULT_ENDPOINT", "ZMODES", "ARGUMENT_DESTS", "Settings", "check_endpoint", "parse_endpoints", "add_arguments",
-           "settings_from_args", "load_config", "make_config", "open_session"]
+__all__ = ["DEFAULT_ENDPOINT", "ZMODES", "ARGUMENT_DESTS", "Settings", "check_endpoint",
+           "parse_endpoints", "add_arguments", "settings_from_args", "load_config",
+           "make_config", "open_session", "undeclare"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ZMODES = ("peer", "client", "router")
@@ -204,3 +205,15 @@ def open_session(settings: Settings):
     import zenoh
 
     return zenoh.open(make_config(settings))
+
+
+def undeclare(*entities) -> None:
+    """Undeclare each of ``entities`` (publishers, subscribers, queryables, liveliness
+    tokens; None is skipped) when a service stops, each whatever the others do: the
+    session may already be closing."""
+    for ent in entities:
+        if ent is not None:
+            try:
+                ent.undeclare()
+            except Exception:
+                pass

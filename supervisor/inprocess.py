@@ -14,7 +14,7 @@ import numpy as np
 from controller.identify import step_estimate
 from controller.metrics import summary
 from controller.models import SOPDT
-from controller.modes import TimeOptimalController
+from controller.modes import DEFAULT_SWITCH_TIMING, TimeOptimalController
 from controller.refit import refit
 from controller.tuning import DEFAULT_TAU_C, pid_from_model
 from plant_sim.base import Plant
@@ -78,7 +78,7 @@ def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
                model: SOPDT | None = None, handoff: bool = True,
                dead_time: float | None = None,
                tau_c: float | str | None = DEFAULT_TAU_C,
-               switch_timing: str = "average") -> Run:
+               switch_timing: str = DEFAULT_SWITCH_TIMING) -> Run:
     """Simulate the change ``r0 -> r`` under one policy.
 
     Parameters
@@ -259,7 +259,7 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
                  on_row=None, rel_rms_limit: float | None = None,
                  tau_c: float | str | None = DEFAULT_TAU_C,
                  retune: bool = True,
-                 switch_timing: str = "average") -> list[CampaignRow]:
+                 switch_timing: str = DEFAULT_SWITCH_TIMING) -> list[CampaignRow]:
     """A series of set-point changes on one continuously running plant, refitting the
     model after every transient (the product's adaptive loop, in process).
 

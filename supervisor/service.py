@@ -36,6 +36,7 @@ from controller.models import SOPDT
 from schemas import codec, keys
 from schemas.query import DescribeError, describe_plant, operating_limits  # noqa: F401
 from schemas.codec import WireError
+from schemas.session import undeclare
 
 from .requestlog import RequestLog, record
 from .validation import (ACCEPTED, INVALID, REFUSED, Context, Decision, check_setpoint,
@@ -460,13 +461,6 @@ class SupervisorService:
                 return
             self._closed = True
         # Inputs first, so that nothing is decided after the last status says what was.
-        def undeclare(*entities):
-            for ent in entities:
-                if ent is not None:
-                    try:
-                        ent.undeclare()
-                    except Exception:            # the session may already be closing
-                        pass
         undeclare(self._queryable, *self._entities)
         self.publish_status()                    # under the lock: after any decision
         undeclare(self._pub_status, self._token, self._pub)

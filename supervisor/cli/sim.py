@@ -3,7 +3,7 @@ from __future__ import annotations
 
 
 from controller.models import SOPDT
-from controller.modes import SWITCH_TIMINGS
+from controller.modes import DEFAULT_SWITCH_TIMING, SWITCH_TIMINGS
 from plant_sim.catalog import make_plant, plant_names
 from plant_sim.noise import Disturbed
 from supervisor.inprocess import identify_by_step_test, run_change
@@ -36,7 +36,7 @@ def add_parser(sub) -> None:
                    help="model for --auto/--pid/--handoff pid (default: identified by a step test)")
     p.add_argument("--handoff", choices=("none", "pid"), help="after t5: hold the final MV "
                    "open loop or hand over to the PID (default: pid with --auto, else none)")
-    p.add_argument("--switch-timing", choices=SWITCH_TIMINGS, default="average",
+    p.add_argument("--switch-timing", choices=SWITCH_TIMINGS, default=DEFAULT_SWITCH_TIMING,
                    help="--auto: the MV over the sample period containing a switch, the "
                         "planned MV's time-average (default) or the old bound until the "
                         "next sample (--t2/--t4 always switch at samples)")
