@@ -18,8 +18,8 @@ import time
 
 from controller.models import SOPDT
 from plant_sim.catalog import make_plant
-from supervisor.cli.demo_rows import comparisons, true_model
-from supervisor.inprocess import run_campaign, run_change
+from ddc.demo_rows import comparisons, true_model
+from ddc.inprocess import run_campaign, run_change
 
 PLANTS = ("normalized", "second-order", "water-tank")
 COARSE_DT = (1.0, 2.0)      # s; the second-order plant's second bang is ~3 s

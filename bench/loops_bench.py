@@ -60,7 +60,7 @@ def site_text(n: int, processes: str) -> str:
 
 
 def _ddc(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "supervisor.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "ddc", *args], capture_output=True,
                           text=True, timeout=timeout, cwd=ROOT)
 
 
@@ -131,8 +131,8 @@ def _worst(values) -> float:
 
 def measure(n: int, seconds: float, processes: str = "shared", settle: float = 3.0) -> dict:
     """One site of ``n`` loops: the figures of the module docstring."""
-    from schemas.session import Settings, open_session
-    from supervisor.cli.setpoint import request
+    from runtime.session import Settings, open_session
+    from ddc.setpoint import request
 
     tmp = Path(tempfile.mkdtemp(prefix=f"ddc-bench-{n}-"))
     cfg, state = tmp / "site.toml", tmp / "state"

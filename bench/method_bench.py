@@ -77,12 +77,12 @@ def bench_batch(n: int = 10_000) -> list[dict]:
                                       r=float(r[i]), K=1.0, k=0.0, m0=float(m0[i])))
                       for i in range(n))
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "supervisor.cli", "times", "--batch", "-"],
+    p = subprocess.run([sys.executable, "-m", "ddc", "times", "--batch", "-"],
                        input=lines, capture_output=True, text=True)
     cli = time.perf_counter() - t0
     assert p.returncode == 0 and p.stdout.count("\n") == n, p.stderr
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "supervisor.cli", "--help"], capture_output=True)
+    subprocess.run([sys.executable, "-m", "ddc", "--help"], capture_output=True)
     startup = time.perf_counter() - t0
     return [
         {"name": f"batch of {n:,} requests (library)", "value": ours, "unit": "s",

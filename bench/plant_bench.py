@@ -115,7 +115,8 @@ def codec_costs(n: int = 20000) -> list[dict]:
 
 def _pinger(endpoint: str, with_codec: bool) -> None:
     """Publish pings, send the next when the echo comes back, until killed."""
-    from schemas import codec, keys, session
+    from runtime import session
+    from schemas import codec, keys
 
     zs = session.open_session(session.Settings("peer", [endpoint], []))
     pub = zs.declare_publisher(keys.pv(LOOP))
@@ -148,7 +149,8 @@ class _Responder:
     """Answer every message on ddc/<LOOP>/pv; count those inside the window."""
 
     def __init__(self, endpoint: str, kind: str, warmup: float, seconds: float) -> None:
-        from schemas import codec, keys, session
+        from runtime import session
+        from schemas import codec, keys
 
         self.kind, self.warmup, self.seconds = kind, warmup, seconds
         self.count, self.done = 0, threading.Event()

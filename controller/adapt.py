@@ -29,7 +29,7 @@ Identification (``--identify``)
 -------------------------------
 The step test's record is read back from its file; :func:`controller.identify.
 step_estimate` gives a first model and a refit from it refines it.  The refit's model is
-taken when accepted, else the step estimate (as :func:`supervisor.inprocess.
+taken when accepted, else the step estimate (as :func:`ddc.inprocess.
 identify_by_step_test`); it is adopted when it is a valid model and the change back to
 the pre-test PV can be planned with it.
 

@@ -47,9 +47,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from schemas import codec, keys
-from schemas.query import describe_plant  # noqa: F401  (re-exported)
+from runtime.startup import describe_plant  # noqa: F401  (re-exported)
 from schemas.codec import WireError
-from schemas.session import undeclare
+from runtime.session import undeclare
 
 from . import adapt, wire
 from .learning import IDENTIFYING, MODEL_KNOWN, Learning

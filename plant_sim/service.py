@@ -41,7 +41,7 @@ import numpy as np
 
 from schemas import codec, keys
 from schemas.codec import WireError
-from schemas.session import undeclare
+from runtime.session import undeclare
 
 from .base import Plant
 

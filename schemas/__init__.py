@@ -5,7 +5,7 @@
 * :mod:`schemas.codec`: ``encode(kind, msg) -> bytes`` and ``decode(kind, data) -> dict``,
   checked at the boundary by small validators compiled from those files;
 * :mod:`schemas.keys`: every Zenoh key expression, all under ``ddc/<loop>/...``;
-* :mod:`schemas.session`: the shared connection arguments and session opening
+* :mod:`runtime.session`: the shared connection arguments and session opening
   (peer mode, multicast scouting off, explicit loopback endpoints by default).
 
 docs/wire.md describes every key and message.

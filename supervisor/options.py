@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 from controller.models import SOPDT
-from schemas.cli import parse_range  # one LO:HI syntax for every service
+from runtime.cli import parse_range  # one LO:HI syntax for every service
 
 __all__ = ["finite_number", "parse_schedule", "parse_price_schedule", "parse_model", "parse_range"]
 

@@ -34,9 +34,9 @@ from dataclasses import dataclass
 
 from controller.models import SOPDT
 from schemas import codec, keys
-from schemas.query import DescribeError, describe_plant, operating_limits  # noqa: F401
+from runtime.startup import DescribeError, describe_plant, operating_limits  # noqa: F401
 from schemas.codec import WireError
-from schemas.session import undeclare
+from runtime.session import undeclare
 
 from .requestlog import RequestLog, record
 from .validation import (ACCEPTED, INVALID, REFUSED, Context, Decision, check_setpoint,

@@ -1,6 +1,6 @@
-"""Access control over real Zenoh on loopback: ``python -m supervisor.router --acl loop1
+"""Access control over real Zenoh on loopback: ``python -m runtime.router --acl loop1
 --users deploy/zenoh/users.txt`` (user/password authentication and the site ACL of
-:mod:`schemas.acl`), clients authenticated as the site's identities.
+:mod:`runtime.acl`), clients authenticated as the site's identities.
 
 A write from the wrong identity must reach nobody (the test's own subscriber, or a real
 service's rejected counters), and the right one must still arrive.  Every check that
@@ -17,9 +17,10 @@ import time
 
 import pytest
 
-from schemas import acl, codec, keys, session
-from schemas.session import Settings, open_session
-from supervisor import router as router_cli
+from runtime import acl, session
+from schemas import codec, keys
+from runtime.session import Settings, open_session
+from runtime import router as router_cli
 from zenoh_fixtures import ROOT, Services, free_port, wait_for
 
 LOOP = "loop1"
@@ -135,7 +136,7 @@ def test_router_options(tmp_path):
                  ["--users", str(tmp_path / "none")]):
         with pytest.raises(ValueError):
             parse(*argv)
-    r = subprocess.run([sys.executable, "-m", "supervisor.router", "--acl", LOOP],
+    r = subprocess.run([sys.executable, "-m", "runtime.router", "--acl", LOOP],
                        cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--users" in r.stderr
 
@@ -144,11 +145,11 @@ def test_router_options(tmp_path):
 
 @pytest.fixture(scope="module")
 def acl_router(tmp_path_factory):
-    """``python -m supervisor.router`` with auth and the ACL of loop1, on a free port."""
+    """``python -m runtime.router`` with auth and the ACL of loop1, on a free port."""
     services = Services(tmp_path_factory.mktemp("acl"))
     try:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
-        p = services.start("-m", "supervisor.router", "--listen", endpoint, "--acl", LOOP,
+        p = services.start("-m", "runtime.router", "--listen", endpoint, "--acl", LOOP,
                            "--users", USERS_FILE, name="router")
         wait_for(lambda: p.poll() is not None or "router: listening" in services.log(p),
                  timeout=15, what="the router")
@@ -286,8 +287,8 @@ def test_operator_queries_the_supervisor_and_nobody_else_answers(as_user):
 # -- the example configurations, TLS and mTLS ---------------------------------------
 
 def start_router(services, *argv):
-    """``python -m supervisor.router ARGV`` on a free port; its endpoint once listening."""
-    p = services.start("-m", "supervisor.router", *argv, name="router")
+    """``python -m runtime.router ARGV`` on a free port; its endpoint once listening."""
+    p = services.start("-m", "runtime.router", *argv, name="router")
     wait_for(lambda: p.poll() is not None or "router: listening" in services.log(p),
              timeout=15, what="the router")
     assert p.poll() is None, services.log(p)
@@ -318,7 +319,7 @@ def test_the_example_config_file_is_a_working_acl_router(tmp_path):
 def test_print_config_is_zenohs_own_and_has_no_session_id():
     import zenoh
 
-    r = subprocess.run([sys.executable, "-m", "supervisor.router", "--acl", LOOP, "--users",
+    r = subprocess.run([sys.executable, "-m", "runtime.router", "--acl", LOOP, "--users",
                         USERS_FILE, "--print-config"], cwd=ROOT, capture_output=True,
                        text=True, timeout=30)
     assert r.returncode == 0, r.stderr

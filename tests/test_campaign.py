@@ -4,7 +4,7 @@ import pytest
 from controller.models import SOPDT
 from plant_sim.catalog import make_plant
 from plant_sim.noise import Disturbed
-from supervisor.inprocess import run_campaign, run_change
+from ddc.inprocess import run_campaign, run_change
 
 TRUE = SOPDT(1.0, 20.0, 0.5, 0.1)
 WRONG = SOPDT(1.3, 28.0, 0.3, 0.2)

@@ -9,7 +9,7 @@ import pytest
 from controller.switching import switching_times
 from controller.models import SOPDT
 
-DDC = [sys.executable, "-m", "supervisor.cli"]
+DDC = [sys.executable, "-m", "ddc"]
 BASE = ["--Kp", "1", "--T", "1", "--b", "0.5", "--d", "0.1", "--r0", "0.5", "--r", "0.65",
         "--K", "1", "--k", "0"]
 
@@ -179,7 +179,7 @@ def test_console_script_is_installed():
 def test_fit_reads_a_transient_mcap(tmp_path):
     from plant_sim.catalog import make_plant
     from schemas.mcaplog import McapLog
-    from supervisor.inprocess import run_change
+    from ddc.inprocess import run_change
     run = run_change(make_plant("second-order"), 0.5, 0.65, 0.1, 150.0, policy="programmed",
                      t2=13.0, t4=14.9, handoff=False)
     path = tmp_path / "L-20261213-000000-0.5-to-0.65.mcap"

@@ -23,7 +23,7 @@ from controller.tuning import pid_from_model
 from plant_sim.catalog import make_plant
 from schemas import codec, keys
 from schemas.mcaplog import read_messages, read_record, recover
-from supervisor.inprocess import run_change
+from ddc.inprocess import run_change
 from zenoh_fixtures import ROOT, client, router, services, wait_for  # noqa: F401
 
 TRUE = SOPDT(1.0, 20.0, 0.5, 0.1)           # the second-order plant, exactly

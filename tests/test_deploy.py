@@ -22,7 +22,7 @@ def test_units_name_only_entry_points_that_exist():
                 m = re.search(r"python -m ([\w.]+)", line)
                 assert m, line
                 mods.add(m.group(1))
-    assert mods == {"supervisor.router", "plant_sim", "controller", "supervisor", "supervisor.recorder"}
+    assert mods == {"runtime.router", "plant_sim", "controller", "supervisor", "recorder"}
     for mod in mods:
         p = subprocess.run([sys.executable, "-m", mod, "--help"], capture_output=True, text=True, timeout=60)
         assert p.returncode == 0 and "usage" in p.stdout.lower(), (mod, p.stderr)

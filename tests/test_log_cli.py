@@ -23,8 +23,8 @@ from controller.refit import refit
 from plant_sim.catalog import make_plant
 from schemas import codec
 from schemas.mcaplog import McapLog, is_complete, read_messages, read_record
-from supervisor.cli import main as ddc
-from supervisor.inprocess import run_change
+from ddc import main as ddc
+from ddc.inprocess import run_change
 
 LOOP = "L1"
 T0 = 100.0                                 # plant time of the set-point change, s
@@ -283,6 +283,6 @@ def test_help_and_an_empty_file_through_the_real_command(tmp_path, capsys):
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")
     env = dict(os.environ, PYTHONPATH=os.getcwd())
-    p = subprocess.run([sys.executable, "-m", "supervisor.cli", "log", "show", str(empty)],
+    p = subprocess.run([sys.executable, "-m", "ddc", "log", "show", str(empty)],
                        capture_output=True, text=True, env=env, timeout=60)
     assert p.returncode == 1 and p.stderr.strip() == f"ddc log: error: {empty}: not an MCAP file"

@@ -11,7 +11,7 @@ import pytest
 from schemas.mcaplog import read_record
 from zenoh_fixtures import process_alive as alive
 
-DDC = [sys.executable, "-m", "supervisor.cli"]
+DDC = [sys.executable, "-m", "ddc"]
 
 
 def ddc(*args, timeout=120):

@@ -23,7 +23,8 @@ import jsonschema
 import numpy as np
 import pytest
 
-from schemas import codec, keys, session
+from runtime import session
+from schemas import codec, keys
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOP = "t1"
@@ -443,7 +444,7 @@ def test_bad_arguments_exit_2_with_one_line():
     (["--plant", "normalized", "--loop", "t1", "--config", "/nonexistent.json"], "cannot read"),
 ])
 def test_bad_arguments_in_process(argv, words, capsys):
-    from plant_sim.__main__ import main
+    from plant_sim.cli import main
 
     assert main(argv) == 2
     err = capsys.readouterr().err
@@ -451,7 +452,7 @@ def test_bad_arguments_in_process(argv, words, capsys):
 
 
 def test_config_file(tmp_path, capsys):
-    from plant_sim.__main__ import main
+    from plant_sim.cli import main
 
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"plant": "normalized", "loop": "t1", "speeed": 2}))

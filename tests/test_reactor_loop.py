@@ -14,7 +14,7 @@ from controller.identify import step_estimate
 from controller.models import SOPDT
 from controller.refit import NONLINEAR_REL_RMS_LIMIT, refit
 from plant_sim.catalog import make_plant
-from supervisor.inprocess import (identify_by_step_test, rest_mv, run_campaign, run_change,
+from ddc.inprocess import (identify_by_step_test, rest_mv, run_campaign, run_change,
                                   step_test)
 
 DT = 1.0

@@ -13,14 +13,14 @@ from mcap.reader import make_reader
 
 from schemas import codec, keys
 from schemas.mcaplog import is_complete, read_messages, read_metadata
-from supervisor.cli import main as ddc
+from ddc import main as ddc
 from zenoh_fixtures import client, router, services, wait_for  # noqa: F401
 
 LOOP = "L1"
 
 
 def start_recorder(services, router, client, runs, *extra):
-    p = services.start("-m", "supervisor.recorder", "--loop", LOOP, "--runs", str(runs),
+    p = services.start("-m", "recorder", "--loop", LOOP, "--runs", str(runs),
                        *extra, *router.client_args)
     key = keys.alive(LOOP, "recorder")
 
@@ -213,7 +213,7 @@ def test_kill_9_loses_at_most_a_flush_and_recover_makes_it_valid(services, route
 def test_bad_arguments_one_line_exit_2(services, tmp_path):
     for argv in (["--loop", "bad loop"], ["--rotate-mb", "0"],
                  ["--loop", "L1", "--rotate-s", "x"]):
-        p = services.start("-m", "supervisor.recorder", *argv)
+        p = services.start("-m", "recorder", *argv)
         assert p.wait(20) == 2
         log = services.log(p).strip()
         assert len(log.splitlines()) == 1 and "error" in log, log

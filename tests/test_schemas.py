@@ -22,7 +22,8 @@ import jsonschema
 import numpy as np
 import pytest
 
-from schemas import codec, keys, session
+from runtime import session
+from schemas import codec, keys
 from schemas.codec import KINDS, MAX_PAYLOAD, WireError
 
 EXPECTED_KINDS = {"pv_sample", "mv_command", "setpoint", "controller_status", "plant_status",

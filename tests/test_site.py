@@ -8,11 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from schemas import sitefile
+from runtime import sitefile
 from zenoh_fixtures import client, router, services  # noqa: F401
 from zenoh_fixtures import process_alive as _alive
 
-DDC = [sys.executable, "-m", "supervisor.cli"]
+DDC = [sys.executable, "-m", "ddc"]
 ROOT = Path(__file__).resolve().parent.parent
 WT_MODEL = "12.09,151.8,0.5336,0.1627"     # method.md Eq 25: the water tank's linearisation
 
@@ -28,7 +28,7 @@ EXAMPLE = ROOT / "deploy" / "site.example.toml"
 
 
 def test_the_example_site_file_parses_and_every_loop_is_valid_for_its_services():
-    from supervisor.cli.up import check_site
+    from ddc.up import check_site
 
     site = sitefile.load(EXAMPLE)
     assert len(site.loops) >= 3 and site.processes in sitefile.PROCESSES
@@ -218,8 +218,8 @@ def test_a_site_behind_the_acl_router_works_for_the_right_identities_only(tmp_pa
     the services and the operator commands use their roles; the operator's own identity
     cannot put a set point past the supervisor."""
     from schemas import codec, keys
-    from schemas.acl import read_auth_file
-    from schemas.session import Settings, open_session
+    from runtime.acl import read_auth_file
+    from runtime.session import Settings, open_session
 
     text, names = _site_text(1, 1)
     cfg = tmp_path / "site.toml"
@@ -259,8 +259,8 @@ def test_per_loop_identities_keep_one_loops_plant_off_another_loops_keys(tmp_pat
     ``role-LOOP``; the site works, and TIC01's plant identity cannot publish a PV sample
     on FIC01 (the router drops it: a reader of FIC01's PV never sees it)."""
     from schemas import codec, keys
-    from schemas.acl import read_auth_file, usernames
-    from schemas.session import Settings, open_session
+    from runtime.acl import read_auth_file, usernames
+    from runtime.session import Settings, open_session
 
     text, names = _site_text(1, 1, processes="per-loop")
     cfg = tmp_path / "site.toml"
@@ -329,7 +329,7 @@ def test_a_hosting_process_starts_each_loop_when_its_plant_answers_and_waits_for
     the first loop runs at once, the host keeps waiting (no exit after the describe
     timeout), and the second loop starts when its plant appears; SIGTERM ends it all."""
     from zenoh_fixtures import wait_for
-    from supervisor.cli.sitecmd import alive_by_loop
+    from ddc.sitecmd import alive_by_loop
 
     f = tmp_path / "site.toml"
     f.write_text('[site]\nclock = "realtime"\nspeed = 20\n[defaults]\nplant = "second-order"\n'
@@ -362,8 +362,8 @@ def test_a_hosting_process_starts_each_loop_when_its_plant_answers_and_waits_for
     ('switch_timing = "late"', "switch-timing"),
 ])
 def test_check_site_catches_what_only_a_running_service_would(extra, words):
-    from supervisor.cli.common import CliError
-    from supervisor.cli.up import check_site
+    from ddc.common import CliError
+    from ddc.up import check_site
 
     text = f'[[loop]]\nname = "A"\nplant = "water-tank"\n{extra}\n'
     with pytest.raises((CliError, sitefile.SiteError), match=words):

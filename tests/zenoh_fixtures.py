@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from schemas.session import Settings, open_session
+from runtime.session import Settings, open_session
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -1,7 +1,7 @@
 """``ddc up``: start a site's services in the background and wait until they are alive.
 
 One loop from flags (``ddc up --plant water-tank``), or a whole site from a TOML site file
-(``ddc up --config site.toml``, :mod:`schemas.sitefile`).  Either way a Zenoh router is
+(``ddc up --config site.toml``, :mod:`runtime.sitefile`).  Either way a Zenoh router is
 started first and every service connects to it as a client.  How loops map to processes
 is the site file's ``processes``: ``shared`` (one plant, controller, supervisor and
 recorder process per loop group, each hosting its loops) or ``per-loop``.
@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from plant_sim.catalog import plant_names
-from schemas import acl, sitefile
+from runtime import acl, sitefile
 
 from .common import CliError, positive
 from .sim import model_arg
@@ -25,7 +25,7 @@ from .sitecmd import add_state_arg, alive_by_loop, connect, site_of
 _LOOP_FLAGS = ("plant", "loop", "lockstep", "speed", "dt", "model", "identify",
                "per_direction", "noise", "supervisor_args")
 _MODULES = {"plant": "plant_sim", "controller": "controller", "supervisor": "supervisor",
-            "recorder": "supervisor.recorder"}
+            "recorder": "recorder"}
 
 
 def add_parser(sub) -> None:
@@ -116,10 +116,10 @@ def _load(args) -> sitefile.SiteSpec:
 
 
 def _parsers():
-    from controller.__main__ import build_parser as controller
-    from plant_sim.__main__ import build_parser as plant
-    from supervisor.__main__ import build_parser as supervisor
-    from supervisor.recorder import build_parser as recorder
+    from controller.cli import build_parser as controller
+    from plant_sim.cli import build_parser as plant
+    from supervisor.cli import build_parser as supervisor
+    from recorder.service import build_parser as recorder
     return {"plant": plant, "controller": controller, "supervisor": supervisor,
             "recorder": recorder}
 
@@ -129,10 +129,10 @@ def check_site(site: sitefile.SiteSpec) -> None:
     the loop if not): the plant exists and can be built with its overrides, every
     service's options parse and fit together, and the MV limits lie inside the plant's
     range."""
-    from plant_sim.__main__ import prepare_loop
-    from schemas.cli import Usage
-    from schemas.query import operating_limits
-    from supervisor.__main__ import loop_config
+    from plant_sim.cli import prepare_loop
+    from runtime.cli import Usage
+    from runtime.startup import operating_limits
+    from supervisor.cli import loop_config
 
     parsers = _parsers()
     for lp in site.loops:
@@ -230,7 +230,7 @@ def run(args) -> int:
     zargs = ["--zmode", "client", "--connect", endpoint]
     site.dir.mkdir(parents=True, exist_ok=True)
     loops = [lp.name for lp in site_spec.loops]
-    router = ["-m", "supervisor.router", "--listen", endpoint]
+    router = ["-m", "runtime.router", "--listen", endpoint]
     auth = None
     per_loop = bool(args.acl_per_loop)
     if per_loop and not args.users:

@@ -1,4 +1,4 @@
-"""``python -m supervisor.router``: a Zenoh router for one site (every service connects
+"""``python -m runtime.router``: a Zenoh router for one site (every service connects
 to it as a client).
 
 A Zenoh session opened in ``router`` mode is a real router; in production run
@@ -7,7 +7,7 @@ by default; multicast scouting off.  Exits 0 on SIGTERM/SIGINT.
 
 Access control: ``--users FILE`` makes the router accept only the clients named in that
 usrpwd dictionary (``user:password`` lines), and ``--acl LOOPS`` adds the site's ACL for
-those loops (:func:`schemas.acl.acl_config`: only the supervisor puts set points, only the
+those loops (:func:`runtime.acl.acl_config`: only the supervisor puts set points, only the
 plant PV samples, only the controller MV commands).  ``--config FILE`` is a Zenoh
 configuration (JSON5 or JSON, as ``zenohd -c``) used as the base; the options given here
 are written over it (``--listen``/``--connect`` only when given, or when the file names
@@ -20,10 +20,10 @@ import signal
 import sys
 import threading
 
-from schemas import acl
-from schemas.session import DEFAULT_ENDPOINT, Settings, load_config, open_session, parse_endpoints
+from runtime import acl
+from runtime.session import DEFAULT_ENDPOINT, Settings, load_config, open_session, parse_endpoints
 
-PROG = "python -m supervisor.router"
+PROG = "python -m runtime.router"
 
 
 def _loops(text: str) -> list[str]:
@@ -64,7 +64,7 @@ def config_json(settings: Settings) -> str:
     """
     import json
 
-    from schemas.session import make_config
+    from runtime.session import make_config
 
     cfg = json.loads(str(make_config(settings)))
     cfg.pop("id", None)

@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from schemas.cli import Parser  # noqa: F401  (re-exported: ddc's parsers)
+from runtime.cli import Parser  # noqa: F401  (re-exported: ddc's parsers)
 
 
 class CliError(Exception):

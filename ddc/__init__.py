@@ -10,7 +10,7 @@ from __future__ import annotations
 import sys
 
 from . import demo, down, fit, log, plant, setpoint, sim, status, table, times, up, watch
-from schemas.cli import internal_error
+from runtime.cli import internal_error
 
 from .common import CliError, Parser
 

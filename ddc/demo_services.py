@@ -1,4 +1,4 @@
-"""``ddc demo`` with the real services (see :mod:`supervisor.cli.demo`)."""
+"""``ddc demo`` with the real services (see :mod:`ddc.demo`)."""
 from __future__ import annotations
 
 import argparse

@@ -4,8 +4,8 @@ from __future__ import annotations
 import threading
 import time
 
-from . import codec, keys
-from .codec import WireError
+from schemas import codec, keys
+from schemas.codec import WireError
 
 __all__ = ["DescribeError", "describe_plant", "operating_limits", "start_when_described",
            "describe_once"]

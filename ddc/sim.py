@@ -6,9 +6,9 @@ from controller.models import SOPDT
 from controller.modes import DEFAULT_SWITCH_TIMING, SWITCH_TIMINGS
 from plant_sim.catalog import make_plant, plant_names
 from plant_sim.noise import Disturbed
-from supervisor.inprocess import identify_by_step_test, run_change
+from ddc.inprocess import identify_by_step_test, run_change
 
-from schemas.cli import arg_type
+from runtime.cli import arg_type
 
 from .common import CliError, finite, fmt, positive, print_json
 

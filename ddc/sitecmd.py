@@ -2,9 +2,9 @@
 from __future__ import annotations
 
 from schemas import keys
-from schemas.acl import read_auth_file
-from schemas.session import Settings, open_session
-from supervisor.site import Site, default_state
+from runtime.acl import read_auth_file
+from runtime.session import Settings, open_session
+from ddc.state import Site, default_state
 
 from .common import CliError
 

@@ -1,9 +1,9 @@
 """Who may write what: the Zenoh access-control list of a site, and user/password helpers.
 
-The router enforces it (``python -m supervisor.router --acl LOOPS --users FILE``, or
+The router enforces it (``python -m runtime.router --acl LOOPS --users FILE``, or
 ``zenohd`` with the same configuration; see deploy/zenoh/README.md).  Every service
 connects to the router as a client that authenticates with a user name and a password
-(``--user``/``--password`` or ``--auth-file``, :mod:`schemas.session`); the ACL matches
+(``--user``/``--password`` or ``--auth-file``, :mod:`runtime.session`); the ACL matches
 the user name.  Per loop ``L``:
 
 ===========  ==================================================================
@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import os
 
-from . import keys
+from schemas import keys
 
 __all__ = ["ROLES", "LOOP_ROLES", "USRPWD", "username", "usernames", "check_loops",
            "acl_config", "parse_users", "read_users", "read_auth_file", "check_credential",

@@ -1,11 +1,11 @@
-"""``python -m supervisor.recorder``: continuous MCAP log of everything on one loop.
+"""``python -m recorder``: continuous MCAP log of everything on one loop.
 
-    python -m supervisor.recorder --loop NAME [--runs DIR] [--rotate-mb N] [--rotate-s S]
+    python -m recorder --loop NAME [--runs DIR] [--rotate-mb N] [--rotate-s S]
         [--listen ENDPOINTS] [--connect ENDPOINTS] [--zmode peer|client]
-    python -m supervisor.recorder --site FILE [--group NAME | --loops A,B] [--runs DIR]
+    python -m recorder --site FILE [--group NAME | --loops A,B] [--runs DIR]
         [--rotate-mb N] [--rotate-s S] [zenoh options]
 
-``--site`` records several loops of a site file (:mod:`schemas.sitefile`) in this one
+``--site`` records several loops of a site file (:mod:`runtime.sitefile`) in this one
 process: one subscriber and one set of files per loop, written by one thread.
 
 Subscribes to ``ddc/<loop>/**``, checks each payload with the codec against the schema of
@@ -44,13 +44,14 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from schemas import codec, keys, session
-from schemas.cli import (add_site_arguments, loop_name, number, open_session, Parser,
+from runtime import session
+from schemas import codec, keys
+from runtime.cli import (add_site_arguments, loop_name, number, open_session, Parser,
                          run_main, site_loops, site_settings, Usage)
 from schemas.codec import WireError
 from schemas.mcaplog import McapLog
 
-PROG = "python -m supervisor.recorder"
+PROG = "python -m recorder"
 #: Sleep when no message is waiting, wall s (the idle flush and rotation checks run then).
 POLL = 0.02
 #: Samples the subscriber's channel holds; when full, Zenoh stops reading this session's

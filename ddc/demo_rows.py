@@ -5,7 +5,7 @@ import math
 
 from controller.models import SOPDT
 from plant_sim.catalog import make_plant
-from supervisor.inprocess import run_change
+from ddc.inprocess import run_change
 
 
 def true_model(plant) -> SOPDT | None:

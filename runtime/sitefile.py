@@ -48,7 +48,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import keys
+from schemas import keys
 from .session import check_endpoint
 
 __all__ = ["SiteError", "LoopSpec", "SiteSpec", "load", "parse", "from_dict", "LOOP_KEYS", "SERVICES",

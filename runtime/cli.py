@@ -1,5 +1,5 @@
 """Command-line plumbing shared by every service entry point (``python -m plant_sim``,
-``controller``, ``supervisor``, ``supervisor.recorder``) and ``ddc``.
+``controller``, ``supervisor``, ``recorder.service``) and ``ddc``.
 
 Bad arguments give one line on stderr and exit 2; an unexpected error gives one line and
 exit 1 (``DDC_DEBUG=1`` shows the traceback); never a traceback by default.
@@ -12,7 +12,7 @@ import math
 import os
 import sys
 
-from . import keys
+from schemas import keys
 
 __all__ = ["Parser", "Usage", "number", "loop_name", "arg_type", "open_session", "run_main",
            "parse_range", "internal_error", "read_json", "add_site_arguments", "site_loops", "site_settings", "close_hosted"]
@@ -133,7 +133,7 @@ def read_json(path: str, what: str):
 
 def add_site_arguments(parser) -> None:
     """``--site FILE`` with ``--group G`` or ``--loops A,B``: host several loops of a site
-    file (:mod:`schemas.sitefile`) in this one process."""
+    file (:mod:`runtime.sitefile`) in this one process."""
     g = parser.add_argument_group("site file (several loops in one process)")
     g.add_argument("--site", metavar="FILE",
                    help="serve the loops of this site file (TOML) instead of --loop")

@@ -17,7 +17,7 @@ import numpy as np
 from controller.models import SOPDT
 from plant_sim.catalog import make_plant, plant_names
 from plant_sim.noise import Disturbed
-from supervisor.inprocess import identify_by_step_test, run_campaign
+from ddc.inprocess import identify_by_step_test, run_campaign
 
 from .common import CliError
 from .demo_rows import comparisons, header, row_line, true_model

@@ -6,7 +6,7 @@ loop's clock (the plant simulator) listens on ``tcp/127.0.0.1:7447`` by default;
 others connect there.  ``--zmode client`` connects to a Zenoh router instead (a session
 opened in ``router`` mode is one; ``zenohd`` is not needed).  ``--user``/``--password``
 (or ``--auth-file``) authenticate the session to a router that checks user names and
-passwords and applies an ACL (:mod:`schemas.acl`, deploy/zenoh/README.md);
+passwords and applies an ACL (:mod:`runtime.acl`, deploy/zenoh/README.md);
 ``--zenoh-config FILE`` adds what has no option of its own, such as TLS certificates.
 
 Typical use in a service::

@@ -1,0 +1,1 @@
+"""The continuous recorder: every message of a loop to rotating MCAP files."""
