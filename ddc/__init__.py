@@ -1,51 +1,81 @@
 """``ddc``: the operator's and engineer's command line.
 
 Each sub-command lives in its own module with ``add_parser(subparsers)`` and
-``run(args) -> int``.  Exit codes: 0 success, 1 the request was understood but refused
-or failed (infeasible, invalid, rejected), 2 unusable arguments.  Errors are one line on
-stderr, never a traceback (set ``DDC_DEBUG=1`` to see one).
+``run(args) -> int``, imported only when that command is chosen, so ``ddc --help`` and
+every command start without loading what the others need (numpy, scipy, Zenoh, mcap).
+Exit codes, errors and interrupts follow :func:`runtime.cli.run_main`: 0 success, 1 the
+request was understood but refused or failed (infeasible, invalid, rejected), 2 unusable
+arguments; errors are one line on stderr, never a traceback (``DDC_DEBUG=1`` shows one).
 """
 from __future__ import annotations
 
+import importlib
 import sys
 
-from . import demo, down, fit, log, plant, setpoint, sim, status, table, times, up, watch
-from runtime.cli import internal_error
+from runtime.cli import Parser, run_main
 
-from .common import CliError, Parser
+#: Sub-command -> (module under ddc, the one line ``ddc --help`` shows).  The line is the
+#: module's own ``help=`` (tests/test_cli.py keeps the two equal), written here too so
+#: listing the commands imports none of them.
+COMMANDS = {
+    "times": ("times", "switching times t2, t4, t5 for a set-point change"),
+    "table": ("table", "t2/t4 over a grid of r0 and r for one model"),
+    "sim": ("sim", "simulate one set-point change on a named plant"),
+    "fit": ("fit", "refit the model to a recorded transient"),
+    "demo": ("demo", "the main job end to end: services, identification, time-optimum "
+                     "set-point changes, refits"),
+    "up": ("up", "start the plant simulator, controller, supervisor and recorder as "
+                 "background services"),
+    "status": ("status", "every loop: services alive, PV, SP, MV, mode, model"),
+    "setpoint": ("setpoint", "request a new set point through the supervisor"),
+    "watch": ("watch", "live view: PV, SP, MV, mode, countdown, trend"),
+    "down": ("down", "stop every service of the site"),
+    "plant": ("plant", "run the plant simulator service (python -m plant_sim)"),
+    "router": ("plant", "run a Zenoh router (python -m runtime.router; zenohd in production)"),
+    "log": ("log", "transient MCAP files: list, show, plot, follow, recover"),
+}
 
-COMMANDS = (times, table, sim, fit, demo, up, status, setpoint, watch, down, plant, log)
+#: Commands whose every option belongs to a service run in the foreground.
+FOREGROUND = ("plant", "router")
 
 
-def build_parser() -> Parser:
+def build_parser(chosen: str | None = None) -> Parser:
+    """ddc's parser, with the full sub-parser of ``chosen`` only (None: all of them,
+    which imports every command module)."""
     p = Parser(prog="ddc", description="Time-optimum supervisory DDC (Latour, Koppel & "
                "Coughanowr 1967): switching times, simulation, model refit.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
-    for mod in COMMANDS:
-        mod.add_parser(sub)
+    done: set[str] = set()
+    for name, (module, text) in COMMANDS.items():
+        if name in done:
+            continue
+        if chosen is None or name == chosen:
+            mod = importlib.import_module(f"{__name__}.{module}")
+            before = set(sub.choices)
+            mod.add_parser(sub)
+            done |= set(sub.choices) - before
+        else:
+            sub.add_parser(name, help=text, add_help=False)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] and argv[0] in plant.FOREGROUND:  # every option belongs to the service
-        return plant.run_service(argv[0], argv[1:])
-    parser = build_parser()
+    chosen = argv[0] if argv and argv[0] in COMMANDS else None
+    if chosen in FOREGROUND:                     # every option belongs to the service
+        from .plant import run_service
+        return run_service(chosen, argv[1:])
+    return run_main(f"ddc {chosen}" if chosen else "ddc", lambda a: _run(chosen, a), argv,
+                    interrupted=130)
+
+
+def _run(chosen: str | None, argv: list[str]) -> int:
+    parser = build_parser(chosen or "")
     args = parser.parse_args(argv)
     if not getattr(args, "run", None):
         parser.print_help()
         return 2
-    try:
-        return int(args.run(args) or 0)
-    except CliError as e:
-        print(f"ddc {args.command}: error: {e}", file=sys.stderr)
-        return e.code
-    except KeyboardInterrupt:
-        return 130
-    except BrokenPipeError:
-        return 0
-    except Exception as e:                        # a bug: still one line, not a traceback
-        return internal_error(f"ddc {args.command}", e)
+    return int(args.run(args) or 0)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Argument handling shared by the ``ddc`` sub-commands."""
+"""Argument handling shared by the ``ddc`` sub-commands (light: no numpy, no Zenoh)."""
 from __future__ import annotations
 
 import argparse
@@ -6,53 +6,38 @@ import json
 import math
 import sys
 
-import numpy as np
+from runtime.cli import CliError, Parser, finite, positive  # noqa: F401  (ddc's parsers)
+from runtime.cli import number as _number
+from schemas.plain import plain
 
-from runtime.cli import Parser  # noqa: F401  (re-exported: ddc's parsers)
-
-
-class CliError(Exception):
-    """A request the command cannot carry out: one line, exit ``code``."""
-
-    def __init__(self, message: str, code: int = 2) -> None:
-        super().__init__(message)
-        self.code = code
+#: A float argument; NaN and inf are passed on so the library can say why they are
+#: invalid (the request then gets status ``invalid``, exit 1).
+number = _number(finite=False)
 
 
-
-
-def number(text: str) -> float:
-    """A float argument; NaN and inf are passed on so the library can say why they are
-    invalid (the request then gets status ``invalid``, exit 1)."""
+def model_arg(text: str):
+    """An argparse type: ``KP,T,B,D[,A]`` as a valid SOPDT model (controller loaded only
+    when a model is given)."""
+    from controller.models import SOPDT
     try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-
-
-def positive(text: str) -> float:
-    v = number(text)
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0: {text!r}")
-    return v
-
-
-def finite(text: str) -> float:
-    v = number(text)
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be a finite number: {text!r}")
-    return v
+        return SOPDT.parse(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def values(text: str) -> list[float]:
-    """``a,b,c`` or ``lo:hi:n`` (n evenly spaced values, ends included)."""
+    """``a,b,c`` or ``lo:hi:n`` (n evenly spaced values, ends included, as
+    ``numpy.linspace``)."""
     try:
         if ":" in text:
             lo, hi, n = text.split(":")
-            n = int(n)
+            lo, hi, n = float(lo), float(hi), int(n)
             if n < 1 or n > 1000:
                 raise ValueError
-            out = np.linspace(float(lo), float(hi), n).tolist()
+            step = (hi - lo) / (n - 1) if n > 1 else 0.0
+            out = [lo + i * step for i in range(n)]
+            if n > 1:
+                out[-1] = hi
         else:
             out = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
@@ -65,19 +50,7 @@ def values(text: str) -> list[float]:
 
 def print_json(obj) -> None:
     """One JSON object on one line; non-finite floats become null (strict JSON)."""
-    print(json.dumps(_clean(obj), allow_nan=False))
-
-
-def _clean(o):
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    if isinstance(o, (float, np.floating)):
-        return float(o) if math.isfinite(o) else None
-    if isinstance(o, np.integer):
-        return int(o)
-    return o
+    print(json.dumps(plain(obj), allow_nan=False))
 
 
 def fmt(v, unit: str = "", digits: int = 6) -> str:

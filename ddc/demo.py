@@ -14,8 +14,7 @@ from __future__ import annotations
 from plant_sim.catalog import plant_names
 
 from . import demo_inprocess, demo_services
-from .common import finite, positive, values
-from .sim import model_arg
+from .common import finite, model_arg, positive, values
 
 
 def add_parser(sub) -> None:

@@ -8,15 +8,11 @@ from plant_sim.catalog import make_plant, plant_names
 from plant_sim.noise import Disturbed
 from ddc.inprocess import identify_by_step_test, run_change
 
-from runtime.cli import arg_type
 
-from .common import CliError, finite, fmt, positive, print_json
+from .common import CliError, finite, fmt, model_arg, positive, print_json
 
 
 #: ``KP,T,B,D[,A]`` (b, d, a as fractions of T) as an argparse type.
-model_arg = arg_type(SOPDT.parse)
-
-
 def add_parser(sub) -> None:
     p = sub.add_parser("sim", help="simulate one set-point change on a named plant",
                        description="One set-point change on a plant of method.md section 4, "

@@ -1,9 +1,10 @@
 """``ddc times``: switching times for one set-point change, or a JSON Lines batch."""
 from __future__ import annotations
 
-import json
 import math
 import sys
+
+import orjson
 
 from controller.models import SOPDT
 from controller.switching import SwitchingResult, switching_times, switching_times_batch
@@ -12,6 +13,7 @@ from .common import CliError, fmt, number, open_input, print_json
 
 KEYS = ("Kp", "T", "b", "d", "a", "r0", "r", "K", "k", "m0")
 REQUIRED = ("Kp", "T", "b", "r0", "r", "K", "k")
+_KEYS, _REQUIRED = frozenset(KEYS), frozenset(REQUIRED)
 
 
 def add_parser(sub) -> None:
@@ -66,35 +68,35 @@ def print_human(res: SwitchingResult) -> None:
         print(f"warning       {w}")
 
 
-def _parse_line(line: str) -> tuple[dict | None, str]:
+def _parse_line(line: bytes) -> tuple[dict | None, str]:
     try:
-        obj = json.loads(line)
-    except ValueError as e:
+        obj = orjson.loads(line)
+    except orjson.JSONDecodeError as e:
         return None, f"not JSON: {e}"
     if not isinstance(obj, dict):
         return None, "each line must be a JSON object"
-    missing = [k for k in REQUIRED if k not in obj]
-    if missing:
-        return None, f"missing key(s) {', '.join(missing)}"
-    unknown = sorted(set(obj) - set(KEYS))
-    if unknown:
-        return None, f"unknown key(s) {', '.join(unknown)}"
+    if not _REQUIRED.issubset(obj):
+        return None, f"missing key(s) {', '.join(k for k in REQUIRED if k not in obj)}"
+    if not _KEYS.issuperset(obj):
+        return None, f"unknown key(s) {', '.join(sorted(set(obj) - _KEYS))}"
     out = {}
     for k in KEYS:
         v = obj.get(k, None if k == "m0" else 0.0)
         if v is None and k == "m0":
             out[k] = math.nan
             continue
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
+        if v.__class__ is not float and (isinstance(v, bool) or not isinstance(v, (int, float))):
             return None, f"{k} must be a number (got {v!r})"
         out[k] = float(v)
     return out, ""
 
 
 def run_batch(path: str) -> int:
+    """Solve every JSON Lines request of ``path`` (``-``: stdin) in one vectorised call
+    and write one result line per request, in order; exit 1 if any is not usable."""
     f = open_input(path)
     rows, parsed = [], []
-    for line in f:
+    for line in (f.buffer if hasattr(f, "buffer") else f):
         if not line.strip():
             continue
         req, why = _parse_line(line)
@@ -106,10 +108,14 @@ def run_batch(path: str) -> int:
                                         cols["r"], cols["K"], cols["k"], d=cols["d"],
                                         a=cols["a"], m0=cols["m0"]) if parsed else [])
     worst = 0
-    out = sys.stdout
+    out = []
     for why in rows:
         res = SwitchingResult("invalid", reason=why) if why else next(solved)
         if res.status not in ("ok", "degenerate"):
             worst = 1
-        out.write(json.dumps(res.to_dict()) + "\n")
+        # orjson writes strict JSON: a non-finite figure is null, as print_json writes it.
+        out.append(orjson.dumps(res.to_dict(), option=orjson.OPT_SERIALIZE_NUMPY))
+    sys.stdout.flush()
+    sys.stdout.buffer.write(b"\n".join(out) + (b"\n" if out else b""))
+    sys.stdout.buffer.flush()
     return worst

@@ -17,8 +17,7 @@ from pathlib import Path
 from plant_sim.catalog import plant_names
 from runtime import acl, sitefile
 
-from .common import CliError, positive
-from .sim import model_arg
+from .common import CliError, model_arg, positive
 from .sitecmd import add_state_arg, alive_by_loop, connect, site_of
 
 #: The single-loop flags (not allowed beside --config, where the site file says it all).

@@ -14,7 +14,7 @@ import sys
 
 from schemas import keys
 
-__all__ = ["Parser", "Usage", "number", "loop_name", "arg_type", "open_session", "run_main",
+__all__ = ["Parser", "CliError", "Usage", "number", "parse_number", "finite", "positive", "nonnegative", "loop_name", "arg_type", "open_session", "run_main",
            "parse_range", "internal_error", "read_json", "add_site_arguments", "site_loops", "site_settings", "close_hosted"]
 
 
@@ -25,22 +25,54 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-class Usage(Exception):
+class CliError(Exception):
+    """A request the command cannot carry out: one line on stderr, exit ``code`` (2:
+    unusable arguments, 1: understood but refused or failed)."""
+
+    def __init__(self, message: str, code: int = 2) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class Usage(CliError):
     """Arguments that parse but cannot be used: one line, exit 2."""
 
+    def __init__(self, message: str) -> None:
+        super().__init__(message, 2)
 
-def number(check=lambda v: True, what: str = ""):
+
+def parse_number(text: str, what: str = "value", check=None, rule: str = "") -> float:
+    """``text`` as a finite float passing ``check`` (``rule`` says it, e.g. ``" > 0"``);
+    ValueError naming ``what`` otherwise.  The one number parser of every command line
+    and option string."""
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: not a number: {text!r}") from None
+    if not (math.isfinite(v) and (check is None or check(v))):
+        raise ValueError(f"{what}: must be a finite number{rule}: {text!r}")
+    return v
+
+
+def number(check=None, what: str = "", finite: bool = True):
     """An argparse type: a finite float passing ``check`` (``what`` names the rule,
-    e.g. ``" > 0"``)."""
+    e.g. ``" > 0"``).  ``finite=False`` passes NaN and inf on, for a library that says
+    itself why they are invalid."""
     def parse(text: str) -> float:
         try:
             v = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-        if not (math.isfinite(v) and check(v)):
+        if finite and not (math.isfinite(v) and (check is None or check(v))):
             raise argparse.ArgumentTypeError(f"must be a finite number{what}: {text!r}")
         return v
     return parse
+
+
+#: The argparse number types every command line uses.
+finite = number()
+positive = number(lambda v: v > 0, " > 0")
+nonnegative = number(lambda v: v >= 0, " >= 0")
 
 
 def arg_type(parse):
@@ -90,18 +122,23 @@ def open_session(prog: str, settings):
         return None
 
 
-def run_main(prog: str, run, argv=None) -> int:
-    """Call ``run(argv)`` and turn :class:`Usage`, argparse's exit, Ctrl-C and unexpected
-    errors into one line and an exit code (2, its code, 0, 1): a caller such as
-    ``ddc plant`` gets the code back instead of an exit."""
+def run_main(prog: str, run, argv=None, interrupted: int = 0) -> int:
+    """Call ``run(argv)`` and turn errors into one line and an exit code, the one
+    convention of every entry point: :class:`CliError` its code (``Usage`` 2),
+    argparse's exit its code (``--help`` 0, a usage error 2), Ctrl-C ``interrupted``
+    (0 for a service, whose stop it is; 130 for an operator command), a closed pipe 0,
+    anything else 1 (:func:`internal_error`).  A caller such as ``ddc plant`` gets the
+    code back instead of an exit."""
     try:
         return run(argv)
-    except Usage as e:
+    except CliError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
-    except SystemExit as e:                 # argparse: --help (0) or a usage error (2)
+        return e.code
+    except SystemExit as e:
         return e.code if isinstance(e.code, int) else 2
     except KeyboardInterrupt:
+        return interrupted
+    except BrokenPipeError:                 # `ddc ... | head`
         return 0
     except Exception as e:                  # a bug: still one line, not a traceback
         return internal_error(prog, e)

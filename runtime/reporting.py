@@ -72,7 +72,7 @@ class Rejections:
         if last is not None and now - last < self.log_period:
             return None
         self._logged[(kind, category)] = now
-        return f"rejected {kind} ({category}, {n} so far): {reason[:REASON_CHARS]}"
+        return f"rejected {kind} message ({category}, {n} so far): {reason[:REASON_CHARS]}"
 
     def snapshot(self) -> dict[str, dict[str, int]]:
         """A copy of the counters by kind, for a status message."""

@@ -26,29 +26,14 @@ import sys
 import threading
 
 from runtime import session
+from runtime.cli import (add_site_arguments, arg_type, close_hosted, nonnegative,
+                         open_session, parse_range, Parser, positive, run_main, site_loops,
+                         site_settings, Usage)
 from schemas import keys
-from runtime.cli import (add_site_arguments, arg_type, close_hosted, open_session,
-                         parse_range, Parser, run_main, site_loops, site_settings, Usage)
 
 from . import options
 
 PROG = "python -m supervisor"
-
-
-
-
-def _nonneg(text: str) -> float:
-    v = options.finite_number(text, "value")
-    if v < 0:
-        raise ValueError(f"must be >= 0: {text!r}")
-    return v
-
-
-def _positive(text: str) -> float:
-    v = options.finite_number(text, "value")
-    if v <= 0:
-        raise ValueError(f"must be > 0: {text!r}")
-    return v
 
 
 def build_parser() -> Parser:
@@ -65,14 +50,14 @@ def build_parser() -> Parser:
                    metavar="T:VALUE:COST,...",
                    help="optimizer prices from plant time T s: product value $/mol, "
                         "coolant cost $/cc (default: constant default prices)")
-    p.add_argument("--resolve-period", type=arg_type(_positive), default=3600.0, metavar="S",
+    p.add_argument("--resolve-period", type=positive, default=3600.0, metavar="S",
                    help="optimizer re-solve period, plant s (default 3600)")
-    p.add_argument("--deadband", type=arg_type(_nonneg), metavar="X",
+    p.add_argument("--deadband", type=nonnegative, metavar="X",
                    help="smallest optimizer set-point move published, PV units "
                         "(default: the optimizer's, 0.5 K)")
     p.add_argument("--pv-range", type=arg_type(options.parse_range), metavar="LO:HI",
                    help="operator set points allowed, PV units (default: any feasible)")
-    p.add_argument("--lockout", type=arg_type(_nonneg), default=0.0, metavar="S",
+    p.add_argument("--lockout", type=nonnegative, default=0.0, metavar="S",
                    help="ramp lock-out: refuse requests for S plant s after a change "
                         "(default 0: none)")
     p.add_argument("--model", type=arg_type(options.parse_model), metavar="KP,T,B,D[,A]",
@@ -82,9 +67,9 @@ def build_parser() -> Parser:
                    "the plant's MV range (feasibility is judged with them)")
     p.add_argument("--request-log", metavar="FILE",
                    help="append every request to FILE (JSON Lines)")
-    p.add_argument("--describe-timeout", type=arg_type(_positive), default=30.0, metavar="S",
+    p.add_argument("--describe-timeout", type=positive, default=30.0, metavar="S",
                    help="wall s to wait for the plant's description at start (default 30)")
-    p.add_argument("--status-period", type=arg_type(_positive), default=1.0, metavar="S",
+    p.add_argument("--status-period", type=positive, default=1.0, metavar="S",
                    help="wall s between supervisor status messages (default 1)")
     session.add_arguments(p, role="connect")
     add_site_arguments(p)

@@ -2,23 +2,10 @@
 what is wrong, which argparse turns into a one-line usage error)."""
 from __future__ import annotations
 
-import math
-
 from controller.models import SOPDT
-from runtime.cli import parse_range  # one LO:HI syntax for every service
+from runtime.cli import parse_number, parse_range  # one syntax for every service
 
-__all__ = ["finite_number", "parse_schedule", "parse_price_schedule", "parse_model", "parse_range"]
-
-
-def finite_number(text: str, what: str) -> float:
-    """``text`` as a finite float, else ValueError naming ``what``."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise ValueError(f"{what}: not a number: {text!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{what}: must be finite: {text!r}")
-    return v
+__all__ = ["parse_schedule", "parse_price_schedule", "parse_model", "parse_range"]
 
 
 def _rows(text: str, n: int, what: str, form: str) -> list[tuple[float, ...]]:
@@ -30,7 +17,7 @@ def _rows(text: str, n: int, what: str, form: str) -> list[tuple[float, ...]]:
         parts = item.split(":")
         if len(parts) != n:
             raise ValueError(f"{what}: {item!r} is not {form}")
-        rows.append(tuple(finite_number(p, what) for p in parts))
+        rows.append(tuple(parse_number(p, what) for p in parts))
     times = [row[0] for row in rows]
     if any(t < 0 for t in times):
         raise ValueError(f"{what}: times must be >= 0 s")

@@ -27,16 +27,16 @@ re-solve never delays a reply.
 from __future__ import annotations
 
 import math
-import sys
 import threading
 import time
 from dataclasses import dataclass
 
 from controller.models import SOPDT
-from schemas import codec, keys
-from runtime.startup import DescribeError, describe_plant, operating_limits  # noqa: F401
-from schemas.codec import WireError
+from runtime.reporting import Rejections, StatusPacer, logger
 from runtime.session import undeclare
+from runtime.startup import DescribeError, describe_plant, operating_limits  # noqa: F401
+from schemas import codec, keys
+from schemas.codec import WireError
 
 from .requestlog import RequestLog, record
 from .validation import (ACCEPTED, INVALID, REFUSED, Context, Decision, check_setpoint,
@@ -108,8 +108,7 @@ class SupervisorConfig:
 _INPUTS = ("controller_status", "model_update", "pv_sample")
 
 
-def _log(msg: str) -> None:
-    print(f"supervisor: {msg}", file=sys.stderr, flush=True)
+_log = logger("supervisor")
 
 
 def _build_optimizer(cfg: SupervisorConfig, desc: dict):
@@ -161,18 +160,14 @@ class SupervisorService:
         self._seq = time.time_ns() // 1_000_000
         self.counters = dict.fromkeys(("requests", "accepted", "previewed", "refused",
                                        "invalid", "published", "auto_refused"), 0)
-        self.rejected = {k: dict.fromkeys(codec.CATEGORIES, 0) for k in _INPUTS}
-        self._reject_logged: dict[tuple[str, str], float] = {}
-        self._last_reject: str | None = None
+        self.rejections = Rejections(_INPUTS, codec.CATEGORIES, _REJECT_LOG_PERIOD)
         self._last_setpoint: dict | None = None
         self._last_decision: dict | None = None
         self._waiting_said = False
         self._closed = False
         self._start_wall = time.monotonic()
         self._status_seq = 0
-        self._status_soon = True
-        self._next_status = self._start_wall
-        self._last_status_wall = -math.inf
+        self._pacer = StatusPacer(cfg.status_period, _STATUS_GAP)
         self._said_condition: str | None = None
         self._status_failing = False
         self._pub_status = None
@@ -223,19 +218,12 @@ class SupervisorService:
     # -- inputs (Zenoh threads) -------------------------------------------------------------
 
     def _reject(self, topic: str, e: WireError) -> None:
-        now = time.monotonic()
         with self._lock:
-            by = self.rejected[topic]
-            n = by[e.category] = by[e.category] + 1
-            self._last_reject = f"{topic}: {e.reason}"[:300]
-            self._status_soon = True
-            last = self._reject_logged.get((topic, e.category))
-            say = last is None or now - last >= _REJECT_LOG_PERIOD
-            if say:
-                self._reject_logged[(topic, e.category)] = now
+            line = self.rejections.count(topic, e.category, e.reason, time.monotonic())
+            self._pacer.soon()
         self._wake.set()                         # the status says so at once
-        if say:
-            self._say(f"rejected {topic} message ({e.category}, {n} so far): {e.reason[:300]}")
+        if line:
+            self._say(line)
 
     def _decoded(self, kind: str, sample) -> dict | None:
         """The ``kind`` message of ``sample``, or None after counting why not."""
@@ -324,7 +312,7 @@ class SupervisorService:
             self.counters["auto_refused"] += 1
         self._last_decision = {"origin": origin, "status": d.status, "category": d.category,
                                "r": d.r, "reason": str(d.reason)[:1000]}
-        self._status_soon = True
+        self._pacer.soon()
         self._wake.set()                         # the status says so at once
         who = origin + (f" {d.source!r}" if d.source and d.source != origin else "")
         rid = f" id={d.request_id}" if d.request_id else ""
@@ -417,41 +405,44 @@ class SupervisorService:
                 "sources": [o for o, _ in self.sources], "lockout_until": until,
                 "last_setpoint": self._last_setpoint, "last_decision": self._last_decision,
                 "counters": dict(self.counters),
-                "rejected": {k: dict(v) for k, v in self.rejected.items()},
-                "last_reject": self._last_reject}
+                "rejected": self.rejections.snapshot(),
+                "last_reject": self.rejections.last}
 
-    def publish_status(self) -> None:
-        """Publish the status now (once the service has started)."""
+    def publish_status(self) -> bool:
+        """Publish the status now (once the service has started); False if the put
+        failed (what it said is then still to be said)."""
         if self._pub_status is None:
-            return
+            return True
         with self._lock:
             msg = self.status()
-            self._status_soon = False
         try:
             self._pub_status.put(codec.encode("supervisor_status", msg))
         except Exception as e:                   # the status is not worth stopping for
             with self._lock:
-                self._status_soon = True         # what it said is still to be said
                 failing, self._status_failing = self._status_failing, True
             if not failing:
                 self._say(f"status publish failed: {type(e).__name__}: {e}")
-            return
+            return False
         with self._lock:
             self._status_seq += 1
             self._said_condition = msg["condition"]
             self._status_failing = False
+        return True
 
     def housekeeping(self, now: float) -> None:
         """Publish the status if it is due (``now``: monotonic wall s): every status
         period, and early (at most every 0.1 s) after a decision, rejected input or a
         change of condition."""
         with self._lock:
-            soon = self._status_soon or self._condition() != self._said_condition
-        if ((soon and now - self._last_status_wall >= _STATUS_GAP)
-                or now >= self._next_status):
-            self.publish_status()
-            self._last_status_wall = now
-            self._next_status = now + self.cfg.status_period
+            if self._condition() != self._said_condition:
+                self._pacer.soon()
+            due = self._pacer.due(now)
+        if due:
+            ok = self.publish_status()
+            with self._lock:
+                self._pacer.sent(now)
+                if not ok:
+                    self._pacer.soon()
 
     def close(self) -> None:
         """Publish a last status (condition stopped), undeclare everything and say what
@@ -466,7 +457,7 @@ class SupervisorService:
         undeclare(self._pub_status, self._token, self._pub)
         self._pub_status = None
         c = self.counters
-        bad = {k: n for k, v in self.rejected.items() if (n := sum(v.values()))}
+        bad = {k: n for k, v in self.rejections.by_kind.items() if (n := sum(v.values()))}
         self._say(f"stopped: {c['requests']} requests ({c['accepted']} accepted, "
              f"{c['previewed']} previewed, {c['refused']} refused, {c['invalid']} invalid), "
              f"{c['published']} set points published, {c['auto_refused']} schedule/optimizer "

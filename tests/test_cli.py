@@ -198,3 +198,28 @@ def test_ddc_plant_is_the_plant_service():
     assert code == 0 and "--mode" in out and "--mv-timeout" in out
     code, out, err = ddc("plant", "--plant", "nope", "--loop", "x")
     assert code == 2 and "unknown plant" in err and len(err.strip().splitlines()) == 1
+
+
+def test_every_command_is_listed_with_its_own_help_line():
+    from ddc import COMMANDS, build_parser
+    full = build_parser()                   # imports every command module
+    sub = next(a for a in full._actions if a.dest == "command")
+    own = {a.dest: a.help for a in sub._choices_actions}
+    assert own == {name: text for name, (_, text) in COMMANDS.items()}
+
+
+_HEAVY = ("numpy", "scipy", "zenoh", "mcap", "matplotlib", "plant_sim.linear", "controller")
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["status"], ["setpoint", "--help"]])
+def test_a_command_loads_only_what_it_needs(argv, tmp_path):
+    """Sub-commands are imported when chosen, plants are named without importing them:
+    listing or refusing imports none of the heavy modules (what makes start-up slow)."""
+    code = ("import sys, ddc\n"
+            f"rc = ddc.main({argv!r})\n"
+            f"print(sorted(m for m in sys.modules if m.split('.')[0] in {_HEAVY!r} "
+            f"or m in {_HEAVY!r}))")
+    env = {"DDC_STATE": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=60, env=env)
+    assert p.stdout.strip().splitlines()[-1] == "[]", p.stdout + p.stderr

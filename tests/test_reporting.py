@@ -9,7 +9,7 @@ CATS = ("malformed", "invalid", "out_of_range")
 def test_rejections_count_by_kind_and_rate_limit_the_log_line():
     r = Rejections(["pv_sample"], CATS, log_period=1.0)
     assert r.count("pv_sample", "invalid", "pv not finite", now=0.0).startswith(
-        "rejected pv_sample (invalid, 1 so far)")
+        "rejected pv_sample message (invalid, 1 so far)")
     assert r.count("pv_sample", "invalid", "again", now=0.5) is None      # within 1 s
     assert r.count("pv_sample", "malformed", "x", now=0.6) is not None    # other category
     line = r.count("pv_sample", "invalid", "third", now=1.01)
