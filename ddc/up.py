@@ -118,7 +118,7 @@ def _parsers():
     from controller.cli import build_parser as controller
     from plant_sim.cli import build_parser as plant
     from supervisor.cli import build_parser as supervisor
-    from recorder.service import build_parser as recorder
+    from recorder.cli import build_parser as recorder
     return {"plant": plant, "controller": controller, "supervisor": supervisor,
             "recorder": recorder}
 

@@ -1,6 +1,6 @@
-"""``python -m recorder``: see :mod:`recorder.service`."""
+"""``python -m recorder``: see :mod:`recorder.cli`."""
 import sys
 
-from recorder.service import main
+from recorder.cli import main
 
 sys.exit(main())

@@ -1,4 +1,4 @@
-"""``python -m recorder``: continuous MCAP log of everything on one loop.
+"""The continuous recorder: every message of a loop into rotating MCAP files.
 
     python -m recorder --loop NAME [--runs DIR] [--rotate-mb N] [--rotate-s S]
         [--listen ENDPOINTS] [--connect ENDPOINTS] [--zmode peer|client]
@@ -36,22 +36,16 @@ properly), 1 a runtime failure (Zenoh refused, the disk failed), 2 unusable argu
 """
 from __future__ import annotations
 
-import math
-import signal
-import sys
 import threading
 import time
 from collections import Counter
 from pathlib import Path
 
-from runtime import session
+from runtime.reporting import Rejections, logger
 from schemas import codec, keys
-from runtime.cli import (add_site_arguments, loop_name, number, open_session, Parser,
-                         run_main, site_loops, site_settings, Usage)
 from schemas.codec import WireError
 from schemas.mcaplog import McapLog
 
-PROG = "python -m recorder"
 #: Sleep when no message is waiting, wall s (the idle flush and rotation checks run then).
 POLL = 0.02
 #: Samples the subscriber's channel holds; when full, Zenoh stops reading this session's
@@ -61,8 +55,10 @@ CHANNEL = 65536
 REJECT_LOG_PERIOD = 1.0
 
 
-def _say(text: str) -> None:
-    print(f"recorder: {text}", file=sys.stderr, flush=True)
+say = logger("recorder")
+
+#: The category of a payload whose handling raised (a bug on one odd message).
+ERROR = "error"
 
 
 class Recorder:
@@ -95,11 +91,11 @@ class Recorder:
         self.rotate_s = float(rotate_s)
         self.flush_interval = flush_interval
         self.counters = Counter(received=0, written=0, rejected=0, ignored=0, files=0)
-        self.rejected: Counter = Counter()
+        # By key: a flood on one key does not hide the first bad message on another.
+        self.rejections = Rejections((), (*codec.CATEGORIES, ERROR), REJECT_LOG_PERIOD)
         self.log: McapLog | None = None
         self._opened = 0.0
         self._t = 0.0                         # latest simulated t seen, s
-        self._last_reject_log = -math.inf
         self._previous = ""
 
     # -- files ---------------------------------------------------------------------------
@@ -130,7 +126,7 @@ class Recorder:
         if log is None:
             return ""
         log.add_metadata("recorder_counts", {**self.counters, **{
-            f"rejected_{k}": v for k, v in sorted(self.rejected.items())}})
+            f"rejected_{k}": v for k, v in sorted(self._rejected().items())}})
         log.close()
         return f"{log.path} ({log.count} messages, {log.path.stat().st_size / 1e3:.1f} kB)"
 
@@ -149,7 +145,7 @@ class Recorder:
         if why:
             closed = self.close()
             self.open()
-            _say(f"{self.loop}: rotated ({why}): closed {closed}; opened {self.log.path}")
+            say(f"{self.loop}: rotated ({why}): closed {closed}; opened {self.log.path}")
 
     # -- the writer ----------------------------------------------------------------------
 
@@ -178,12 +174,13 @@ class Recorder:
 
     def _reject(self, key: str, category: str, reason: str) -> None:
         self.counters["rejected"] += 1
-        self.rejected[category] += 1
-        now = time.monotonic()
-        if now - self._last_reject_log >= REJECT_LOG_PERIOD:
-            self._last_reject_log = now
-            _say(f"{self.loop}: rejected payload on {key} ({category}): {reason[:200]} "
-                 f"[{self.counters['rejected']} rejected so far]")
+        line = self.rejections.count(key, category, reason, time.monotonic())
+        if line:
+            say(f"{self.loop}: {line}")
+
+    def _rejected(self) -> dict[str, int]:
+        """Rejections by category, only those that happened."""
+        return {k: n for k, n in self.rejections.by_category().items() if n}
 
     def drain(self, sub, limit: int = 4096) -> int:
         """Handle the samples waiting in ``sub`` (a channel subscriber), at most ``limit``
@@ -197,12 +194,12 @@ class Recorder:
             except OSError:
                 raise                         # the disk: fatal, said by the caller
             except Exception as e:            # a bug on one odd message: count it, go on
-                self._reject(key, "error", f"{type(e).__name__}: {e}")
+                self._reject(key, ERROR, f"{type(e).__name__}: {e}")
         return n
 
     def summary(self) -> str:
         c = self.counters
-        why = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items()))
+        why = ", ".join(f"{k} {v}" for k, v in sorted(self._rejected().items()))
         return (f"{c['written']} messages written in {c['files']} file(s), "
                 f"{c['rejected']} rejected{f' ({why})' if why else ''}, {c['ignored']} ignored")
 
@@ -219,117 +216,3 @@ def run_recorders(pairs, stop: threading.Event) -> None:
             # sleep, not stop.wait(): the signal handler sets ``stop``, and Event.set
             # inside a signal handler can deadlock on a lock wait() holds.
             time.sleep(POLL)
-
-
-# -- command line -------------------------------------------------------------------------
-
-
-
-_positive = number(lambda v: v > 0, " > 0")
-
-
-def build_parser() -> Parser:
-    p = Parser(prog=PROG, description="Record everything published on one loop "
-                "(ddc/<loop>/**) into rotated continuous MCAP files.")
-    p.add_argument("--loop", type=loop_name,
-                   help="loop name: 1-64 of A-Z a-z 0-9 _ - (required without --site)")
-    p.add_argument("--runs", default="runs", metavar="DIR",
-                   help="runs directory; files go to DIR/<loop>/continuous (default runs)")
-    p.add_argument("--rotate-mb", type=_positive, default=64.0, metavar="N",
-                   help="rotate when a file reaches N MB, 10^6 bytes (default 64)")
-    p.add_argument("--rotate-s", type=_positive, default=3600.0, metavar="S",
-                   help="rotate a file open S wall s (default 3600)")
-    session.add_arguments(p, role="connect")
-    add_site_arguments(p)
-    return p
-
-
-def run(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    site = None
-    if args.site:
-        # The runs directory and rotation are the recorder's own, not per loop.
-        site, loops = site_loops(args, "recorder", build_parser,
-                                 allow=("runs", "rotate_mb", "rotate_s"))
-        names = [ns.loop for _, ns in loops]
-    elif not args.loop:
-        raise Usage("--loop is required (or --site FILE)")
-    else:
-        names = [args.loop]
-    try:
-        zsettings = site_settings(args, site) if site else session.settings_from_args(args)
-    except ValueError as e:
-        raise Usage(str(e)) from None
-    # Handlers first: a SIGTERM during start-up still ends cleanly.
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    recs = [Recorder(n, args.runs, args.rotate_mb * 1e6, args.rotate_s) for n in names]
-    opened = []
-    try:
-        for rec in recs:
-            rec.open()
-            opened.append(rec)
-    except OSError as e:
-        print(f"{PROG}: error: cannot write in {rec.dir}: {e.strerror}", file=sys.stderr)
-        for r in opened:
-            r.close()
-        return 1
-    zs = open_session(PROG, zsettings)
-    if zs is None:
-        for rec in recs:
-            rec.close()
-        return 1
-    pairs, tokens = [], []
-    code = 0
-    try:
-        import zenoh
-        for rec in recs:
-            sub = zs.declare_subscriber(keys.loop_all(rec.loop),
-                                        zenoh.handlers.FifoChannel(CHANNEL))
-            pairs.append((rec, sub))
-            # The token after the subscriber: alive means recording.
-            tokens.append(zs.liveliness().declare_token(keys.alive(rec.loop, "recorder")))
-            _say(f"loop {rec.loop} -> {rec.dir} (rotate at {args.rotate_mb:g} MB or "
-                 f"{args.rotate_s:g} s); opened {rec.log.path}")
-        _say(f"{len(recs)} loop(s), zenoh {zsettings.mode} connect {zsettings.connect}")
-        run_recorders(pairs, stop)
-    except OSError as e:
-        print(f"{PROG}: error: writing: {e.strerror or e}", file=sys.stderr)
-        code = 1
-    finally:
-        # Each loop on its own: one loop's failure must not leave the others' files
-        # without their summary and footer.
-        for token in tokens:
-            try:
-                token.undeclare()
-            except Exception:                     # the session may be closing
-                pass
-        subs = dict(pairs)
-        for rec in recs:
-            try:
-                sub = subs.get(rec)
-                if sub is not None:
-                    if code == 0:
-                        rec.drain(sub, CHANNEL)   # what arrived before the stop
-                    sub.undeclare()
-            except Exception as e:
-                print(f"{PROG}: error: loop {rec.loop}: draining: {e}", file=sys.stderr)
-                code = 1
-            try:
-                closed = rec.close()
-                _say(f"{rec.loop}: stopped: {rec.summary()}; closed {closed}")
-            except OSError as e:
-                print(f"{PROG}: error: loop {rec.loop}: closing: {e.strerror or e}",
-                      file=sys.stderr)
-                code = 1
-        zs.close()
-    return code
-
-
-def main(argv: list[str] | None = None) -> int:
-    return run_main(PROG, run, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

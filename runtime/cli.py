@@ -1,5 +1,5 @@
 """Command-line plumbing shared by every service entry point (``python -m plant_sim``,
-``controller``, ``supervisor``, ``recorder.service``) and ``ddc``.
+``controller``, ``supervisor``, ``recorder``) and ``ddc``.
 
 Bad arguments give one line on stderr and exit 2; an unexpected error gives one line and
 exit 1 (``DDC_DEBUG=1`` shows the traceback); never a traceback by default.
