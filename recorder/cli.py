@@ -15,7 +15,7 @@ import sys
 import threading
 
 from runtime import session
-from runtime.cli import (add_site_arguments, loop_name, open_session, Parser, positive,
+from runtime.cli import (CliError, add_site_arguments, loop_name, Parser, positive,
                          run_main, site_loops, site_settings, Usage)
 from schemas import keys
 
@@ -133,11 +133,12 @@ def run(argv: list[str] | None = None) -> int:
     recs = [Recorder(n, args.runs, args.rotate_mb * 1e6, args.rotate_s) for n in names]
     if not _open_files(recs):
         return 1
-    zs = open_session(PROG, zsettings)
-    if zs is None:
+    try:
+        zs = session.open_session(zsettings)
+    except session.SessionError as e:
         for rec in recs:
             rec.close()
-        return 1
+        raise CliError(str(e), 1) from None
     pairs, tokens = [], []
     code = 1
     try:

@@ -14,7 +14,7 @@ import sys
 
 from schemas import keys
 
-__all__ = ["Parser", "CliError", "Usage", "number", "parse_number", "finite", "positive", "nonnegative", "loop_name", "arg_type", "open_session", "run_main",
+__all__ = ["Parser", "CliError", "Usage", "number", "parse_number", "finite", "positive", "nonnegative", "loop_name", "arg_type", "run_main",
            "parse_range", "internal_error", "read_json", "add_site_arguments", "site_loops", "site_settings", "close_hosted"]
 
 
@@ -111,14 +111,13 @@ def loop_name(text: str) -> str:
 
 
 def open_session(prog: str, settings):
-    """A Zenoh session for ``settings``, or None after one line on stderr when Zenoh
-    refuses (an endpoint in use or unusable): the caller cleans up and exits 1."""
-    from .session import open_session as _open
+    """TEMPORARY (removed once every entry point raises): the session, or None after
+    one line on stderr."""
+    from .session import SessionError, open_session as _open
     try:
         return _open(settings)
-    except Exception as e:                  # zenoh.ZError: port in use, bad endpoint, ...
-        print(f"{prog}: error: cannot open the Zenoh session: {str(e).splitlines()[0]}",
-              file=sys.stderr)
+    except SessionError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
         return None
 
 

@@ -21,7 +21,8 @@ import sys
 import threading
 
 from runtime import acl
-from runtime.session import DEFAULT_ENDPOINT, Settings, load_config, open_session, parse_endpoints
+from runtime.session import (DEFAULT_ENDPOINT, SessionError, Settings, load_config,
+                             open_session, parse_endpoints)
 
 PROG = "python -m runtime.router"
 
@@ -140,8 +141,8 @@ def main(argv=None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         session = open_session(settings)
-    except Exception as e:                         # zenoh refuses: port in use, bad endpoint
-        print(f"router: cannot open: {str(e).splitlines()[0]}", file=sys.stderr)
+    except SessionError as e:                      # zenoh refuses: port in use, bad endpoint
+        print(f"router: {e}", file=sys.stderr)
         return 1
     print(f"router: listening on {', '.join(settings.listen)}" + (f" ({notes})" if notes else ""),
           file=sys.stderr, flush=True)

@@ -27,7 +27,7 @@ from .acl import check_credential, client_auth, read_auth_file
 
 __all__ = ["DEFAULT_ENDPOINT", "ZMODES", "ARGUMENT_DESTS", "Settings", "check_endpoint",
            "parse_endpoints", "add_arguments", "settings_from_args", "load_config",
-           "make_config", "open_session", "undeclare"]
+           "make_config", "open_session", "SessionError", "undeclare"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ZMODES = ("peer", "client", "router")
@@ -196,15 +196,30 @@ def make_config(settings: Settings):
     return cfg
 
 
+class SessionError(RuntimeError):
+    """Zenoh refused to open a session (an endpoint in use or unusable, a router that
+    cannot be reached or refuses the credentials); the message is one line."""
+
+
 def open_session(settings: Settings):
-    """Open a Zenoh session for ``settings`` (``zenoh.ZError`` if Zenoh refuses).
+    """Open a Zenoh session for ``settings``: the one way every service and command
+    opens one.
 
     A wrong user or password, or credentials offered to a router that checks none,
     makes the connection fail like an unreachable router (Zenoh says no more).
+
+    Raises
+    ------
+    SessionError
+        ``"cannot open the Zenoh session: <what Zenoh said>"``, one line.
     """
     import zenoh
 
-    return zenoh.open(make_config(settings))
+    try:
+        return zenoh.open(make_config(settings))
+    except Exception as e:                  # zenoh.ZError: port in use, bad endpoint, ...
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise SessionError(f"cannot open the Zenoh session: {first}") from None
 
 
 def undeclare(*entities) -> None:

@@ -26,8 +26,8 @@ import sys
 import threading
 
 from runtime import session
-from runtime.cli import (add_site_arguments, arg_type, close_hosted, nonnegative,
-                         open_session, parse_range, Parser, positive, run_main, site_loops,
+from runtime.cli import (CliError, add_site_arguments, arg_type, close_hosted, nonnegative,
+                         parse_range, Parser, positive, run_main, site_loops,
                          site_settings, Usage)
 from schemas import keys
 
@@ -129,11 +129,12 @@ def run(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    zs = open_session(PROG, zsettings)
-    if zs is None:
+    try:
+        zs = session.open_session(zsettings)
+    except session.SessionError as e:
         for lg in logs:
             lg.close()
-        return 1
+        raise CliError(str(e), 1) from None
     wake = threading.Event()
     services = [SupervisorService(zs, cfg, lg, wake) for (cfg, _), lg in zip(cfgs, logs)]
     threads = []
