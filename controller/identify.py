@@ -56,8 +56,8 @@ STEP_LEVELS = (0.2, 0.5, 0.8)
 
 #: With visible noise (above STEP_SMOOTH_NOISE of the PV change) the step response is
 #: smoothed by a centred moving average over STEP_SMOOTH of its 20-80 % rise time before
-#: the crossings are read: that halves the scatter of the estimated b and d (their ratio
-#: method is noise sensitive) at a bias of about 1 % of d, far below that scatter.
+#: the crossings are read: that cuts the scatter of the estimated b and d (their ratio
+#: method is noise sensitive) at a bias far below that scatter (figures: README).
 STEP_SMOOTH = 0.1
 STEP_SMOOTH_NOISE = 1e-3
 

@@ -285,6 +285,6 @@ def _response_uniform(model: SOPDT, h: float, v: np.ndarray) -> np.ndarray:
     # Beyond index n+3 the pulse response obeys the two-pole recurrence exactly, so the
     # numerator g * den is finite; truncating it there drops only round-off.
     num = np.convolve(g, den)[: n + 4]
-    # Imported here: scipy.signal costs ~0.6 s of start-up that only refits need.
+    # Imported here: scipy.signal is slow to import, and only refits need it.
     from scipy.signal import lfilter
     return lfilter(num, den, v)

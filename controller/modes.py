@@ -29,15 +29,11 @@ sample period that contains a switch is ``switch_timing``:
   ``|Kp| (K - k) h / (b T^2)``), which the PID removes after the hand-off.
 * ``"average"`` (default): that one period holds the time-average of the planned MV over
   it, a value between the two levels, so the MV's integral over every period is the
-  planned one, and the first-order error cancels (PV at t5 within 3.1e-5 of ``r`` at
-  h = 0.25-1 s in the tests, against up to 7e-3 with ``"sample"``).  The period is the median of the last few sample spacings (``dt`` at the very first
-  samples), so a plant sampled at other than its declared ``dt``, or with jitter, is
-  served too (+-30 % jitter: PV error at t5 9x smaller than with ``"sample"``, median
-  of 20 seeds).  On the second-order plant at h = 1 s (second bang ~3 s) it cuts the
-  first change's overshoot from 4.5 % to 0.02 % and its 2 % settling time from 47 s to
-  18 s (``ddc sim --plant second-order --auto --dt 1 --switch-timing sample|average``);
-  on the reactor (dt 1 s, eight refitted changes from the step-test model) the
-  overshoots after the first are 0-1.2 %, against 0-10.5 % with ``"sample"``.
+  planned one, and the first-order error cancels.  The period is the median of the last
+  few sample spacings (``dt`` at the very first samples), so a plant sampled at other
+  than its declared ``dt``, or with jitter, is served too.  What it gains on coarse
+  sampling, with jitter and on the reactor is measured in the README (Benchmarks;
+  ``python -m bench.loop_bench``, ``ddc sim --switch-timing sample|average``).
 
 Either way choose ``h`` well below ``b T``; t5 (the hand-off) is taken at a sample.
 
@@ -54,29 +50,75 @@ a clock or does I/O.
 """
 from __future__ import annotations
 
+import enum
 import math
 import statistics
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
 from .models import SOPDT, ModelState, propagate
 from .pid import PID
 from .plan import plan_from_state
-from .switching import SwitchingResult, switching_times
+from .switching import DEGENERATE, INVALID, SwitchingResult, switching_times
 from .tuning import DEFAULT_TAU_C, closed_loop_tc, pid_from_model, simc
 
-__all__ = ["TimeOptimalController", "Transient", "REGULATING", "BANG1", "BANG2", "HOLD",
-           "MANUAL", "STEP_TEST", "SWITCH_TIMINGS", "DEFAULT_SWITCH_TIMING"]
+__all__ = ["TimeOptimalController", "Transient", "Mode", "ON_PLAN", "REGULATING", "BANG1",
+           "BANG2", "HOLD", "MANUAL", "STEP_TEST", "SwitchTiming", "SWITCH_TIMINGS",
+           "DEFAULT_SWITCH_TIMING"]
 
-REGULATING, BANG1, BANG2, HOLD, MANUAL = "REGULATING", "BANG1", "BANG2", "HOLD", "MANUAL"
-STEP_TEST = "STEP_TEST"
-SWITCH_TIMINGS = ("average", "sample")
-DEFAULT_SWITCH_TIMING = "average"
+
+class Mode(enum.StrEnum):
+    """The controller's mode (module docstring).  Each member equals its value
+    (``Mode.BANG1 == "BANG1"``), the wire's ``mode``."""
+
+    REGULATING = "REGULATING"    # PID in AUTO at the set point
+    BANG1 = "BANG1"              # MV at the first bound, until t2
+    BANG2 = "BANG2"              # MV at the second bound, until t4
+    HOLD = "HOLD"                # MV at mf, until t5 (the hand-off)
+    MANUAL = "MANUAL"            # operator MV (or after a step test)
+    STEP_TEST = "STEP_TEST"      # open-loop step for identification
+
+
+REGULATING, BANG1, BANG2, HOLD = Mode.REGULATING, Mode.BANG1, Mode.BANG2, Mode.HOLD
+MANUAL, STEP_TEST = Mode.MANUAL, Mode.STEP_TEST
+
+#: The modes of a time-optimal plan: the MV follows the plan, not the PID.
+ON_PLAN = frozenset({BANG1, BANG2, HOLD})
+
+
+class SwitchTiming(enum.StrEnum):
+    """What the MV does over the sample period that contains a switch (module
+    docstring)."""
+
+    AVERAGE = "average"          # the planned MV's time-average over the period
+    SAMPLE = "sample"            # the old bound until the next sample
+
+
+#: The ``switch_timing`` values as plain strings (command-line choices).
+SWITCH_TIMINGS = tuple(timing.value for timing in SwitchTiming)
+DEFAULT_SWITCH_TIMING = SwitchTiming.AVERAGE.value
 REST_MAX_SAMPLES = 5000     # cap on the rest-point history (samples)
 SPACINGS = 5                # sample spacings the held period is estimated from
 UP, DOWN = "up", "down"
+
+
+def _finite_number(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+class _Plan(NamedTuple):
+    """A set point's plan (:meth:`TimeOptimalController._plan`): the switching result,
+    whether it re-plans the running transient, and the rest point (PV, MV units) and
+    model it is planned with."""
+
+    result: SwitchingResult
+    replan: bool
+    c_ref: float
+    m_ref: float
+    model: SOPDT
 
 
 @dataclass
@@ -190,7 +232,7 @@ class TimeOptimalController:
         if switch_timing not in SWITCH_TIMINGS:
             raise ValueError(f"switch_timing must be one of {SWITCH_TIMINGS}, "
                              f"not {switch_timing!r}")
-        if switch_timing == "average" and not dt > 0:
+        if switch_timing == SwitchTiming.AVERAGE and not dt > 0:
             raise ValueError("switch_timing 'average' needs the sample period dt > 0 "
                              "(or switch_timing='sample')")
         self.models: dict[str, SOPDT] = {UP: models[UP].normalized(),
@@ -199,12 +241,12 @@ class TimeOptimalController:
         closed_loop_tc(self.models[UP], tau_c, dt=dt)     # ValueError on a bad tau_c
         self.tau_c = tau_c
         self.dt = float(dt)
-        self.switch_timing = switch_timing
+        self.switch_timing = SwitchTiming(switch_timing)
         self.pid = pid or pid_from_model(self.tuning_model(), mv_min, mv_max, tau_c, dt=dt)
         self.preroll, self.settle_band = int(preroll), float(settle_band)
         self.handoff = bool(handoff)
         self._settle_time, self._max_after = settle_time, max_after_t5
-        self.mode = REGULATING
+        self.mode: Mode = REGULATING
         self.setpoint: float | None = setpoint
         self.mv: float | None = None if mv0 is None else min(max(float(mv0), mv_min), mv_max)
         self.t: float | None = None
@@ -217,7 +259,7 @@ class TimeOptimalController:
         # Only samples of the current REGULATING or MANUAL stretch: a change asked for
         # soon after a transient must not average that transient's PV and MV.
         self._rest: deque = deque(maxlen=REST_MAX_SAMPLES)
-        self._rest_mode: str | None = None
+        self._rest_mode: Mode | None = None
         self._events: list[dict] = []
         self.counters = {"samples": 0, "rejected_samples": 0, "setpoints_accepted": 0,
                          "setpoints_refused": 0, "replans": 0, "transients": 0}
@@ -241,10 +283,9 @@ class TimeOptimalController:
 
         One PID regulates on both sides of every set point and against disturbances of
         either sign, so it is tuned for the less forgiving of the two.  On the reactor the
-        converged models differ by a factor of about three in ``T``; the PID from the
-        ``up`` model (the smaller gain) keeps a gain margin of about 5.6 on the plant's
-        linearisation at 466 K, the one from the ``down`` model 3.6.  With a single model
-        this is it."""
+        converged models differ severalfold in ``T``, and the PID from the one with the
+        smaller gain keeps the larger gain margin on the plant's linearisation (figures:
+        README).  With a single model this is it."""
         up, down = self.models[UP], self.models[DOWN]
         if up == down:
             return up
@@ -271,14 +312,8 @@ class TimeOptimalController:
         first sample there is nothing to plan from: ``invalid``.
         """
         if self.pv is None:
-            return SwitchingResult("invalid", reason="no PV sample received yet")
-        if self.transient is not None and self.mode in (BANG1, BANG2, HOLD):
-            tr = self.transient
-            return plan_from_state(tr.model, tr.state, tr.m_ref + (r - tr.c_ref) / tr.model.Kp,
-                                   self.mv_max, self.mv_min)
-        c_ref, m_ref = self._rest_point()
-        return switching_times(self.model_for(c_ref, r), c_ref, r, self.mv_max,
-                               self.mv_min, m0=m_ref)
+            return SwitchingResult(INVALID, reason="no PV sample received yet")
+        return self._plan(r).result
 
     def request_setpoint(self, r: float):
         """Ask for a new set point ``r`` (PV units).
@@ -287,11 +322,9 @@ class TimeOptimalController:
         is applied at the next sample (whose time is the transient's zero); anything else
         is refused at once, counted, and changes nothing.
         """
-        res = self.preview(r) if isinstance(r, (int, float)) and math.isfinite(r) else None
-        if res is None or res.status not in ("ok", "degenerate"):
-            self.counters["setpoints_refused"] += 1
-            reason = "set point must be a finite number" if res is None else res.reason
-            self._emit("setpoint_refused", r=r, reason=reason)
+        res = self.preview(r) if _finite_number(r) else None
+        if res is None or not res.usable:
+            self._refuse(r, "set point must be a finite number" if res is None else res.reason)
             return res
         self._pending = float(r)
         return res
@@ -340,21 +373,16 @@ class TimeOptimalController:
         A non-finite sample, or one not later than the previous, is rejected and
         counted, and the MV is held.
         """
-        if not (isinstance(t, (int, float)) and isinstance(pv, (int, float))
-                and math.isfinite(t) and math.isfinite(pv)) or (
+        if not (_finite_number(t) and _finite_number(pv)) or (
                 self.t is not None and t <= self.t):
             self.counters["rejected_samples"] += 1
             return self.mv if self.mv is not None else self.pid.output
         self.counters["samples"] += 1
-        first = self.t is None
-        if first:
-            self.mv = self.pid.output if self.mv is None else self.mv
-            self.setpoint = pv if self.setpoint is None else self.setpoint
-            self.t, self.pv = t, pv
-            if self.mode == REGULATING:
-                self.pid.set_auto(t, pv, self.setpoint, self.mv)
-        tr = self.transient
-        if tr is not None and self.mode in (BANG1, BANG2, HOLD) and not first:
+        if self.t is None:
+            self._first_sample(t, pv)
+        elif self._on_plan():
+            # The model runs beside the plant under the MV held since the last sample.
+            tr = self.transient
             tr.state = propagate(tr.model, tr.state, self.mv, t - self.t)
         self.t, self.pv = t, pv
         if self._pending is not None:
@@ -362,15 +390,33 @@ class TimeOptimalController:
             self._start(t, r)
         self.mv = self._advance(t, pv)
         self._recent.append((t, self.mv, pv))
+        self._note_rest(t, pv)
+        self._record(t, pv)
+        return self.mv
+
+    # ------------------------------------------------------------------ internals
+    def _first_sample(self, t: float, pv: float) -> None:
+        """Take over bumplessly: the MV the element holds, the set point where the PV is
+        unless one was given, the PID in AUTO from here when REGULATING."""
+        self.mv = self.pid.output if self.mv is None else self.mv
+        self.setpoint = pv if self.setpoint is None else self.setpoint
+        self.t, self.pv = t, pv
+        if self.mode == REGULATING:
+            self.pid.set_auto(t, pv, self.setpoint, self.mv)
+
+    def _on_plan(self) -> bool:
+        """A transient's plan drives the MV now (BANG1, BANG2 or HOLD)."""
+        return self.transient is not None and self.mode in ON_PLAN
+
+    def _note_rest(self, t: float, pv: float) -> None:
+        """Keep the samples of the current REGULATING or MANUAL stretch for
+        :meth:`_rest_point`."""
         if self.mode != self._rest_mode:      # a new stretch: what came before is no rest
             self._rest.clear()
             self._rest_mode = self.mode
         if self.mode in (REGULATING, MANUAL):
             self._rest.append((t, self.mv, pv))
-        self._record(t, pv)
-        return self.mv
 
-    # ------------------------------------------------------------------ internals
     def _period(self, t: float) -> float:
         """How long (s) the MV sent at ``t`` will be held: the median of the last few
         sample spacings, so a plant sampled at other than its declared ``dt`` (or one
@@ -399,37 +445,62 @@ class TimeOptimalController:
         _, mv, pv = zip(*rows)
         return float(np.mean(pv)), float(np.mean(mv))
 
-    def _start(self, t: float, r: float) -> None:
-        tr = self.transient
-        if tr is not None and self.mode in (BANG1, BANG2, HOLD):
-            p = plan_from_state(tr.model, tr.state, tr.m_ref + (r - tr.c_ref) / tr.model.Kp,
-                                self.mv_max, self.mv_min)
-            if not p.ok:
-                self.counters["setpoints_refused"] += 1
-                self._emit("setpoint_refused", r=r, reason=p.reason)
-                return
-            tr.r, tr.replans = r, tr.replans + 1
-            tr.t2, tr.t4, tr.t5 = t + p.t2, t + p.t4, t + p.t5
-            tr.first_bound, tr.second_bound, tr.mf = p.first_bound, p.second_bound, p.mf
-            self.mode = BANG1
-            self.setpoint = r
-            self.counters["setpoints_accepted"] += 1
-            self.counters["replans"] += 1
-            self._emit("replanned", r=r, plan=tr.plan_dict())
-            return
-        if tr is not None:                    # still settling after a hand-off: close it
-            self._finish(tr)
+    def _plan(self, r: float) -> _Plan:
+        """The plan set point ``r`` gets now (:meth:`preview` and :meth:`_start` both use
+        this): from the model's state while a plan drives the MV (a re-plan, keeping that
+        transient's rest point and model), otherwise from the rest point with the model
+        of the change's direction."""
+        if self._on_plan():
+            tr = self.transient
+            mf = tr.m_ref + (r - tr.c_ref) / tr.model.Kp
+            res = plan_from_state(tr.model, tr.state, mf, self.mv_max, self.mv_min)
+            return _Plan(res, True, tr.c_ref, tr.m_ref, tr.model)
         c_ref, m_ref = self._rest_point()
         model = self.model_for(c_ref, r)
         res = switching_times(model, c_ref, r, self.mv_max, self.mv_min, m0=m_ref)
-        if res.status == "degenerate":
+        return _Plan(res, False, c_ref, m_ref, model)
+
+    def _start(self, t: float, r: float) -> None:
+        """Act on the pending set point ``r`` at sample time ``t`` (s), the new time
+        zero: re-plan the running transient, or start a new one from rest."""
+        plan = self._plan(r)
+        if plan.replan:
+            self._replan(t, r, plan.result)
+            return
+        if self.transient is not None:        # still settling after a hand-off: close it
+            self._finish(self.transient)
+        res = plan.result
+        if res.status == DEGENERATE:
             self.setpoint = r
             self.pid.setpoint = r
+        elif not res.ok:
+            self._refuse(r, res.reason)
+        else:
+            self._begin(t, r, plan)
+
+    def _refuse(self, r: float, reason: str) -> None:
+        self.counters["setpoints_refused"] += 1
+        self._emit("setpoint_refused", r=r, reason=reason)
+
+    def _replan(self, t: float, r: float, p: SwitchingResult) -> None:
+        """Mid-transient: the running transient follows plan ``p`` (times from ``t``)."""
+        if not p.ok:
+            self._refuse(r, p.reason)
             return
-        if not res.ok:
-            self.counters["setpoints_refused"] += 1
-            self._emit("setpoint_refused", r=r, reason=res.reason)
-            return
+        tr = self.transient
+        tr.r, tr.replans = r, tr.replans + 1
+        tr.t2, tr.t4, tr.t5 = t + p.t2, t + p.t4, t + p.t5
+        tr.first_bound, tr.second_bound, tr.mf = p.first_bound, p.second_bound, p.mf
+        self.mode = BANG1
+        self.setpoint = r
+        self.counters["setpoints_accepted"] += 1
+        self.counters["replans"] += 1
+        self._emit("replanned", r=r, plan=tr.plan_dict())
+
+    def _begin(self, t: float, r: float, plan: _Plan) -> None:
+        """A new transient from rest at ``t`` (s) to ``r`` on ``plan``, its record opened
+        with the pre-roll."""
+        res, c_ref, m_ref, model = plan.result, plan.c_ref, plan.m_ref, plan.model
         tr = Transient(t, c_ref, r, c_ref, m_ref, model, UP if r >= c_ref else DOWN,
                        t + res.t2, t + res.t4, t + res.t5, res.first_bound,
                        res.second_bound, res.mf, ModelState.at_rest(m_ref))
@@ -444,37 +515,44 @@ class TimeOptimalController:
                    plan=tr.plan_dict(), warnings=res.warnings)
 
     def _advance(self, t: float, pv: float) -> float:
+        """Take the switches due at ``t`` (s) and return the MV for this sample."""
         tr = self.transient
         # A tiny tolerance so a switch planned exactly on a sample is taken at it.
         eps = 1e-9 * max(1.0, abs(t))
-        if tr is None and self.mode == HOLD:
+        if tr is None and self.mode == HOLD:  # without hand-off the record may be closed
             return self.pid.track(t, pv, self.mv)
         if self.mode == BANG1 and t >= tr.t2 - eps:
             self.mode = BANG2
-            self._emit("switched", to=BANG2, planned=tr.t2)
+            self._emit("switched", to=BANG2.value, planned=tr.t2)
         if self.mode == BANG2 and t >= tr.t4 - eps:
             self.mode = HOLD
-            self._emit("switched", to=HOLD, planned=tr.t4)
+            self._emit("switched", to=HOLD.value, planned=tr.t4)
         if self.mode == HOLD and self.handoff and t >= tr.t5 - eps:
             self.mode = REGULATING
             self.pid.set_auto(t, pv, tr.r, tr.mf)
             self._emit("handoff", planned=tr.t5, pv=pv)
             return self.pid.output
         if self.mode in (BANG1, BANG2):
-            u, ts = ((tr.first_bound, tr.t2) if self.mode == BANG1
-                     else (tr.second_bound, tr.t4))
-            if self.switch_timing == "average":
-                h = self._period(t)
-                if t + h > ts + eps:          # this period contains the switch
-                    u = tr.mean_mv(t, h)
-            return self.pid.track(t, pv, u)
-        if self.mode == HOLD:                 # (without hand-off the record may be closed)
-            return self.pid.track(t, pv, tr.mf if tr is not None else self.mv)
+            return self.pid.track(t, pv, self._bang_mv(tr, t, eps))
+        if self.mode == HOLD:
+            return self.pid.track(t, pv, tr.mf)
         if self.mode == MANUAL:
             return self.pid.track(t, pv, self.mv)
         if self.mode == STEP_TEST:
             return self.pid.track(t, pv, self._step_test(t, pv))
         return self.pid.update(t, pv)
+
+    def _bang_mv(self, tr: Transient, t: float, eps: float) -> float:
+        """The MV (MV units) over the period from ``t`` in BANG1 or BANG2: the segment's
+        bound, or with ``"average"`` timing the planned MV's mean over a period that
+        contains the switch."""
+        u, ts = ((tr.first_bound, tr.t2) if self.mode == BANG1
+                 else (tr.second_bound, tr.t4))
+        if self.switch_timing == SwitchTiming.AVERAGE:
+            h = self._period(t)
+            if t + h > ts + eps:              # this period contains the switch
+                u = tr.mean_mv(t, h)
+        return u
 
     def _step_test(self, t: float, pv: float) -> float:
         st = self._step
@@ -530,13 +608,14 @@ class TimeOptimalController:
         """Plain-data status for displays: mode, set point, MV, plan and time left, model,
         PID terms, counters."""
         tr = self.transient
-        out = {"mode": self.mode, "t": self.t, "pv": self.pv, "sp": self.setpoint,
-               "mv": self.mv, "pid_mode": self.pid.mode, "pid": self.pid.terms._asdict(),
+        # Plain str, not the enums: the wire codec checks for exact str.
+        out = {"mode": str(self.mode), "t": self.t, "pv": self.pv, "sp": self.setpoint,
+               "mv": self.mv, "pid_mode": str(self.pid.mode), "pid": self.pid.terms._asdict(),
                "models": {d: m.to_dict() for d, m in self.models.items()},
                "counters": dict(self.counters), "plan": None}
         if tr is not None:
             out["plan"] = tr.plan_dict()
-            if self.mode in (BANG1, BANG2, HOLD) and self.t is not None:
+            if self.mode in ON_PLAN and self.t is not None:
                 nxt = {BANG1: tr.t2, BANG2: tr.t4, HOLD: tr.t5}[self.mode]
                 out["time_left"] = max(0.0, nxt - self.t)
         return out

@@ -32,13 +32,23 @@ documented where it is defined), with the DCS features that one lacks: output tr
 """
 from __future__ import annotations
 
+import enum
 import math
 from numbers import Real
 from typing import NamedTuple
 
-__all__ = ["PID", "PIDTerms", "MANUAL", "AUTO", "BACK_CALCULATION", "CONDITIONAL"]
+__all__ = ["PID", "PIDMode", "PIDTerms", "MANUAL", "AUTO", "BACK_CALCULATION", "CONDITIONAL"]
 
-MANUAL, AUTO = "MANUAL", "AUTO"
+
+class PIDMode(enum.StrEnum):
+    """The block's mode (module docstring); each member equals its value, the wire's
+    ``pid_mode``."""
+
+    MANUAL = "MANUAL"
+    AUTO = "AUTO"
+
+
+MANUAL, AUTO = PIDMode.MANUAL, PIDMode.AUTO
 BACK_CALCULATION, CONDITIONAL = "back-calculation", "conditional"
 
 
@@ -173,8 +183,8 @@ class PID:
 
     # ------------------------------------------------------------------ status
     @property
-    def mode(self) -> str:
-        """``"MANUAL"`` or ``"AUTO"``."""
+    def mode(self) -> PIDMode:
+        """``MANUAL`` or ``AUTO`` (equal to the strings ``"MANUAL"``, ``"AUTO"``)."""
         return self._mode
 
     @property

@@ -26,7 +26,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from .models import SOPDT, ModelState
-from .switching import SwitchingResult, g_function
+from .switching import INFEASIBLE, INVALID, OK, SwitchingResult, g_function
 
 __all__ = ["plan_from_state"]
 
@@ -41,39 +41,52 @@ def plan_from_state(model: SOPDT, state: ModelState, mf: float, K: float,
     Parameters
     ----------
     model : SOPDT
+        Process model (b > 1 is swapped, see :meth:`SOPDT.normalized`).
     state : ModelState
         Undelayed cascade states now, MV units.
     mf : float
-        MV at the new rest point (``m_ref + (r - c_ref)/Kp``).
+        MV at the new rest point (``m_ref + (r - c_ref)/Kp``), MV units.
     K, k : float
-        MV limits.
+        Upper and lower MV limits, MV units (``K > k``).
+
+    Returns
+    -------
+    SwitchingResult
+        ``ok`` with ``t2``, ``t4``, ``t5`` in s from now (all but ``t5`` zero when the
+        state is already at rest at ``mf``); ``infeasible`` when ``mf`` is not strictly
+        inside the limits or no one-switch plan reaches it; ``invalid`` for bad
+        arguments.  ``m0`` is not set: there is no rest point to start from.
     """
-    bad = model.problem()
-    vals = (state.x1, state.x2, mf, K, k)
-    if bad is None and not all(math.isfinite(v) for v in vals):
-        bad = "state, mf and limits must be finite"
-    if bad is None and not K > k:
-        bad = f"need K > k (got K={K}, k={k})"
+    bad = _problem(model, state, mf, K, k)
     if bad:
-        return SwitchingResult("invalid", reason=bad)
+        return SwitchingResult(INVALID, reason=bad)
     if not k < mf < K:
-        return SwitchingResult("infeasible", mf=mf, reason=f"steady-state MV mf={mf:.6g} is not "
+        return SwitchingResult(INFEASIBLE, mf=mf, reason=f"steady-state MV mf={mf:.6g} is not "
                     f"strictly inside the MV limits ({k:g}, {K:g})")
     model = model.normalized()
     tol = 1e-12 * (K - k)
     if abs(state.x1 - mf) <= tol and abs(state.x2 - mf) <= tol:
-        return SwitchingResult("ok", 0.0, 0.0, model.dead_time, mf, mf, mf=mf)
-    best = None
-    for u1, u2 in ((K, k), (k, K)):
-        for tau2, tau4 in _candidates(model.b, state, mf, u1, u2):
-            if best is None or tau4 < best[0]:
-                best = (tau4, tau2, u1, u2)
+        return SwitchingResult(OK, 0.0, 0.0, model.dead_time, mf, mf, mf=mf)
+    # The admissible plan that ends first; on a tie the first found (K first).
+    best = min(((tau4, tau2, u1, u2) for u1, u2 in ((K, k), (k, K))
+                for tau2, tau4 in _candidates(model.b, state, mf, u1, u2)),
+               key=lambda plan: plan[0], default=None)
     if best is None:
-        return SwitchingResult("infeasible", mf=mf, reason="no one-switch bang-bang plan reaches the "
+        return SwitchingResult(INFEASIBLE, mf=mf, reason="no one-switch bang-bang plan reaches the "
                     "target from this state (is the state outside the MV limits?)")
     tau4, tau2, u1, u2 = best
     t2, t4 = tau2 * model.T, tau4 * model.T
-    return SwitchingResult("ok", t2, t4, t4 + model.dead_time, u1, u2, mf=mf)
+    return SwitchingResult(OK, t2, t4, t4 + model.dead_time, u1, u2, mf=mf)
+
+
+def _problem(model: SOPDT, state: ModelState, mf: float, K: float, k: float) -> str | None:
+    """Why the arguments of :func:`plan_from_state` cannot be planned with, or None."""
+    bad = model.problem()
+    if bad is None and not all(math.isfinite(v) for v in (state.x1, state.x2, mf, K, k)):
+        bad = "state, mf and limits must be finite"
+    if bad is None and not K > k:
+        bad = f"need K > k (got K={K}, k={k})"
+    return bad
 
 
 def _candidates(b: float, state: ModelState, mf: float, u1: float, u2: float):

@@ -18,6 +18,7 @@ so the function is continuous and loses no precision near b = 1), bracketed in
 """
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 
@@ -25,26 +26,44 @@ import numpy as np
 
 from .models import SOPDT
 
-__all__ = ["SwitchingResult", "switching_times", "switching_times_batch", "g_function",
-           "TAYLOR_EPS"]
+__all__ = ["SwitchingResult", "SwitchStatus", "USABLE", "switching_times",
+           "switching_times_batch", "g_function", "TAYLOR_EPS"]
 
 #: Below this 1 - b the b -> 1 Taylor series replaces the divided difference.
 TAYLOR_EPS = 1e-4
 
-OK, DEGENERATE, INFEASIBLE, INVALID = "ok", "degenerate", "infeasible", "invalid"
+
+class SwitchStatus(enum.StrEnum):
+    """Status of a switching-time request.  A ``StrEnum``: each member equals its value
+    (``SwitchStatus.OK == "ok"``), which is what goes on the wire and into JSON."""
+
+    OK = "ok"                    # times valid
+    DEGENERATE = "degenerate"    # r == r0: nothing to do
+    INFEASIBLE = "infeasible"    # mf not strictly inside (k, K)
+    INVALID = "invalid"          # bad parameters
+
+
+OK, DEGENERATE = SwitchStatus.OK, SwitchStatus.DEGENERATE
+INFEASIBLE, INVALID = SwitchStatus.INFEASIBLE, SwitchStatus.INVALID
+
+#: The statuses a controller may act on: a plan to run (ok) or nothing to do (degenerate).
+#: The one definition; use :attr:`SwitchingResult.usable`.
+USABLE = frozenset({OK, DEGENERATE})
 
 
 @dataclass
 class SwitchingResult:
     """Outcome of a switching-time request.
 
-    ``status`` is ``ok`` (times valid), ``degenerate`` (r == r0: nothing to do),
-    ``infeasible`` (mf not strictly inside (k, K)) or ``invalid`` (bad parameters);
-    ``reason`` says why for the last three. ``first_bound`` and ``second_bound`` are the
-    MV values of the two bang-bang segments; ``mf`` the held MV after ``t4``.
+    ``status`` is a :class:`SwitchStatus`: ``ok`` (times valid), ``degenerate`` (r == r0:
+    nothing to do), ``infeasible`` (mf not strictly inside (k, K)) or ``invalid`` (bad
+    parameters); ``reason`` says why for the last three.  Times ``t2``, ``t4``, ``t5`` are
+    s from the set-point change; ``first_bound`` and ``second_bound`` are the MV values
+    (MV units) of the two bang-bang segments, ``m0`` the MV at rest and ``mf`` the held
+    MV after ``t4``.
     """
 
-    status: str
+    status: SwitchStatus
     t2: float | None = None
     t4: float | None = None
     t5: float | None = None
@@ -57,12 +76,21 @@ class SwitchingResult:
 
     @property
     def ok(self) -> bool:
+        """Times to run (``ok``)."""
         return self.status == OK
 
+    @property
+    def usable(self) -> bool:
+        """The request may be acted on: ``ok`` or ``degenerate`` (:data:`USABLE`)."""
+        return self.status in USABLE
+
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in (
+        """Plain dict; ``status`` a plain ``str`` (the wire codec wants exact ``str``)."""
+        out = {k: getattr(self, k) for k in (
             "status", "t2", "t4", "t5", "first_bound", "second_bound", "m0", "mf",
             "reason", "warnings")}
+        out["status"] = str(self.status)
+        return out
 
 
 def g_function(tau, wq, delta, wf, b, xp=math):
@@ -168,9 +196,9 @@ def _solve_from_rest(w0: float, wf: float, b: float) -> float:
 def bracketed_root(f, a: float, b: float, fa: float, fb: float, xtol: float = 1e-13) -> float:
     """Root of ``f`` in [a, b] with ``fa = f(a) < 0 < fb = f(b)`` (or the reverse), by
     the Anderson-Bjorck false-position method: the bracket always holds the root (so it
-    cannot fail to converge) and convergence is superlinear, ~6 evaluations to 1e-13 here.
-    Written out because scipy's brentq spends ~15 us per call in argument handling, more
-    than the whole solve.
+    cannot fail to converge) and convergence is superlinear.  Written out because scipy's
+    brentq spends more per call in argument handling than the whole solve takes (README,
+    Benchmarks).
     """
     if fa == 0.0:
         return a

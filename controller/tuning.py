@@ -25,11 +25,10 @@ lag-dominant model (``theta`` small against ``tau1``) the loop gain
 ``|Kc Kp| = tau1/(tau_c + theta)`` then grows without bound as ``theta`` shrinks, so the
 robustness rests on the identified dead time being right; and a step test of a nonlinear
 or higher-order plant cannot tell a short dead time plus a long minor lag from the
-reverse.  The reactor (method.md section 4) is the case in point: a +2 cc/s step test
-gives about 3 s of dead time and a 16 s minor lag, its small-signal linearisation about
-6 s (the Pade measurement) and 8.5 s (its second-slowest mode); SIMC-tight on the
-step-test model has a gain margin of 0.8-0.9 on the plant's linearisations at 460 and
-466 K and limit-cycles between the coolant limits.
+reverse.  The reactor (method.md section 4) is the case in point: its step-test model has
+a shorter dead time and a longer minor lag than its small-signal linearisation, and
+SIMC-tight on that model has a gain margin below 1 on the plant's linearisations and
+limit-cycles between the coolant limits (the figures are in the README).
 
 The controller's default (:data:`DEFAULT_TAU_C`, used by :func:`pid_from_model` and
 :class:`~controller.modes.TimeOptimalController`) is therefore the *robust* rule
@@ -40,14 +39,13 @@ The controller's default (:data:`DEFAULT_TAU_C`, used by :func:`pid_from_model` 
 i.e. Skogestad's "tau_c >= theta" with a floor that keeps the closed loop at most about
 five times faster than the open loop (the loop gain ``|Kc Kp| <= 5`` whatever the
 dead-time estimate), a common rule of thumb for robustness to gain variation and
-unmodelled dynamics.  Where
-``theta >= tau1/5`` (the paper's third-order, triple-lag and tenth-order plants) it *is*
-SIMC-tight.  On the linear plants with their exact models it costs about 8 % in
-set-point IAE and a factor 1.8 in load-disturbance IAE where ``theta = tau1/10``
-(Eq 8, normalized), 10 % in load IAE on the water tank; on the reactor with the step-test
-model above it turns the limit cycle into a response that settles (gain margin 1.6-2.0 on
-the same linearisations).  ``tau_c="tight"`` (or None with :func:`simc`) keeps
-the published setting, and any number sets ``tau_c`` directly.
+unmodelled dynamics.  Where ``theta >= tau1/5`` (the paper's third-order, triple-lag and
+tenth-order plants) it *is* SIMC-tight.  On the linear plants with their exact models it
+costs a little set-point IAE and more load-disturbance IAE where ``theta`` is well below
+``tau1/5`` (Eq 8, normalized; the water tank); on the reactor with the step-test model
+above it turns the limit cycle into a response that settles, with a gain margin above 1
+on the same linearisations (the figures are in the README).  ``tau_c="tight"`` (or None
+with :func:`simc`) keeps the published setting, and any number sets ``tau_c`` directly.
 
 :class:`~controller.pid.PID` uses the *parallel* (ideal ISA) form; the series form
 converts exactly (:meth:`PIDTuning.to_parallel`):

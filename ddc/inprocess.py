@@ -236,7 +236,7 @@ def identify_by_step_test(plant: Plant, r0: float, r: float, dt: float,
     t, m, c = step_test(plant, m0, dm, dt, duration)
     first = step_estimate(t, m, c)
     fit = refit(t, m, c, model0=first, rel_rms_limit=rel_rms_limit)
-    model = fit.model if fit.verdict == "accepted" else first
+    model = fit.model if fit.accepted else first
     return model, {"dm": dm, "step_estimate": first.to_dict(), "fit": fit.to_dict()}
 
 

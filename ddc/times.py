@@ -53,7 +53,7 @@ def run(args) -> int:
         print_json(res.to_dict())
     else:
         print_human(res)
-    return 0 if res.status in ("ok", "degenerate") else 1
+    return 0 if res.usable else 1
 
 
 def print_human(res: SwitchingResult) -> None:
@@ -111,7 +111,7 @@ def run_batch(path: str) -> int:
     out = []
     for why in rows:
         res = SwitchingResult("invalid", reason=why) if why else next(solved)
-        if res.status not in ("ok", "degenerate"):
+        if not res.usable:
             worst = 1
         # orjson writes strict JSON: a non-finite figure is null, as print_json writes it.
         out.append(orjson.dumps(res.to_dict(), option=orjson.OPT_SERIALIZE_NUMPY))

@@ -282,7 +282,7 @@ def reply_message(d: Decision, loop: str, *, seq: int | None = None,
     if d.direction is not None:
         msg["direction"] = d.direction
     p = d.plan
-    if p is not None and p.status in ("ok", "degenerate") and d.rest is not None:
+    if p is not None and p.usable and d.rest is not None:
         msg["plan"] = {"t2": _num(p.t2), "t4": _num(p.t4), "t5": _num(p.t5),
                        "first_bound": _num(p.first_bound),
                        "second_bound": _num(p.second_bound),

@@ -259,3 +259,48 @@ def test_step_test_then_identify_then_time_optimal_return():
         mv = ctl.on_sample(i * dt, plant.pv)
         plant.step(dt, mv)
     assert ctl.mode == REGULATING and abs(plant.pv - 0.5) < 1e-3
+
+
+def test_preview_is_the_plan_the_change_gets():
+    """preview and the applied change share one plan: from rest, and mid-transient (a
+    re-plan from the model state, there one sample older than the applied one's, so only
+    mf and the bounds compare)."""
+    plant, ctl = setup()
+    dt, events = 0.1, []
+
+    def run(i0, n):
+        for i in range(i0, i0 + n):
+            plant.step(dt, ctl.on_sample(i * dt, plant.pv))
+            events.extend(ctl.pop_events())
+        return i0 + n
+
+    i = run(0, 30)
+    before = ctl.preview(0.65)
+    ctl.request_setpoint(0.65)
+    i = run(i, 1)
+    started = next(e for e in events if e["kind"] == "transient_started")
+    assert (started["plan"]["t2"], started["plan"]["t4"]) == pytest.approx(
+        (before.t2, before.t4), abs=1e-12)
+    assert started["plan"]["mf"] == before.mf
+    i = run(i, 50)                                           # into the first bang
+    again = ctl.preview(0.6)
+    ctl.request_setpoint(0.6)
+    run(i, 1)
+    replanned = next(e for e in events if e["kind"] == "replanned")
+    assert again.ok and replanned["plan"]["replans"] == 1
+    assert replanned["plan"]["mf"] == again.mf
+    assert replanned["plan"]["first_bound"] == again.first_bound
+
+
+def test_modes_are_str_enums_and_status_is_plain_str():
+    from controller.modes import Mode
+    from controller.pid import PIDMode
+    plant, ctl = setup()
+    _, _, _, modes, events = drive(plant, ctl, 0.1, 300, at={10: 0.65})
+    assert {BANG1, BANG2, HOLD, REGULATING} <= set(modes)
+    assert all(isinstance(m, Mode) for m in modes) and BANG1 == "BANG1"
+    st = ctl.status()
+    assert type(st["mode"]) is str and type(st["pid_mode"]) is str
+    assert ctl.pid.mode is PIDMode.AUTO and st["pid_mode"] == "AUTO"
+    switched = [e["to"] for _, e in events if e["kind"] == "switched"]
+    assert switched == ["BANG2", "HOLD"] and all(type(x) is str for x in switched)

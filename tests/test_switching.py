@@ -159,3 +159,17 @@ def test_batch_passes_bad_rows_to_scalar_reasons():
     res = switching_times_batch([1, 0, 1], 1, 0.5, 0.5, [0.65, 0.65, 2.0], 1, 0)
     assert [r.status for r in res] == ["ok", "invalid", "infeasible"]
     assert "Kp" in res[1].reason
+
+
+def test_status_is_a_str_enum_and_usable_is_ok_or_degenerate():
+    from controller.switching import USABLE, SwitchStatus
+    args = dict(r0=0.5, K=1.0, k=0.0)
+    by_status = {res.status: res for res in (switching_times(NORMALIZED, r=r, **args)
+                                             for r in (0.65, 0.5, 1.2))}
+    by_status[SwitchStatus.INVALID] = switching_times(NORMALIZED, 0.5, 0.65, 0.0, 0.0)
+    assert set(by_status) == set(SwitchStatus) and USABLE == {"ok", "degenerate"}
+    for status, res in by_status.items():
+        assert isinstance(res.status, SwitchStatus) and res.status == status.value
+        assert res.usable == (status in ("ok", "degenerate"))
+        d = res.to_dict()
+        assert type(d["status"]) is str and json.loads(json.dumps(d))["status"] == status
