@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from controller.models import SOPDT
 from runtime.reporting import Rejections, StatusPacer, logger
 from runtime.session import undeclare
-from runtime.startup import DescribeError, describe_plant, operating_limits  # noqa: F401
+from runtime.startup import operating_limits
 from schemas import codec, keys
 from schemas.codec import WireError
 
@@ -42,8 +42,7 @@ from .requestlog import RequestLog, record
 from .validation import (ACCEPTED, INVALID, REFUSED, Context, Decision, check_setpoint,
                          controller_busy, reply_message, rest_from_status, validate_request)
 
-__all__ = ["SupervisorConfig", "SupervisorService", "run_supervisors", "DescribeError", "ConfigError",
-           "describe_plant"]
+__all__ = ["SupervisorConfig", "SupervisorService", "run_supervisors", "ConfigError"]
 
 _MAX_SEQ = 2**53 - 1
 _REJECT_LOG_PERIOD = 5.0     # wall s between log lines about one kind of bad wire input
