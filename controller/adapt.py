@@ -47,7 +47,8 @@ from .models import SOPDT
 from .refit import refit
 from .switching import switching_times
 
-__all__ = ["PLAUSIBILITY", "refit_file", "adoption", "identify_file", "Worker"]
+__all__ = ["PLAUSIBILITY", "refit_file", "adoption", "refit_adoption", "identify_file",
+           "Worker"]
 
 #: Largest factor by which Kp or T may move in one adopted refit.
 PLAUSIBILITY = 3.0
@@ -96,6 +97,19 @@ def adoption(fit, old: SOPDT, r0: float, r: float, m0: float, K: float, k: float
     if fails:
         return False, "; ".join(fails), revised
     return True, f"adopted: {new}", revised
+
+
+def refit_adoption(fit, tr, rec: dict, K: float, k: float, file_error: str | None = None):
+    """:func:`adoption` of refit ``fit`` of transient ``tr``
+    (:class:`controller.modes.Transient`) read back from its file as record ``rec``:
+    never adopted from a file that failed (``file_error``) or holds fewer samples than
+    the transient recorded.  Returns ``(adopt, reason, revised)``."""
+    adopt, why, revised = adoption(fit, tr.model, tr.r0, tr.r, tr.m_ref, K, k)
+    if rec["t"].size != len(tr.t) or file_error:
+        adopt = False
+        why = (f"transient file incomplete ({rec['t'].size} of {len(tr.t)} samples"
+               f"{'; ' + file_error if file_error else ''}); " + why)
+    return adopt, why, revised
 
 
 def identify_file(path, c_back: float, K: float, k: float, loop: str | None = None,

@@ -26,22 +26,23 @@ from pathlib import Path
 
 from runtime import session
 from schemas import keys
-from runtime.cli import (add_site_arguments, arg_type, close_hosted, loop_name, number,
-                         open_session, parse_range, Parser, read_json, run_main,
-                         site_loops, site_settings, Usage)
+from runtime.cli import (CliError, add_site_arguments, arg_type, close_hosted, finite,
+                         loop_name, number, parse_range, Parser, positive, read_json,
+                         run_main, site_loops, site_settings, Usage)
+from runtime.reporting import logger
 
 from .models import SOPDT
 from .modes import DEFAULT_SWITCH_TIMING, SWITCH_TIMINGS
 
 PROG = "python -m controller"
 
-
-
-
-
-
 _model = arg_type(SOPDT.parse)
 _mv_limits = arg_type(lambda text: parse_range(text, "MV limits"))
+
+
+def log(loop: str, text: str) -> None:
+    """One line on stderr in the name of loop ``loop``'s controller."""
+    logger(f"controller[{loop}]")(text)
 
 
 def _tuning(text: str):
@@ -81,8 +82,6 @@ def _model_file(path: str) -> dict:
     return {"up": m, "down": m}
 
 
-positive = number(lambda v: v > 0, " > 0")
-finite = number(lambda v: True, "")
 fraction = number(lambda v: 0 < v <= 1, " in (0, 1]")
 
 
@@ -150,65 +149,92 @@ def _models(args) -> dict | None:
 
 def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    if args.site:
-        site, loops = site_loops(args, "controller", build_parser,
-                                 allow=("runs", "describe_timeout"))
-        chosen = [ns for _, ns in loops]
-        for ns in chosen:
-            if not (ns.model or ns.model_file or ns.identify):
-                raise Usage(f"site {args.site}, loop {ns.loop}: no model: give model, "
-                            "model_file or identify = true")
-    else:
-        if not args.loop or not (args.model or args.model_file or args.identify):
-            raise Usage("--loop and one of --model, --model-file, --identify are required "
-                        "(or --site FILE)")
-        site, chosen = None, [args]
+    site, chosen = _chosen(args)
     specs = [(ns, _models(ns)) for ns in chosen]          # usage errors before Zenoh
     try:
         zsettings = site_settings(args, site) if site else session.settings_from_args(args)
     except ValueError as e:
         raise Usage(str(e)) from None
 
-    from runtime.startup import describe_once, start_when_described
-
-    from .service import ControllerService, log, run_controllers
+    from .service import run_controllers
 
     stop = threading.Event()                 # handlers first: a SIGTERM at start-up
     for sig in (signal.SIGTERM, signal.SIGINT):  # still ends cleanly
         signal.signal(sig, lambda *_: stop.set())
-    zs = open_session(PROG, zsettings)
-    if zs is None:
-        return 1
+    try:
+        zs = session.open_session(zsettings)
+    except session.SessionError as e:
+        raise CliError(str(e), 1) from None
     services: list = []
     threads = []
     try:
         if site is None:                     # one loop: no plant within the timeout -> 1
-            args_, models = specs[0]
-            log(args_.loop, f"waiting for the plant to describe itself on "
-                            f"{keys.plant_describe(args_.loop)}")
-            plant = describe_once(PROG, zs, args_.loop, args_.describe_timeout, stop)
-            if isinstance(plant, int):       # no description (1) or stopped (0)
-                return plant
-            try:
-                cfg = _config(args_, models, plant, zsettings)
-            except ValueError as e:
-                raise Usage(str(e)) from None
-            services.append(ControllerService(zs, cfg, plant))
+            code = _start_one(zs, *specs[0], zsettings, stop, services)
+            if code is not None:
+                return code
         else:                                # each loop as soon as its plant answers
-            by_loop = {ns.loop: (ns, models) for ns, models in specs}
-            lock = threading.Lock()
-
-            def start(loop, plant):
-                ns, models = by_loop[loop]
-                svc = ControllerService(zs, _config(ns, models, plant, zsettings), plant)
-                with lock:
-                    services.append(svc)
-            threads = start_when_described(zs, list(by_loop), args.describe_timeout, stop,
-                                           start, log)
+            threads = _start_site(zs, specs, zsettings, args.describe_timeout, stop,
+                                  services)
         run_controllers(services, stop)
         return 0
     finally:
         close_hosted(stop, threads, services, zs, lambda s: log(s.loop, "stopping"))
+
+
+def _chosen(args):
+    """``(site file or None, the namespaces of the loops to run)``; Usage when a loop
+    has no model."""
+    if not args.site:
+        if not args.loop or not (args.model or args.model_file or args.identify):
+            raise Usage("--loop and one of --model, --model-file, --identify are required "
+                        "(or --site FILE)")
+        return None, [args]
+    site, loops = site_loops(args, "controller", build_parser,
+                             allow=("runs", "describe_timeout"))
+    chosen = [ns for _, ns in loops]
+    for ns in chosen:
+        if not (ns.model or ns.model_file or ns.identify):
+            raise Usage(f"site {args.site}, loop {ns.loop}: no model: give model, "
+                        "model_file or identify = true")
+    return site, chosen
+
+
+def _start_one(zs, args, models, zsettings, stop, services: list) -> int | None:
+    """Wait for the plant of the one loop and start its controller into ``services``;
+    an exit code when there is none to run (1: no description, 0: stopped)."""
+    from runtime.startup import describe_once
+
+    from .service import ControllerService
+
+    log(args.loop, f"waiting for the plant to describe itself on "
+                   f"{keys.plant_describe(args.loop)}")
+    plant = describe_once(PROG, zs, args.loop, args.describe_timeout, stop)
+    if isinstance(plant, int):
+        return plant
+    try:
+        cfg = _config(args, models, plant, zsettings)
+    except ValueError as e:
+        raise Usage(str(e)) from None
+    services.append(ControllerService(zs, cfg, plant))
+    return None
+
+
+def _start_site(zs, specs, zsettings, timeout: float, stop, services: list) -> list:
+    """Start each loop's controller into ``services`` as soon as its plant describes
+    itself; the threads waiting for them."""
+    from runtime.startup import start_when_described
+
+    from .service import ControllerService
+
+    by_loop = {ns.loop: (ns, models) for ns, models in specs}
+    lock = threading.Lock()
+
+    def start(loop, plant):
+        ns, models = by_loop[loop]
+        svc = ControllerService(zs, _config(ns, models, plant, zsettings), plant)
+        with lock:
+            services.append(svc)
+    return start_when_described(zs, list(by_loop), timeout, stop, start, log)
 
 
 def _config(args, models, plant: dict, zsettings):
@@ -216,7 +242,7 @@ def _config(args, models, plant: dict, zsettings):
     if the options do not fit the plant)."""
     from runtime.startup import operating_limits
 
-    from .service import ServiceConfig, log
+    from .service import ServiceConfig
 
     lo, hi = operating_limits(plant, args.mv_limits, args.loop)
     if args.failsafe is not None and not lo <= args.failsafe <= hi:

@@ -1,4 +1,4 @@
-"""The controller as a Zenoh service: a thin adapter around the mode logic.
+"""The controller as a Zenoh service: an adapter around the mode logic.
 
 All control logic is :class:`controller.modes.TimeOptimalController`; this module moves
 messages (keys of :mod:`schemas.keys`, all under ``ddc/<loop>/``)::
@@ -13,9 +13,21 @@ messages (keys of :mod:`schemas.keys`, all under ``ddc/<loop>/``)::
          status/controller  controller_status  every 10 samples, >= every 0.5 s, on change
          alive/controller   liveliness token while running
 
-Samples.  A re-sent sample (same seq and t) is answered again with the same bytes; an
-older one is ignored and counted (``stale_samples``), unless it is a plant restart:
-seq 0 with an earlier t, or any earlier sample after a PV timeout.  The first sample
+Each callback decodes, hands the message to the parts below under one lock, and sends
+what they return:
+
+* :mod:`controller.arrivals` places each sample (re-sent, stale, a plant restart ...)
+  and keeps the watchdog's condition;
+* :class:`controller.recording.Recorder` keeps the transient's MCAP file, its pre-roll
+  and the set point that started it;
+* :class:`controller.identification.Identification` runs the ``--identify`` step test;
+* :class:`controller.learning.Learning` fits every finished record in a worker thread
+  and adopts the models (:mod:`controller.adapt`);
+* :class:`controller.outbox.Outbox` numbers, encodes and records the messages;
+  :mod:`runtime.reporting` counts rejected input and paces the status.
+
+Samples.  A re-sent sample is answered again with the same bytes; an older one is
+ignored and counted (``stale_samples``), unless it is a plant restart.  The first sample
 (also the first after a restart) sets the set point to the PV and takes over bumplessly
 from the MV the plant holds: the sample's ``mv_applied``, else the MV in force of the
 plant's description (asked again, without blocking, after a restart).
@@ -25,46 +37,48 @@ no MV is sent (there is nothing to answer), so the plant holds its last MV or ap
 its own fail-safe.  When samples return the condition is OK again and the loop carries
 on where it was.  The mode logic is re-initialised from the new sample (set point = PV,
 MV = its ``mv_applied``, bumpless) when the plant restarted, or when it is holding
-an MV that is none of our last three answers (its fail-safe; the one before our
-latest is still ours: that answer may have been in flight when samples stopped).  With ``failsafe`` configured the controller
-itself goes to MANUAL at that MV when the timeout trips (abandoning any transient), and
-stays there until the next set point.
+an MV that is none of our last three answers (its fail-safe).  With ``failsafe``
+configured the controller itself goes to MANUAL at that MV when the timeout trips
+(abandoning any transient), and stays there until the next set point.
 
-Transients are recorded by :mod:`controller.transient_log` and learnt from by
-:mod:`controller.learning` (step test, refits in a worker thread from the file read
-back, the adoption checks of :mod:`controller.adapt`).  Threads: Zenoh callbacks
-handle samples and set points under one lock; the caller's thread runs
-:func:`run_controllers` (watchdog, periodic status and flushes); one worker
+Threads: Zenoh callbacks handle samples and set points under one lock; the caller's
+thread runs :func:`run_controllers` (watchdog, periodic status and flushes); one worker
 thread runs the fits.
 """
 from __future__ import annotations
 
-import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
-from schemas import codec, keys
-from runtime.startup import describe_plant  # noqa: F401  (re-exported)
-from schemas.codec import WireError
+from runtime.reporting import Rejections, StatusPacer, logger
 from runtime.session import undeclare
+from schemas import codec, keys
+from schemas.codec import WireError
 
-from . import adapt, wire
-from .learning import IDENTIFYING, MODEL_KNOWN, Learning
+from . import wire
+from .arrivals import Arrival, Condition, SampleOrder, Watchdog
+from .identification import Identification
+from .learning import Learning
 from .models import SOPDT
 from .modes import DEFAULT_SWITCH_TIMING, TimeOptimalController
-from .transient_log import TransientLog
+from .outbox import Outbox
+from .recording import ENDS, PREROLL, STARTS, Recorder
 from .tuning import DEFAULT_TAU_C
 
-__all__ = ["ServiceConfig", "ControllerService", "run_controllers", "describe_plant"]
+__all__ = ["ServiceConfig", "ControllerService", "run_controllers"]
 
-OK, BAD, WAITING = "OK", "BAD", "WAITING"
-PREROLL = 20            # samples at rest opening each record (and before a step test)
 STATUS_EVERY = 10       # samples between status messages
 STATUS_PERIOD = 0.5     # longest wall time between status messages, s
 TICK = 0.05             # watchdog period, s
+#: The status's counters, in the order they have always been sent.
+COUNTERS = ("pv_received", "resent_answered", "stale_samples", "mv_sent",
+            "setpoints_received", "setpoints_stale", "refits", "refits_accepted",
+            "models_adopted", "identifications", "watchdog_trips", "plant_restarts",
+            "transients_aborted", "log_errors", "publish_errors")
+_OWN = ("pv_received", "resent_answered", "stale_samples", "mv_sent", "setpoints_received",
+        "setpoints_stale", "watchdog_trips", "plant_restarts", "publish_errors")
 
 
 @dataclass
@@ -77,8 +91,7 @@ class ServiceConfig:
     ``step_return`` is how the PV goes back after the step test: ``optimal`` (a
     minimum-time change planned with the model just identified, itself refitted) or
     ``step`` (the MV stepped back open loop and held until settled: a second step test
-    that identifies the other direction, for a plant whose dynamics differ by direction
-    so much that a minimum-time move on one direction's model could overshoot badly).
+    that identifies the other direction; see :mod:`controller.identification`).
     ``rel_rms_limit`` relaxes the refit's poor-fit test for a nonlinear plant (None:
     the refit's default; see :data:`controller.refit.NONLINEAR_REL_RMS_LIMIT`).
     ``mv_limits`` are the controller's output limits ``(lo, hi)``, MV units, inside the
@@ -106,75 +119,64 @@ class ServiceConfig:
     switch_timing: str = DEFAULT_SWITCH_TIMING
 
 
-def log(loop: str, text: str) -> None:
-    print(f"controller[{loop}]: {text}", file=sys.stderr, flush=True)
-
-
-class ControllerService(Learning):
+class ControllerService:
     """Serve one loop on an open Zenoh ``session`` (see the module docstring).
 
-    ``plant`` is the plant's description (:func:`describe_plant`).
+    ``plant`` is the plant's description (:func:`runtime.startup.describe_plant`).
+    ``worker`` runs the fits (default a thread of its own; see
+    :class:`controller.learning.Learning`).
     """
 
-    def __init__(self, session, cfg: ServiceConfig, plant: dict) -> None:
+    def __init__(self, session, cfg: ServiceConfig, plant: dict, worker=None) -> None:
         self.cfg, self.session, self.loop = cfg, session, cfg.loop
         self.mv_min, self.mv_max = cfg.mv_limits or (plant["mv_min"], plant["mv_max"])
         self.dt = plant["dt"]
-        self.units = {"pv_units": plant["pv_units"], "mv_units": plant["mv_units"]}
         self._plant_mv = plant["mv"]
         self._desc_mv, self._desc_wall = None, 0.0   # a re-description (plant restart)
         self._lock = threading.RLock()
-        self.condition = WAITING
-        self._last = None                      # (seq, t, mv bytes) of the last answer
-        self._recent_mvs: deque = deque(maxlen=3)   # MVs of the last answers
-        self._last_pv_wall = time.monotonic()
-        self._preroll: deque = deque(maxlen=PREROLL)
-        self._log: TransientLog | None = None  # file of the transient being recorded
+        self._log = logger(f"controller[{self.loop}]")
+        self.ctl: TimeOptimalController | None = None
+        self.counters = dict.fromkeys(_OWN, 0)
+        self.rejections = Rejections(("pv_sample", "setpoint"), codec.CATEGORIES)
+        self.pacer = StatusPacer(STATUS_PERIOD, min_gap=0.0)
+        self.pacer.soon()
+        self.watchdog = Watchdog(cfg.pv_timeout, time.monotonic())
+        self.order = SampleOrder(1e-9 * (self.mv_max - self.mv_min),
+                                 check_held=cfg.failsafe is None)
         self._sp_seq: int | None = None
-        self._sp_data: bytes | None = None     # the set point that started a transient
         self._n = 0
-        self._status_seq = self._event_seq = self._fit_seq = self._model_seq = 0
-        self._status_soon = True
-        self._last_status_wall = 0.0
         self._last_mode = None
-        self.last_fit: dict | None = None
-        self.counters = dict.fromkeys(
-            ("pv_received", "resent_answered", "stale_samples", "mv_sent",
-             "setpoints_received", "setpoints_stale", "refits", "refits_accepted",
-             "models_adopted", "identifications", "watchdog_trips", "plant_restarts",
-             "transients_aborted", "log_errors", "publish_errors"), 0)
-        self.rejected = {k: dict.fromkeys(codec.CATEGORIES, 0)
-                         for k in ("pv_sample", "setpoint")}
-        self.last_reject: str | None = None
-        # --identify: "preroll" -> "step" -> "fitting" [-> "step_back" -> "fitting_back"
-        # with step_return "step"] -> None (done) or "failed".  A fit finishing after the
-        # identification started over (plant restart, fail-safe) is dropped: _ident_gen.
-        self._ident = "preroll" if cfg.identify else None
-        self._ident_gen = 0
-        self._ident_c0: float | None = None   # PV before the step test (step_return "step")
-        self._ident_first = None              # the first step's model (step_return "step")
-        self._closing = False
+        self.ident = Identification(
+            cfg.identify, dt=self.dt, mv_min=self.mv_min, mv_max=self.mv_max,
+            step_size=cfg.step_size, step_direction=cfg.step_direction,
+            step_return=cfg.step_return, per_direction=cfg.per_direction, say=self._say)
+        self.recorder = Recorder(cfg.runs, self.loop, plant, self._say)
+        self.outbox = Outbox(self.loop, self._put)
+        self.learning = Learning(
+            self.loop, ident=self.ident, outbox=self.outbox, pacer=self.pacer,
+            say=self._say, deliver=self._deliver, mv_min=self.mv_min, mv_max=self.mv_max,
+            per_direction=cfg.per_direction, rel_rms_limit=cfg.rel_rms_limit,
+            worker=worker)
         placeholder = SOPDT(1.0, PREROLL * self.dt)   # only until identified
         self.ctl = self._new_controller(
             cfg.models or {"up": placeholder, "down": placeholder}, self._plant_mv)
         self._write_mv = codec.mv_command_encoder(self.loop)
-        self._worker = adapt.Worker(lambda text: self._say(text))
-        loop = self.loop
-        self._pub = {k: session.declare_publisher(f(loop)) for k, f in (
+        self._pub = {name: session.declare_publisher(key(self.loop)) for name, key in (
             ("mv", keys.mv), ("event", keys.event), ("fit", keys.fit),
             ("model", keys.model), ("status", keys.controller_status))}
         if cfg.models is not None:
             for d, m in self._start_models():
-                self._publish_model(m, d, "config", "initial model", plant["t"])
-        self._subs = [session.declare_subscriber(keys.pv(loop), self._on_pv),
-                      session.declare_subscriber(keys.setpoint(loop), self._on_setpoint)]
-        self._token = session.liveliness().declare_token(keys.alive(loop, "controller"))
+                self.learning.publish_model(m, d, "config", "initial model", plant["t"])
+        self._subs = [session.declare_subscriber(keys.pv(self.loop), self._on_pv),
+                      session.declare_subscriber(keys.setpoint(self.loop),
+                                                 self._on_setpoint)]
+        self._token = session.liveliness().declare_token(keys.alive(self.loop, "controller"))
 
     # -- helpers ------------------------------------------------------------------------
 
     def _say(self, text: str) -> None:
-        t = self.ctl.t if getattr(self, "ctl", None) is not None else None
-        log(self.loop, text if t is None else f"t={t:.6g} s: {text}")
+        t = None if self.ctl is None else self.ctl.t
+        self._log(text if t is None else f"t={t:.6g} s: {text}")
 
     def _new_controller(self, models: dict, mv0: float, old=None) -> TimeOptimalController:
         ctl = TimeOptimalController(dict(models), self.mv_min, self.mv_max, dt=self.dt,
@@ -182,8 +184,7 @@ class ControllerService(Learning):
                                     switch_timing=self.cfg.switch_timing)
         if old is not None:                 # counters are totals since start
             ctl.counters = old.counters
-        if self._ident is not None:         # hold the MV still until the step test
-            ctl.set_manual(mv0)
+        self.ident.hold(ctl, mv0)           # the MV still until the step test
         return ctl
 
     def _start_models(self):
@@ -198,34 +199,30 @@ class ControllerService(Learning):
             if self.counters["publish_errors"] == 1:
                 self._say(f"publish on {name} failed: {e}")
 
-    def _send(self, kind: str, name: str, msg: dict, seq: int, logs=()) -> dict:
-        msg = {"loop": self.loop, "seq": seq, **msg}
-        data = codec.encode(kind, msg)
-        self._put(name, data)
-        for lg in logs:
-            if lg is not None:
-                lg.write(kind, data, msg.get("t"))
-        return msg
+    def _deliver(self, apply) -> None:
+        """Run ``apply(ctl)`` for a fit just made (worker thread) and publish the events
+        it returns."""
+        with self._lock:
+            self._handle_events(apply(self.ctl))
 
-    def _warn_log(self, text: str) -> None:
-        self.counters["log_errors"] += 1
-        self._say(text)
+    def _guarded(self, what: str, handle, *args) -> None:
+        """``handle(*args)`` under the lock; a bug in it is logged, the service goes on."""
+        with self._lock:
+            try:
+                handle(*args)
+            except Exception as e:
+                self._say(f"internal error {what}: {type(e).__name__}: {e}")
+
+    def _reject(self, kind: str, e: WireError) -> None:
+        line = self.rejections.count(kind, e.category, e.reason, time.monotonic())
+        self.pacer.soon()
+        if line is not None:
+            self._say(line)
 
     # -- set points (Zenoh callback) ----------------------------------------------------
 
     def _on_setpoint(self, sample) -> None:
-        data = sample.payload.to_bytes()
-        with self._lock:
-            try:
-                self._setpoint(data)
-            except Exception as e:
-                self._say(f"internal error handling a set point: {type(e).__name__}: {e}")
-
-    def _reject(self, kind: str, e: WireError) -> None:
-        self.rejected[kind][e.category] += 1
-        self.last_reject = f"{kind}: {e.reason}"[:300]
-        self._status_soon = True
-        self._say(f"rejected {kind} ({e.category}): {e.reason}")
+        self._guarded("handling a set point", self._setpoint, sample.payload.to_bytes())
 
     def _setpoint(self, data: bytes) -> None:
         self.counters["setpoints_received"] += 1
@@ -235,28 +232,25 @@ class ControllerService(Learning):
             return self._reject("setpoint", e)
         if self._sp_seq is not None and msg["seq"] <= self._sp_seq:
             self.counters["setpoints_stale"] += 1
-            self.last_reject = (f"setpoint seq {msg['seq']} not above {self._sp_seq}: "
-                                "ignored")
-            self._say(self.last_reject)
-            self._status_soon = True
+            self.rejections.last = (f"setpoint seq {msg['seq']} not above {self._sp_seq}: "
+                                    "ignored")
+            self._say(self.rejections.last)
+            self.pacer.soon()
             return
         self._sp_seq = msg["seq"]
-        r = msg["r"]
-        if self._ident is not None:
-            self.ctl.counters["setpoints_refused"] += 1
-            why = "identifying the initial model (step test): set points are refused"
-            if self._ident == "failed":
-                why = "no model: identification failed"
-            self._emit({"kind": "setpoint_refused", "t": self.ctl.t, "r": r, "reason": why})
+        r, ctl, refusal = msg["r"], self.ctl, self.ident.refusal
+        if refusal is not None:
+            ctl.counters["setpoints_refused"] += 1
+            self._emit({"kind": "setpoint_refused", "t": ctl.t, "r": r, "reason": refusal})
         else:
-            res = self.ctl.request_setpoint(r)
-            if res is not None and res.status in ("ok", "degenerate"):
-                self._sp_data = data
+            res = ctl.request_setpoint(r)
+            if res is not None and res.usable:
+                self.recorder.setpoint(data)
                 self._say(f"set point {r:.6g} (seq {msg['seq']}) accepted: {res.status}"
                           + (f", t2 {res.t2:.4g} t4 {res.t4:.4g} t5 {res.t5:.4g} s"
                              if res.ok else ""))
-        self._handle_events(self.ctl.pop_events())
-        self._status_soon = True
+        self._handle_events(ctl.pop_events())
+        self.pacer.soon()
 
     # -- samples (Zenoh callback) -------------------------------------------------------
 
@@ -268,52 +262,46 @@ class ControllerService(Learning):
                 msg = codec.decode("pv_sample", data, self.loop)
             except WireError as e:
                 return self._reject("pv_sample", e)
-            try:
-                self._sample(msg, data)
-            except Exception as e:
-                self._say(f"internal error handling a sample: {type(e).__name__}: {e}")
+            self._guarded("handling a sample", self._sample, msg, data)
 
     def _sample(self, msg: dict, data: bytes) -> None:
         seq, t, held = msg["seq"], msg["t"], msg.get("mv_applied")
-        last, was_bad = self._last, self.condition == BAD
-        if last is not None and (seq, t) == last[:2]:
-            self._put("mv", last[2])             # a re-send: the same answer again
+        last = self.order.last
+        how = self.order.classify(seq, t, held, self.watchdog.condition is Condition.BAD,
+                                  self.ctl.mv)
+        if how is Arrival.STALE:               # late, or repeated by the network
+            self.counters["stale_samples"] += 1
+            return
+        if how is Arrival.RESENT:              # the same answer again
+            self._put("mv", last[2])
             self.counters["resent_answered"] += 1
-            if self._log is not None:
-                self._log.sample(t, data, last[2])
-        elif last is not None and (t <= last[1] or seq <= last[0]):
-            if seq != 0 and not was_bad:         # late, or repeated by the network
-                self.counters["stale_samples"] += 1
-                return
-            # A restarted plant; its first sample does not say what MV it holds, so
-            # ask it (without blocking this callback) and take over from the answer.
-            held = held if held is not None else self._described_mv()
-            if held is None:
-                return
-            self.counters["plant_restarts"] += 1
-            self._reinit(held, f"plant restarted (t {last[1]:.6g} -> {t:.6g} s, seq "
-                               f"{last[0]} -> {seq})")
-            self._answer(seq, t, msg["pv"], data)
+            self.recorder.add((t, data, last[2]))
         else:
-            if last is None:
-                mv0 = self._plant_mv if held is None else held
-                self.ctl = self._new_controller(self.ctl.models, mv0, self.ctl)
-                self._say(f"first sample seq {seq} t {t:.6g} s: taking over at the MV the "
-                          f"plant holds, {mv0:.6g}, set point = PV {msg['pv']:.6g}")
-            elif (was_bad and self.cfg.failsafe is None and held is not None
-                  and not self._ours(held)):
+            if how is Arrival.RESTART:
+                # A restarted plant's first sample does not say what MV it holds: ask
+                # it (without blocking this callback) and take over from the answer.
+                held = held if held is not None else self._described_mv()
+                if held is None:
+                    return
+                self.counters["plant_restarts"] += 1
+                self._reinit(held, f"plant restarted (t {last[1]:.6g} -> {t:.6g} s, seq "
+                                   f"{last[0]} -> {seq})")
+            elif how is Arrival.FIRST:
+                self._take_over(seq, t, msg["pv"], held)
+            elif how is Arrival.FOREIGN:
                 self._reinit(held, f"the plant holds MV {held:.6g}, not ours "
                                    f"{self.ctl.mv:.6g}")
             self._answer(seq, t, msg["pv"], data)
-        self._last_pv_wall = time.monotonic()
-        self._set_condition(OK)
+        if self.watchdog.seen(time.monotonic()):
+            self.pacer.soon()
+            self._say("PV samples arriving: condition OK")
 
-    def _ours(self, held: float) -> bool:
-        """Whether ``held`` is one of the MVs we sent last: after a gap the plant may
-        still hold the one before our latest (that answer was in flight when samples
-        stopped), which is ours, not a fail-safe of its own."""
-        tol = 1e-9 * (self.mv_max - self.mv_min)
-        return any(abs(held - mv) <= tol for mv in (self.ctl.mv, *self._recent_mvs))
+    def _take_over(self, seq: int, t: float, pv: float, held: float | None) -> None:
+        """The first sample: the mode logic afresh at the MV the plant holds."""
+        mv0 = self._plant_mv if held is None else held
+        self.ctl = self._new_controller(self.ctl.models, mv0, self.ctl)
+        self._say(f"first sample seq {seq} t {t:.6g} s: taking over at the MV the "
+                  f"plant holds, {mv0:.6g}, set point = PV {pv:.6g}")
 
     def _described_mv(self) -> float | None:
         """The MV in force from a plant description asked for since the last call
@@ -343,23 +331,19 @@ class ControllerService(Learning):
         """Start the mode logic afresh from the next sample (bumpless: set point = its
         PV, MV = what the plant holds), abandoning any transient."""
         self._abort(why)
-        self._ident_gen += 1
-        if self._ident is not None:
-            self._ident = "preroll"
+        self.ident.restarted()
         self.ctl = self._new_controller(self.ctl.models, self.ctl.mv if held is None
                                         else held, self.ctl)
-        self._preroll.clear()
-        self._last = None
+        self.recorder.forget()
+        self.order.forget()
         self._say(f"{why}: mode logic re-initialised, set point = PV")
 
     def _abort(self, why: str) -> None:
         """Close the open transient (or step test) file without a refit."""
-        if self._log is not None:
-            self.counters["transients_aborted"] += 1
+        if self.recorder.file is not None:
             self._emit({"kind": "transient_aborted", "t": self.ctl.t,
                         "reason": f"{why}; not refitted"})
-            self._log.close()
-            self._log = None
+            self.recorder.abort()
 
     def _answer(self, seq: int, t: float, pv: float, data: bytes) -> None:
         ctl = self.ctl
@@ -367,136 +351,103 @@ class ControllerService(Learning):
         mv_data = self._write_mv(seq, t, mv, ctl.mode)
         self._put("mv", mv_data)                 # first: the plant waits for it
         self.counters["mv_sent"] += 1
-        self._last = (seq, t, mv_data)
-        self._recent_mvs.append(mv)
-        self._handle_events(ctl.pop_events(), (t, data, mv_data))
-        self._preroll.append((t, data, mv_data))
+        self.order.answered(seq, t, mv, mv_data)
+        sample = (t, data, mv_data)
+        self._handle_events(ctl.pop_events(), sample)
+        self.recorder.remember(sample)
         self._n += 1
-        if self._ident == "preroll" and len(self._preroll) == PREROLL:
-            self._start_step_test()
-        if ctl.mode != self._last_mode or self._n % STATUS_EVERY == 0 or self._status_soon:
+        if self.ident.due(self.recorder.preroll_full):
+            self._handle_events([self.ident.start(ctl)])
+        if ctl.mode != self._last_mode or self._n % STATUS_EVERY == 0 or self.pacer.early:
             self._publish_status()
 
     # -- events and transient files ----------------------------------------------------
 
-    def _emit(self, ev: dict, file=None) -> dict:
+    def _emit(self, ev: dict) -> dict:
         """Publish one event (and write it to the open transient file)."""
-        self._event_seq += 1
-        msg = wire.event_message(ev, file if file is not None else
-                                 (self._log.path if self._log is not None else None))
-        msg = self._send("transient_event", "event", msg, self._event_seq, [self._log])
+        msg = wire.event_message(ev, self.recorder.path)
+        msg = self.outbox.send("transient_event", msg, [self.recorder.file])
         self._say(wire.event_line(msg))
         return msg
 
     def _handle_events(self, events: list, sample=None) -> None:
         """Publish ``events`` and keep the transient files in step.  ``sample`` is the
-        current ``(t, pv bytes, mv bytes)``; it goes to the file of the transient whose
-        record holds it (the closing one when its record ends with it, else the open or
-        new one)."""
-        pending = sample
+        current ``(t, pv bytes, mv bytes)``; it goes to the file of the record that holds
+        it (the closing one when its record ends with it, else the open or new one)."""
+        rec, pending = self.recorder, sample
         for ev in events:
             kind = ev["kind"]
-            if kind in ("transient_done", "step_test_done"):
-                rec_t = ev["transient"].t if kind == "transient_done" else ev["record"][0]
-                if pending and self._log is not None and len(rec_t) \
-                        and rec_t[-1] == pending[0]:
-                    self._log.sample(*pending)
+            if kind in ENDS:
+                if pending is not None and rec.add_last(pending, ev):
                     pending = None
-                lg = self._log
                 msg = self._emit(ev)
-                self._log = None
+                lg = rec.take()
                 if lg is not None:
-                    lg.flush()                   # the fit reads the file back
-                    self._submit_fit(ev, msg, lg)
-            elif kind == "transient_started":
+                    self._handle_events(self.learning.finished(self.ctl, ev, msg, lg))
+            elif kind in STARTS:
                 self._abort("superseded by a new transient")
-                self._open_log(ev["r0"], ev["r"], ev)
+                rec.open(*((ev["r0"], ev["r"]) if kind == "transient_started"
+                           else (ev["c0"], None)), ev["t"])
                 self._emit(ev)
-                if pending:
-                    self._log.sample(*pending)
+                if pending is not None and rec.add(pending):
                     pending = None
             else:
-                if kind == "replanned" and self._log is not None and self._sp_data:
-                    self._log.write("setpoint", self._sp_data, ev["t"])
-                    self._sp_data = None
+                if kind == "replanned":
+                    rec.replanned(ev["t"])
                 self._emit(ev)
-        if pending and self._log is not None:
-            self._log.sample(*pending)
-
-    def _open_log(self, r0: float, r: float | None, ev: dict | None = None) -> None:
-        meta = {"transient": {"loop": self.loop, "r0": r0, "r": "" if r is None else r,
-                              "controller": "timeopt-ddc", **self.units}}
-        self._log = TransientLog(self.cfg.runs, self.loop, r0, r, metadata=meta,
-                                 warn=self._warn_log)
-        for t, pv_data, mv_data in self._preroll:
-            self._log.sample(t, pv_data, mv_data)
-        if r is not None:
-            sp = self._sp_data or codec.encode("setpoint", {
-                "loop": self.loop, "seq": 0, "r": r, "t": ev["t"], "source": "controller"})
-            self._log.write("setpoint", sp, ev["t"])
-            self._sp_data = None
+        if pending is not None:
+            rec.add(pending)
 
     # -- status, watchdog ---------------------------------------------------------------
 
-    def _set_condition(self, cond: str) -> None:
-        if cond == self.condition:
-            return
-        self.condition = cond
-        self._status_soon = True
-        if cond == OK:
-            self._say("PV samples arriving: condition OK")
+    def _counters(self) -> dict:
+        have = {**self.counters, **self.learning.counters, **self.recorder.counters}
+        return {k: have[k] for k in COUNTERS}
 
     def _publish_status(self) -> None:
-        ctl = self.ctl
-        age = None if ctl.t is None else max(0.0, time.monotonic() - self._last_pv_wall)
-        extra = {"counters": self.counters, "rejected": self.rejected,
-                 "last_reject": self.last_reject, "pv_age": age,
+        ctl, now = self.ctl, time.monotonic()
+        extra = {"counters": self._counters(), "rejected": self.rejections.snapshot(),
+                 "last_reject": self.rejections.last,
+                 "pv_age": None if ctl.t is None else self.watchdog.age(now),
                  "per_direction": self.cfg.per_direction, "mv_min": self.mv_min,
-                 "mv_max": self.mv_max, **self.units, "last_fit": self.last_fit,
-                 "log_file": None if self._log is None else str(self._log.path)}
-        msg = wire.status_message(ctl.status(), condition=self.condition,
-                                  identifying=self._ident in IDENTIFYING,
-                                  models_known=self._ident is None
-                                  or self._ident in MODEL_KNOWN, extra=extra)
-        self._status_seq += 1
-        self._send("controller_status", "status", msg, self._status_seq, [self._log])
+                 "mv_max": self.mv_max, **self.recorder.units,
+                 "last_fit": self.learning.last_fit,
+                 "log_file": None if self.recorder.path is None else str(self.recorder.path)}
+        msg = wire.status_message(ctl.status(), condition=self.watchdog.condition,
+                                  identifying=self.ident.identifying,
+                                  models_known=self.ident.models_known, extra=extra)
+        self.outbox.send("controller_status", msg, [self.recorder.file])
         self._last_mode = ctl.mode
-        self._status_soon = False
-        self._last_status_wall = time.monotonic()
+        self.pacer.sent(time.monotonic())
 
     def _watch(self, now: float) -> None:
-        if self.condition != BAD and now - self._last_pv_wall > self.cfg.pv_timeout:
-            self.condition = BAD
+        quiet = self.watchdog.check(now)
+        if quiet is not None:
             self.counters["watchdog_trips"] += 1
-            self._say(f"no PV sample for {now - self._last_pv_wall:.3g} s "
+            self._say(f"no PV sample for {quiet:.3g} s "
                       f"(> {self.cfg.pv_timeout:g} s): condition BAD, no MV sent")
-            if self._log is not None:
-                self._log.flush()
+            self.recorder.flush()
             if self.cfg.failsafe is not None and self.ctl.t is not None:
                 self._abort("PV timeout: fail-safe")
                 self.ctl.set_manual(self.cfg.failsafe)
                 self._say(f"fail-safe: MANUAL at MV {self.cfg.failsafe:.6g}")
-                self._end_identification_on_failsafe()
-            self._status_soon = True
-        if self._log is not None:
-            self._log.flush_idle()
-        if self._status_soon or now - self._last_status_wall >= STATUS_PERIOD:
+                self.ident.failsafe()
+            self.pacer.soon()
+        self.recorder.flush_idle()
+        # Early statuses are not held back (min_gap 0): a trip is published at once.
+        if self.pacer.early or self.pacer.due(now):
             self._publish_status()
 
     def watch(self, now: float) -> None:
         """Watchdog, idle flushes and periodic status (``now``: monotonic wall s)."""
-        with self._lock:
-            try:
-                self._watch(now)
-            except Exception as e:
-                self._say(f"internal error in the watchdog: {type(e).__name__}: {e}")
+        self._guarded("in the watchdog", self._watch, now)
 
     def close(self) -> None:
         """Stop taking input, finish the fits, close files, undeclare everything."""
         with self._lock:
-            self._closing = True                 # a fit finishing now starts nothing
+            self.learning.closing = True         # a fit finishing now starts nothing
         undeclare(*self._subs)
-        self._worker.close()
+        self.learning.close()
         with self._lock:
             self._abort("controller stopped")
             try:

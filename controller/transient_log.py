@@ -16,13 +16,14 @@ through ``warn`` and counted by the service.
 """
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 
 from schemas import keys
 from schemas.mcaplog import McapLog
 
-__all__ = ["TransientLog", "transient_name", "FLUSH_INTERVAL"]
+__all__ = ["TransientLog", "transient_name", "parse_name", "FLUSH_INTERVAL"]
 
 #: Longest wall time between flushes, s (the loss bound of a kill -9).
 FLUSH_INTERVAL = 0.1
@@ -39,6 +40,17 @@ def transient_name(loop: str, r0: float, r: float | None, wall: float | None = N
     if r is None:
         return f"{loop}-{stamp}-steptest-{r0:.6g}.mcap"
     return f"{loop}-{stamp}-{r0:.6g}-to-{r:.6g}.mcap"
+
+
+# <loop>-<stamp>[-<r0>-to-<r> | -steptest-<c0>][-<n>].mcap; only loop and stamp are read.
+_NAME = re.compile(r"(?P<loop>[A-Za-z0-9_-]+?)-(?P<ts>\d{8}-\d{6})(?:-.*)?\.mcap")
+
+
+def parse_name(name: str) -> tuple[str, str] | None:
+    """``(loop, "YYYYmmdd-HHMMSS")`` of a file named by :func:`transient_name` (None for
+    another name)."""
+    m = _NAME.fullmatch(name)
+    return None if m is None else (m["loop"], m["ts"])
 
 
 def _unique(path: Path) -> Path:

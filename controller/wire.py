@@ -7,30 +7,15 @@ with :func:`schemas.codec.encode`, which checks every message against its schema
 """
 from __future__ import annotations
 
-import math
+from schemas.plain import plain
 
 from .metrics import summary
 from .models import SOPDT
 
 __all__ = ["event_message", "event_line", "status_message", "fit_message",
-           "model_message", "clean"]
+           "model_message"]
 
 _REASON_MAX = 1000
-
-
-def clean(x):
-    """JSON-safe copy of ``x``: non-finite floats become None (the schemas say null
-    where a figure is undefined, e.g. a settling time that never happened)."""
-    if isinstance(x, dict):
-        return {str(k): clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [clean(v) for v in x]
-    if isinstance(x, bool) or x is None or isinstance(x, (str, int)):
-        return x
-    if isinstance(x, float) or hasattr(x, "__float__"):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    return x
 
 
 def _short(text: str, n: int = _REASON_MAX) -> str:
@@ -45,7 +30,7 @@ def event_message(ev: dict, file: str | None = None) -> dict:
     msg = {"kind": kind, "t": ev.get("t")}
     if kind == "transient_started":
         msg.update(r0=ev["r0"], r=ev["r"], m0=ev["m0"], model=ev["model"],
-                   plan=clean(ev["plan"]), t_start=ev["t"],
+                   plan=plain(ev["plan"]), t_start=ev["t"],
                    direction="up" if ev["r"] >= ev["r0"] else "down",
                    warnings=[_short(w, 500) for w in ev.get("warnings", [])][:16])
     elif kind == "switched":
@@ -53,16 +38,16 @@ def event_message(ev: dict, file: str | None = None) -> dict:
     elif kind == "handoff":
         msg.update(to="REGULATING", planned=ev["planned"], pv=ev["pv"])
     elif kind == "replanned":
-        msg.update(r=ev["r"], plan=clean(ev["plan"]))
+        msg.update(r=ev["r"], plan=plain(ev["plan"]))
     elif kind == "setpoint_refused":
         msg.update(r=ev["r"], reason=_short(ev["reason"]))
     elif kind == "transient_done":
         tr = ev["transient"]
         t, _, pv = tr.record()
         msg.update(r0=tr.r0, r=tr.r, m0=tr.m_ref, direction=tr.direction,
-                   t_start=tr.t_start, samples=len(tr.t), plan=clean(tr.plan_dict()),
+                   t_start=tr.t_start, samples=len(tr.t), plan=plain(tr.plan_dict()),
                    model=tr.model.to_dict(),
-                   metrics=clean(summary(t, pv, tr.r0, tr.r, t_change=tr.t_start)))
+                   metrics=plain(summary(t, pv, tr.r0, tr.r, t_change=tr.t_start)))
     elif kind == "step_test_done":
         msg.update(dm=ev["dm"], m0=ev["m0"], c0=ev["c0"], settled=ev["settled"],
                    samples=len(ev["record"][0]))
@@ -77,7 +62,13 @@ def event_message(ev: dict, file: str | None = None) -> dict:
 
 def event_line(msg: dict) -> str:
     """One readable log line for a ``transient_event`` message."""
-    parts = [msg["kind"]]
+    parts = [msg["kind"], *_change_parts(msg), *_detail_parts(msg)]
+    return ": ".join(parts[:1]) + (": " + "; ".join(parts[1:]) if parts[1:] else "")
+
+
+def _change_parts(msg: dict) -> list[str]:
+    """The change, switch, plan and model of an event line."""
+    parts = []
     if "r0" in msg and "r" in msg:
         parts.append(f"{msg['r0']:.6g} -> {msg['r']:.6g}")
     elif "r" in msg:
@@ -91,6 +82,12 @@ def event_line(msg: dict) -> str:
                      f"/{plan['mf']:.4g}")
     if "model" in msg and msg["kind"] == "transient_started":
         parts.append(f"model {SOPDT.from_dict(msg['model'])}")
+    return parts
+
+
+def _detail_parts(msg: dict) -> list[str]:
+    """The figures, step, sample count, reason and file of an event line."""
+    parts = []
     fig = msg.get("metrics")
     if fig:
         parts.append(", ".join(f"{k} {fig[k]:.4g}" if fig.get(k) is not None else f"{k} -"
@@ -103,7 +100,7 @@ def event_line(msg: dict) -> str:
         parts.append(msg["reason"])
     if "file" in msg and msg["kind"] in ("transient_started", "step_test_started"):
         parts.append(f"recording {msg['file']}")
-    return ": ".join(parts[:1]) + (": " + "; ".join(parts[1:]) if parts[1:] else "")
+    return parts
 
 
 def status_message(st: dict, *, condition: str, identifying: bool, models_known: bool,
@@ -111,9 +108,10 @@ def status_message(st: dict, *, condition: str, identifying: bool, models_known:
     """``controller_status`` fields from :meth:`TimeOptimalController.status` ``st``
     and the service's ``extra`` fields (counters are merged); ``models`` is null unless
     ``models_known`` (the mode logic holds a placeholder until identified)."""
-    msg = {"t": st["t"], "mode": st["mode"], "condition": condition,
-           "pid_mode": st["pid_mode"], "pv": st["pv"], "sp": st["sp"], "mv": st["mv"],
-           "pid": clean(st["pid"]), "plan": clean(st["plan"]),
+    # str(): enum members (modes, conditions) go on the wire as their plain values.
+    msg = {"t": st["t"], "mode": str(st["mode"]), "condition": str(condition),
+           "pid_mode": str(st["pid_mode"]), "pv": st["pv"], "sp": st["sp"], "mv": st["mv"],
+           "pid": plain(st["pid"]), "plan": plain(st["plan"]),
            "models": st["models"] if models_known else None,
            "identifying": identifying}
     if "time_left" in st:
@@ -131,15 +129,15 @@ def fit_message(fit: dict, *, t: float, source: str, adopted: bool, adoption: st
                 revised: dict | None = None) -> dict:
     """``fit_result`` fields: ``fit`` is :meth:`FitResult.to_dict` (or a minimal
     ``{"verdict", "reason", "n"}`` when no fit could be made)."""
-    msg = clean(dict(fit))
+    msg = plain(dict(fit))
     msg["reason"] = _short(msg.get("reason", ""), 2000)
     if "message" in msg:
         msg["message"] = _short(msg["message"], 2000)
     msg.update(t=max(0.0, float(t or 0.0)), source=source, adopted=bool(adopted),
                adoption=_short(adoption, 2000), file=str(file),
-               r0=clean(r0), r=clean(r), m0=clean(m0),
+               r0=plain(r0), r=plain(r), m0=plain(m0),
                model0=None if model0 is None else model0.to_dict(),
-               revised=clean(revised))
+               revised=plain(revised))
     if event_seq is not None:
         msg["event_seq"] = event_seq
     if direction is not None:

@@ -3,12 +3,10 @@
 A transient file is ``<runs>/<loop>/<loop>-<YYYYmmdd-HHMMSS>-<r0>-to-<r>.mcap``, written by
 the controller from the set-point change until settled plus a margin (topics
 ``ddc/<loop>/pv``, ``mv``, ``setpoint``, ``status/controller``, ``event``, ``fit``,
-``model``).  What a transient was is read from its content, not its name: the
-``transient_started`` event gives r0, r, the time zero ``t_start``, the plan (t2, t4, t5
-relative to ``t_start``; a ``replanned`` event's plan replaces it) and the model used;
-the figures are :func:`controller.metrics.summary` of the recorded samples from
-``t_start``.  Every command also reads a file cut short by a crash (up to its last
-flush) and says it is incomplete.
+``model``).  What a transient was is read from its content by
+:func:`controller.transient_file.read_summary`, beside the code that writes it.  Every
+command also reads a file cut short by a crash (up to its last flush) and says it is
+incomplete.
 
 The runs directory: ``--runs``, else ``$DDC_STATE/runs`` when ``DDC_STATE`` is set, else
 ``runs``.  Exit codes: 0 done, 1 a file missing / not MCAP / unusable, 2 bad arguments.
@@ -17,23 +15,16 @@ from __future__ import annotations
 
 import math
 import os
-import re
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from controller.metrics import summary
-from schemas.mcaplog import Tail, is_complete, is_mcap, read_metadata, read_record, recover
+from controller.transient_file import MODEL_KEYS, STALE_S, file_time, read_summary
+from schemas.mcaplog import Tail, is_complete, is_mcap, read_metadata, recover
 
 from .common import CliError, Parser, fmt, positive, print_json
-
-#: A file without a footer not modified for this long is taken as left by a crash, s.
-STALE_S = 10.0
-# <loop>-<stamp>[-<r0>-to-<r> | -steptest-<c0>][-<n>].mcap; only loop and stamp are used.
-_NAME = re.compile(r"(?P<loop>[A-Za-z0-9_-]+?)-(?P<ts>\d{8}-\d{6})(?:-.*)?\.mcap")
-_MODEL = ("Kp", "T", "b", "d", "a")
 
 
 # -- finding and reading files ------------------------------------------------------------
@@ -62,15 +53,6 @@ def check_file(path) -> Path:
     return p
 
 
-def _stamp(path: Path) -> str:
-    """``YYYY-mm-dd HH:MM:SS`` from the file name, else its modification time."""
-    m = _NAME.fullmatch(path.name)
-    if m:
-        ts = m["ts"]
-        return f"{ts[:4]}-{ts[4:6]}-{ts[6:8]} {ts[9:11]}:{ts[11:13]}:{ts[13:15]}"
-    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(path.stat().st_mtime))
-
-
 def transient_files(runs: Path, loop: str | None = None) -> list[Path]:
     """Transient files under ``runs`` (``<loop>/*.mcap``; not ``continuous/``), oldest first."""
     if not runs.is_dir():
@@ -78,83 +60,7 @@ def transient_files(runs: Path, loop: str | None = None) -> list[Path]:
     dirs = [runs / loop] if loop else sorted(d for d in runs.iterdir() if d.is_dir())
     found = [f for d in dirs if d.is_dir() for f in d.glob("*.mcap") if f.is_file()]
     # Same-second files (the writer's -2, -3 suffixes) in the order they were finished.
-    return sorted(found, key=lambda f: (_stamp(f), f.stat().st_mtime, f.name))
-
-
-def _state(path: Path) -> str:
-    if is_complete(path):
-        return "complete"
-    # Without a footer the file is either being written or was left by a crash.
-    return "writing" if time.time() - path.stat().st_mtime < STALE_S else "crashed"
-
-
-def _num(x):
-    return None if x is None else float(x)
-
-
-def load(path: Path) -> tuple[dict, dict]:
-    """``(info, record)`` of one transient file: ``info`` its summary (JSON-ready),
-    ``record`` :func:`schemas.mcaplog.read_record` (``t`` etc. in plant time)."""
-    rec = read_record(path)
-    msgs = rec["messages"]
-    events = msgs.get("transient_event", [])
-    started = next((e for e in events if e["kind"] == "transient_started"), None)
-    done = next((e for e in events if e["kind"] == "transient_done"), None)
-    step = started is None and next(
-        (e for e in events if e["kind"] == "step_test_started"), None) is not None
-    if step:                          # the --identify step test: no plan, no figures
-        started = next(e for e in events if e["kind"] == "step_test_started")
-        done = next((e for e in events if e["kind"] == "step_test_done"), None)
-    started = started or {}
-    plan = dict(started.get("plan") or {})
-    replans = [e for e in events if e["kind"] == "replanned"]
-    for e in replans:
-        plan = dict(e.get("plan") or plan)
-    t, pv = rec["t"], rec["pv"]
-    name = _NAME.fullmatch(path.name)
-    setpoints = msgs.get("setpoint", [])
-    r0 = started.get("c0") if step else started.get("r0", plan.get("r0"))
-    if r0 is None and pv.size:
-        r0 = float(pv[0])
-    r = started.get("r", plan.get("r"))
-    if r is None and setpoints and not step:
-        r = setpoints[0]["r"]
-    t_start = started.get("t_start", started.get("t"))
-    if t_start is None:
-        t_start = float(t[0]) if t.size else 0.0
-    loop = started.get("loop") or (name["loop"] if name else None)
-    after = int(np.count_nonzero(t >= t_start))
-    figures = None
-    if after >= 2 and r0 is not None and r is not None and r != r0:
-        figures = summary(t, pv, r0, r, t_change=t_start)
-    # The refit of this transient (an identification's fit is only shown when alone).
-    fits = msgs.get("fit_result", [])
-    fit = ([f for f in fits if f.get("source", "refit") == "refit"] or fits or [None])[-1]
-    update = None
-    for m in msgs.get("model_update", []):
-        if m.get("source") == "refit" and (fit is None or m.get("fit_seq") in (None, fit["seq"])):
-            update = m
-    adopted = update["model"] if update else None
-    if adopted is None and fit and fit.get("adopted") and fit.get("Kp") is not None:
-        adopted = {k: fit[k] for k in _MODEL if fit.get(k) is not None}
-    if fit is not None and fit.get("adopted") is False:     # the fit's own word wins
-        adopted = None
-    info = {
-        "file": str(path), "kind": "step test" if step else "transient",
-        "loop": loop, "time": _stamp(path), "dm": started.get("dm") if step else None,
-        "r0": _num(r0), "r": _num(r), "direction": started.get("direction"),
-        "t_start": float(t_start), "samples": int(t.size),
-        "duration": float(t[-1] - t_start) if t.size else 0.0,
-        "plan": plan or None, "replans": len(replans), "model": started.get("model"),
-        "metrics": figures, "controller_metrics": (done or {}).get("metrics"),
-        "fit": fit, "adopted_model": adopted,
-        "adopted_direction": (update or fit or {}).get("direction") if adopted else None,
-        "started": bool(started), "finished": done is not None,
-        "aborted": next((e.get("reason", "") for e in events
-                         if e["kind"] == "transient_aborted"), None),
-        "complete": is_complete(path), "state": _state(path),
-    }
-    return info, rec
+    return sorted(found, key=lambda f: (file_time(f), f.stat().st_mtime, f.name))
 
 
 # -- the sub-commands ---------------------------------------------------------------------
@@ -230,20 +136,7 @@ def _need_subcommand(args) -> int:
 
 def run_list(args) -> int:
     runs = runs_dir(args)
-    rows = []
-    for f in transient_files(runs, args.loop):
-        rel = str(f.relative_to(runs))
-        try:
-            if not is_mcap(f):
-                raise ValueError
-            info, _ = load(f)
-        except (OSError, ValueError):
-            rows.append({"file": rel, "state": "not MCAP"})
-            continue
-        rows.append({"file": rel, "kind": info["kind"], "loop": info["loop"], "time": info["time"],
-                     "r0": info["r0"], "r": info["r"], "samples": info["samples"],
-                     "duration": info["duration"],
-                     "fit": (info["fit"] or {}).get("verdict"), "state": info["state"]})
+    rows = [_list_row(f, runs) for f in transient_files(runs, args.loop)]
     if args.json:
         print_json({"runs": str(runs), "transients": rows})
         return 0
@@ -263,6 +156,21 @@ def run_list(args) -> int:
     return 0
 
 
+def _list_row(f: Path, runs: Path) -> dict:
+    """One row of ``ddc log list`` (file relative to ``runs``)."""
+    rel = str(f.relative_to(runs))
+    try:
+        if not is_mcap(f):
+            raise ValueError
+        info, _ = read_summary(f)
+    except (OSError, ValueError):
+        return {"file": rel, "state": "not MCAP"}
+    return {"file": rel, "kind": info["kind"], "loop": info["loop"], "time": info["time"],
+            "r0": info["r0"], "r": info["r"], "samples": info["samples"],
+            "duration": info["duration"],
+            "fit": (info["fit"] or {}).get("verdict"), "state": info["state"]}
+
+
 def _change(info: dict) -> str:
     if "r0" not in info:
         return "-"
@@ -274,7 +182,7 @@ def _change(info: dict) -> str:
 def _model_text(m: dict | None) -> str:
     if not m:
         return "-"
-    return "  ".join(f"{k} {fmt(m.get(k))}{' s' if k == 'T' else ''}" for k in _MODEL if k in m)
+    return "  ".join(f"{k} {fmt(m.get(k))}{' s' if k == 'T' else ''}" for k in MODEL_KEYS if k in m)
 
 
 def _secs(v) -> str:
@@ -300,7 +208,7 @@ def _show_transient(info: dict) -> None:
 
 
 def run_show(args) -> int:
-    info, _ = load(check_file(args.file))
+    info, _ = read_summary(check_file(args.file))
     if args.json:
         print_json(info)
         return 0
@@ -313,35 +221,45 @@ def run_show(args) -> int:
     if not info["complete"]:
         print(f"  INCOMPLETE ({info['state']}): no footer; read up to its last flush "
               f"(`ddc log recover {info['file']}` writes a valid copy)")
-    if not info["started"]:
-        print("  no transient_started event: r0, r and the time zero are guessed from the samples")
-    elif info["kind"] == "step test":
-        if not info["finished"]:
-            print("  the step test has no step_test_done event in this file")
-    elif info["aborted"] is not None:
-        print(f"  the transient was aborted{': ' + info['aborted'] if info['aborted'] else ''}")
-    elif not info["finished"]:
-        print("  the transient has no transient_done event in this file")
+    gap = _missing(info)
+    if gap:
+        print(f"  {gap}")
     if info["kind"] != "step test":
         _show_transient(info)
-    fit = info["fit"]
-    if fit:
-        adoption = f"; {fit['adoption']}" if fit.get("adoption") else ""
-        print(f"  fit       {fit['verdict']}: {_model_text(fit)}  rms {fmt(fit.get('rms'))}"
-              f"  ({fit['reason']}{adoption})")
-        print(f"  adopted   {_model_text(info['adopted_model'])}"
-              f"{' for ' + info['adopted_direction'] if info['adopted_direction'] else ''}"
-              if info["adopted_model"] else "  adopted   no model adopted")
-    else:
-        print("  fit       none in this file")
+    _show_fit(info)
     return 0
+
+
+def _missing(info: dict) -> str | None:
+    """What the file lacks to tell the whole transient (or step test), if anything."""
+    if not info["started"]:
+        return "no transient_started event: r0, r and the time zero are guessed from the samples"
+    if info["kind"] == "step test":
+        return None if info["finished"] else \
+            "the step test has no step_test_done event in this file"
+    if info["aborted"] is not None:
+        return f"the transient was aborted{': ' + info['aborted'] if info['aborted'] else ''}"
+    return None if info["finished"] else "the transient has no transient_done event in this file"
+
+
+def _show_fit(info: dict) -> None:
+    fit = info["fit"]
+    if not fit:
+        print("  fit       none in this file")
+        return
+    adoption = f"; {fit['adoption']}" if fit.get("adoption") else ""
+    print(f"  fit       {fit['verdict']}: {_model_text(fit)}  rms {fmt(fit.get('rms'))}"
+          f"  ({fit['reason']}{adoption})")
+    print(f"  adopted   {_model_text(info['adopted_model'])}"
+          f"{' for ' + info['adopted_direction'] if info['adopted_direction'] else ''}"
+          if info["adopted_model"] else "  adopted   no model adopted")
 
 
 def run_plot(args) -> int:
     from .plots import transient_figure       # matplotlib only when plotting
 
     path = check_file(args.file)
-    info, rec = load(path)
+    info, rec = read_summary(path)
     if rec["t"].size < 2:
         raise CliError(f"{path}: fewer than two PV samples with their MV to plot", code=1)
     out = args.output or str(path.with_suffix(".png"))
@@ -392,38 +310,18 @@ def follow_line(m) -> str | None:
 
 
 def run_follow(args) -> int:
-    if args.latest and args.file:
-        raise CliError("give FILE or --latest, not both")
-    if not (args.latest or args.file):
-        raise CliError("give FILE or --latest")
-    if args.latest:
-        files = transient_files(runs_dir(args), args.loop)
-        if not files:
-            raise CliError(f"no transient files in {runs_dir(args)}", code=1)
-        path = files[-1]
-    else:
-        path = check_file(args.file)
+    path = _follow_target(args)
     print(f"following {path} (Ctrl-C to stop)", file=sys.stderr, flush=True)
     tail = Tail(path)
-    samples = events = 0
+    shown = {"samples": 0, "events": 0}
     last_growth = time.monotonic()
     try:
         while True:
-            try:
-                new = tail.poll()
-            except ValueError as e:
-                raise CliError(str(e), code=1) from None
-            except OSError as e:
-                raise CliError(f"cannot read {path}: {e.strerror}", code=1) from None
-            for m in new:
-                line = follow_line(m)
-                if line is not None:
-                    samples += m.kind == "pv_sample"
-                    events += m.kind != "pv_sample"
-                    print(line)
-            sys.stdout.flush()
+            new = _poll(tail)
+            _print_follow(new, shown)
             if tail.finished:
-                print(f"-- {path} complete: {samples} samples, {events} events")
+                print(f"-- {path} complete: {shown['samples']} samples, "
+                      f"{shown['events']} events")
                 return 0
             now = time.monotonic()
             if new:
@@ -434,6 +332,39 @@ def run_follow(args) -> int:
             time.sleep(args.interval)
     except KeyboardInterrupt:
         return 0
+
+
+def _follow_target(args) -> Path:
+    """FILE, or the newest transient file with ``--latest``."""
+    if args.latest and args.file:
+        raise CliError("give FILE or --latest, not both")
+    if not (args.latest or args.file):
+        raise CliError("give FILE or --latest")
+    if not args.latest:
+        return check_file(args.file)
+    files = transient_files(runs_dir(args), args.loop)
+    if not files:
+        raise CliError(f"no transient files in {runs_dir(args)}", code=1)
+    return files[-1]
+
+
+def _poll(tail: Tail) -> list:
+    try:
+        return tail.poll()
+    except ValueError as e:
+        raise CliError(str(e), code=1) from None
+    except OSError as e:
+        raise CliError(f"cannot read {tail.path}: {e.strerror}", code=1) from None
+
+
+def _print_follow(new: list, shown: dict) -> None:
+    """Print the lines of messages ``new``, counting them in ``shown``."""
+    for m in new:
+        line = follow_line(m)
+        if line is not None:
+            shown["samples" if m.kind == "pv_sample" else "events"] += 1
+            print(line)
+    sys.stdout.flush()
 
 
 def run_recover(args) -> int:

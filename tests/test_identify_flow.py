@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from controller.identification import Phase
 from controller.service import ControllerService, ServiceConfig
 from plant_sim.catalog import make_plant
 from schemas import codec
@@ -77,11 +78,11 @@ class Rig:
     def __init__(self, tmp, **cfg):
         self.session = _Session()
         cfg = {"models": None, "identify": True, **cfg}
+        self.worker = _Worker()
         self.svc = ControllerService(
             self.session, ServiceConfig(loop="L", runs=Path(tmp), **cfg),
             {"mv_min": 0.0, "mv_max": 1.0, "dt": self.DT, "pv_units": "", "mv_units": "",
-             "mv": 0.5, "t": 0.0})
-        self.svc._worker = self.worker = _Worker()
+             "mv": 0.5, "t": 0.0}, worker=self.worker)
         self.restart(0.5)
 
     def restart(self, mv):
@@ -105,7 +106,7 @@ class Rig:
             if pred():
                 return
             self.step()
-        raise AssertionError(f"not reached (identification {self.svc._ident})")
+        raise AssertionError(f"not reached (identification {self.svc.ident.phase})")
 
     def setpoint(self, r, seq):
         self.svc._on_setpoint(_Sample(codec.encode("setpoint", {
@@ -128,11 +129,11 @@ def rig(tmp_path):
 
 def test_step_back_identifies_both_directions_and_regulates_at_the_pre_test_pv(rig):
     r = rig()
-    r.until(lambda: r.svc._ident == "fitting")
+    r.until(lambda: r.svc.ident.phase is Phase.FITTING)
     r.worker.run_all()
-    r.until(lambda: r.svc._ident == "fitting_back")
+    r.until(lambda: r.svc.ident.phase is Phase.FITTING_BACK)
     r.worker.run_all()
-    assert r.svc._ident is None and r.svc.ctl.mode == "REGULATING"
+    assert r.svc.ident.phase is Phase.KNOWN and r.svc.ctl.mode == "REGULATING"
     assert r.svc.ctl.setpoint == pytest.approx(r.events("step_test_done")[0]["c0"])
     assert [(m["source"], m["direction"]) for m in r.msgs("/model")] == [
         ("identify", "both"), ("identify", "down")]
@@ -141,13 +142,13 @@ def test_step_back_identifies_both_directions_and_regulates_at_the_pre_test_pv(r
 
 def test_a_fit_from_before_a_plant_restart_is_dropped(rig):
     r = rig()
-    r.until(lambda: r.svc._ident == "fitting")            # first fit queued, not run
+    r.until(lambda: r.svc.ident.phase is Phase.FITTING)     # first fit queued, not run
     r.restart(0.8)                                          # the plant restarts elsewhere
     r.step()                                                # (seen at its first sample)
-    assert r.svc._ident == "preroll"
-    r.until(lambda: r.svc._ident == "fitting")            # a new step test from 0.8
+    assert r.svc.ident.phase is Phase.PREROLL
+    r.until(lambda: r.svc.ident.phase is Phase.FITTING)     # a new step test from 0.8
     r.worker.run_all()                                      # the stale fit, then the new
-    r.until(lambda: r.svc._ident == "fitting_back")
+    r.until(lambda: r.svc.ident.phase is Phase.FITTING_BACK)
     r.worker.run_all()
     r.step(50)
     new = r.events("step_test_done")[1]
@@ -160,12 +161,12 @@ def test_a_fit_from_before_a_plant_restart_is_dropped(rig):
 
 def test_a_file_error_on_the_step_back_keeps_the_first_model_and_regulates(rig):
     r = rig()
-    r.until(lambda: r.svc._ident == "fitting")
+    r.until(lambda: r.svc.ident.phase is Phase.FITTING)
     r.worker.run_all()
     r.step(50)
-    r.svc._log.error = "disk full (test)"
-    r.until(lambda: r.svc._ident != "step_back")
-    assert r.svc._ident is None and r.svc.ctl.mode == "REGULATING"
+    r.svc.recorder.file.error = "disk full (test)"
+    r.until(lambda: r.svc.ident.phase is not Phase.STEP_BACK)
+    assert r.svc.ident.phase is Phase.KNOWN and r.svc.ctl.mode == "REGULATING"
     c0 = r.events("step_test_done")[0]["c0"]
     assert r.svc.ctl.setpoint == pytest.approx(c0)
     r.step(5)
@@ -177,12 +178,12 @@ def test_a_file_error_on_the_step_back_keeps_the_first_model_and_regulates(rig):
 
 def test_a_failsafe_trip_during_the_step_back_ends_identification(rig):
     r = rig(failsafe=0.2)
-    r.until(lambda: r.svc._ident == "fitting")
+    r.until(lambda: r.svc.ident.phase is Phase.FITTING)
     r.worker.run_all()
     r.step(100)
     r.svc.watch(time.monotonic() + 60)                     # no PV for a minute
     assert r.svc.ctl.mode == "MANUAL" and r.svc.ctl.mv == 0.2
-    assert r.svc._ident is None                             # the first model stays
+    assert r.svc.ident.phase is Phase.KNOWN                 # the first model stays
     r.step(20)
     assert r.status()["identifying"] is False
     r.setpoint(0.4, 1)
@@ -194,10 +195,10 @@ def test_a_failsafe_trip_before_any_model_fails_identification_safely(rig):
     """No new step test from the fail-safe jump (its PV is still moving: the fit of such
     a record gave a gain of the wrong sign); the loop holds the fail-safe MV."""
     r = rig(failsafe=0.2)
-    r.until(lambda: r.svc._ident == "fitting")
+    r.until(lambda: r.svc.ident.phase is Phase.FITTING)
     r.svc.watch(time.monotonic() + 60)
     r.worker.run_all()                                      # the fit lands after the trip
-    assert r.svc._ident == "failed" and not r.msgs("/model")
+    assert r.svc.ident.phase is Phase.FAILED and not r.msgs("/model")
     r.step(400)
     assert r.svc.ctl.mode == "MANUAL" and r.svc.ctl.mv == 0.2
     assert len(r.events("step_test_started")) == 1          # no second step test
@@ -210,16 +211,16 @@ def test_a_failsafe_trip_before_any_model_fails_identification_safely(rig):
 def test_a_failsafe_trip_during_the_preroll_fails_identification_too(rig):
     r = rig(failsafe=0.2)
     r.step(10)
-    assert r.svc._ident == "preroll"
+    assert r.svc.ident.phase is Phase.PREROLL
     r.svc.watch(time.monotonic() + 60)
     r.step(400)
-    assert r.svc._ident == "failed" and not r.events("step_test_started")
+    assert r.svc.ident.phase is Phase.FAILED and not r.events("step_test_started")
     assert r.svc.ctl.mv == 0.2
 
 
 def test_closing_while_the_first_fit_runs_starts_no_step_back(rig, tmp_path):
     r = rig()
-    r.until(lambda: r.svc._ident == "fitting")
+    r.until(lambda: r.svc.ident.phase is Phase.FITTING)
     r.svc.close()                                           # the worker finishes the fit
     assert len(r.events("step_test_started")) == 1
     assert len(list((tmp_path / "L").glob("*.mcap"))) == 1

@@ -1,0 +1,137 @@
+"""What the arriving PV samples say: where each stands against the last one answered, and
+whether samples are arriving at all.
+
+Pure bookkeeping for :mod:`controller.service`: no Zenoh, no clock of its own (every wall
+time is passed in, monotonic s).
+
+Order.  A re-sent sample (same seq and t) is answered again with the same bytes; an older
+one is late or repeated by the network and ignored, unless it is a plant restart: seq 0
+with an earlier t, or any earlier sample after a PV timeout.  After a timeout a plant
+may also hold an MV that is none of our last answers (its own fail-safe): the service
+then starts the mode logic afresh from what it holds.
+
+Watchdog.  No sample for ``timeout`` wall s: condition BAD; the next sample makes it OK.
+"""
+from __future__ import annotations
+
+from collections import deque
+from enum import StrEnum
+
+__all__ = ["Arrival", "Condition", "SampleOrder", "Watchdog"]
+
+
+class Arrival(StrEnum):
+    """How a PV sample stands against the last one answered."""
+
+    FIRST = "first"          #: the first sample since start (or a re-initialisation)
+    NEXT = "next"            #: newer than the last: answer it
+    RESENT = "resent"        #: the last one again: the same answer again
+    STALE = "stale"          #: older: late, or repeated by the network; ignored
+    RESTART = "restart"      #: older, but seq 0 or after a timeout: the plant restarted
+    FOREIGN = "foreign"      #: newer, after a timeout, the plant holding an MV not ours
+
+
+class Condition(StrEnum):
+    """The controller's ``condition`` on the wire (``controller_status``)."""
+
+    WAITING = "WAITING"      #: no sample yet
+    OK = "OK"                #: samples arriving
+    BAD = "BAD"              #: none for longer than the PV timeout: no MV is sent
+
+
+class SampleOrder:
+    """The last answers, to place each new sample.
+
+    Parameters
+    ----------
+    tolerance : float
+        Largest difference between a held MV and one of ours that still makes it ours,
+        MV units.
+    check_held : bool
+        Whether a plant holding a foreign MV after a timeout is told apart
+        (:attr:`Arrival.FOREIGN`); False when the controller has its own fail-safe,
+        which then decides the MV itself.
+    """
+
+    #: How many of our last MVs a held MV is compared with: after a gap the plant may
+    #: still hold the one before our latest (that answer was in flight when samples
+    #: stopped), which is ours, not a fail-safe of its own.
+    RECENT = 3
+
+    def __init__(self, tolerance: float, check_held: bool = True) -> None:
+        self.tolerance = float(tolerance)
+        self.check_held = bool(check_held)
+        #: ``(seq, t, mv bytes)`` of the last answer, or None before the first.
+        self.last: tuple[int, float, bytes] | None = None
+        self._recent: deque = deque(maxlen=self.RECENT)
+
+    def classify(self, seq: int, t: float, held: float | None, after_gap: bool,
+                 mv_now: float | None) -> Arrival:
+        """Place sample ``seq`` at plant time ``t`` (s).
+
+        ``held`` is the MV the plant says it holds (None: not said), ``after_gap``
+        whether samples had stopped (condition BAD), ``mv_now`` the mode logic's MV.
+        """
+        last = self.last
+        if last is None:
+            return Arrival.FIRST
+        if (seq, t) == last[:2]:
+            return Arrival.RESENT
+        if t <= last[1] or seq <= last[0]:
+            return Arrival.RESTART if seq == 0 or after_gap else Arrival.STALE
+        if (after_gap and self.check_held and held is not None
+                and not self.ours(held, mv_now)):
+            return Arrival.FOREIGN
+        return Arrival.NEXT
+
+    def ours(self, held: float, mv_now: float | None) -> bool:
+        """Whether ``held`` is ``mv_now`` or one of the last MVs sent."""
+        mvs = (*(() if mv_now is None else (mv_now,)), *self._recent)
+        return any(abs(held - mv) <= self.tolerance for mv in mvs)
+
+    def answered(self, seq: int, t: float, mv: float, data: bytes) -> None:
+        """Sample ``seq`` at ``t`` was answered with ``mv`` (encoded: ``data``)."""
+        self.last = (seq, t, data)
+        self._recent.append(mv)
+
+    def forget(self) -> None:
+        """Start afresh: the next sample is the first."""
+        self.last = None
+
+
+class Watchdog:
+    """The condition: are PV samples arriving?
+
+    Parameters
+    ----------
+    timeout : float
+        Wall s without a sample before the condition is BAD.
+    now : float
+        Monotonic wall s at start (the first timeout counts from here).
+    """
+
+    def __init__(self, timeout: float, now: float) -> None:
+        self.timeout = float(timeout)
+        self.condition = Condition.WAITING
+        self.last_seen = float(now)        #: monotonic wall s of the last sample
+
+    def seen(self, now: float) -> bool:
+        """A sample arrived at ``now``; True when this makes the condition OK."""
+        self.last_seen = now
+        if self.condition is Condition.OK:
+            return False
+        self.condition = Condition.OK
+        return True
+
+    def check(self, now: float) -> float | None:
+        """The wall s without a sample when the watchdog trips at ``now`` (the
+        condition turns BAD), else None."""
+        quiet = now - self.last_seen
+        if self.condition is Condition.BAD or not quiet > self.timeout:
+            return None
+        self.condition = Condition.BAD
+        return quiet
+
+    def age(self, now: float) -> float:
+        """Wall s since the last sample, >= 0."""
+        return max(0.0, now - self.last_seen)
