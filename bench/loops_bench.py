@@ -113,7 +113,7 @@ class _Watch:
 def _p99(first: dict, last: dict, name: str) -> float:
     """Upper edge (s) of the histogram bin holding the 99th percentile of what happened
     between two plant statuses (the difference of their cumulative histograms)."""
-    from plant_sim.service import LATENCY_BINS
+    from plant_sim.timing import LATENCY_BINS
     counts = [b - a for a, b in zip(first[name], last[name])]
     total, acc = sum(counts), 0
     for edge, c in zip(LATENCY_BINS, counts):

@@ -55,7 +55,6 @@ def free_port() -> int:
 
 def inprocess_rates(seconds: float = 0.3) -> list[dict]:
     """Steps per second of every catalogue plant."""
-    import plant_sim  # noqa: F401  (registers every plant)
     from plant_sim.catalog import make_plant, plant_names
 
     rows = []
@@ -302,18 +301,26 @@ def print_table(rows: list[dict]) -> None:
     print(f"{'benchmark':<42} {'rate':>10} {'per step':>10} {'best':>8} "
           f"{'vs bare (median/best)':>22}  rounds")
     for r in rows:
-        if "placement" in r:
-            continue
-        if r["unit"] == "us":             # the codec row
-            base = (f"  (baseline {r['baseline_name']}: {r['baseline']:.1f} us)"
-                    if "baseline" in r else "")
-            print(f"{r['name']:<42} {r['value']:>8.2f} us  target < {r['target']:g} us{base}")
-            continue
-        ratio = f"{r['ratio']:.0%} / {r['ratio_best']:.0%}" if "ratio" in r else ""
-        best = f"{r['best']:>6.0f}/s" if "best" in r else ""
-        rounds = " ".join(f"{x:.0f}" for x in r.get("rounds", ()))
-        print(f"{r['name']:<42} {r['value']:>8.0f}/s {r['us']:>7.1f} us {best:>8} "
-              f"{ratio:>22}  {rounds}")
+        if "placement" not in r:
+            print(_row(r))
+    _print_verdicts(rows)
+    _print_placements([r for r in rows if "placement" in r])
+
+
+def _row(r: dict) -> str:
+    """One line of the main table."""
+    if r["unit"] == "us":             # the codec row
+        base = (f"  (baseline {r['baseline_name']}: {r['baseline']:.1f} us)"
+                if "baseline" in r else "")
+        return f"{r['name']:<42} {r['value']:>8.2f} us  target < {r['target']:g} us{base}"
+    ratio = f"{r['ratio']:.0%} / {r['ratio_best']:.0%}" if "ratio" in r else ""
+    best = f"{r['best']:>6.0f}/s" if "best" in r else ""
+    rounds = " ".join(f"{x:.0f}" for x in r.get("rounds", ()))
+    return (f"{r['name']:<42} {r['value']:>8.0f}/s {r['us']:>7.1f} us {best:>8} "
+            f"{ratio:>22}  {rounds}")
+
+
+def _print_verdicts(rows: list[dict]) -> None:
     for r in rows:
         if "target" in r and r["unit"] == "steps/s":
             ok = "met" if r["ratio"] >= r["target"] else "NOT met"
@@ -321,7 +328,9 @@ def print_table(rows: list[dict]) -> None:
                   f"(median {r['ratio']:.0%}, best {r['ratio_best']:.0%}); plant lockstep is "
                   f"{r['ratio_codec']:.0%} of the ping-pong with the same codec work, i.e. "
                   f"the plant step and service cost the rest.")
-    placed = [r for r in rows if "placement" in r]
+
+
+def _print_placements(placed: list[dict]) -> None:
     if placed:
         print("pinned placements (the same code; on different CPUs a round trip is mostly "
               "virtual-CPU wake-ups, which vary from run to run; on one CPU they vary "

@@ -29,7 +29,6 @@ N = 20000
 
 
 def _plant():
-    import plant_sim  # noqa: F401  (registers every plant)
     from plant_sim.catalog import make_plant
     return make_plant("third-order")
 

@@ -1,6 +1,5 @@
 """Simulated plants: the linear test plants, the water tank and the reactor.
 
-Importing the package registers every plant in :mod:`plant_sim.catalog` (the linear ones
-from the catalogue itself, the others from their own modules).
+Importing the package imports nothing else: :mod:`plant_sim.catalog` names every plant
+and imports its module when it is first built.
 """
-from . import catalog, reactor, water_tank  # noqa: F401  (imported to register plants)

@@ -8,10 +8,13 @@ Plants are pure computation: no I/O, no wall clock.
 """
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
-import numpy as np
+TYPE_CHECKING = False       # not typing's: importing typing slows every command's start
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = ["Plant", "Scenario"]
 
@@ -69,6 +72,37 @@ class Plant(ABC):
         c = min(max(mv, self.mv_min), self.mv_max)
         self.saturated = c != mv
         return c
+
+    def _within_limits(self, mv: float) -> float | None:
+        """``mv`` clipped to the limits when it lies within them up to round-off (so that
+        ``steady_mv(steady_pv(K))`` is still K), else None."""
+        tol = 1e-12 * (self.mv_max - self.mv_min)
+        if not self.mv_min - tol <= mv <= self.mv_max + tol:
+            return None
+        return min(max(mv, self.mv_min), self.mv_max)
+
+    def _rest_mv(self, mv0: float | None) -> float:
+        """``mv0``, or by default the MV holding the scenario's ``r0`` at rest (the middle
+        of the MV range when none does), MV units."""
+        if mv0 is None:
+            mv0 = self.steady_mv(self.scenario.r0)
+            if mv0 is None:
+                mv0 = 0.5 * (self.mv_min + self.mv_max)
+        return mv0
+
+    @staticmethod
+    def _check_limits(mv_min: float, mv_max: float) -> None:
+        """MV limits a constructor was given: ``mv_min < mv_max``."""
+        if not mv_min < mv_max:
+            raise ValueError(f"need mv_min < mv_max (got {mv_min}, {mv_max})")
+
+    @staticmethod
+    def _check_step(dt: float, mv: float) -> None:
+        """The arguments of :meth:`step`: ``dt`` finite and >= 0 (s), ``mv`` not NaN."""
+        if not (math.isfinite(dt) and dt >= 0):
+            raise ValueError(f"dt must be finite and >= 0 (got {dt})")
+        if math.isnan(mv):
+            raise ValueError("mv is NaN")
 
     @abstractmethod
     def steady_pv(self, mv: float) -> float:

@@ -1,50 +1,64 @@
-"""The plant catalogue: the paper's test plants by name (method.md section 4).
+"""The plant catalogue: every simulated plant by name, each imported on first use.
 
-``make_plant(name, **overrides)`` builds a fresh plant at rest at its scenario's ``r0``
-(for a linear plant whose MV limits cannot hold ``r0``: at rest at mid-range MV).
-Every linear plant here has K = 1 (``mv_max``), k = 0 (``mv_min``), Kp = 1, PV ``c`` and
-MV ``m`` (no units), and the default scenario r0 = 0.5 -> r = 0.65.  Overrides accepted by
-all of them: ``r0``, ``r``, ``dt``, ``duration`` (the scenario) and ``mv_min``,
-``mv_max``; ``sopdt`` also takes its parameters ``Kp``, ``T``, ``b``, ``d``, ``a``.
+``make_plant(name, **overrides)`` builds a fresh plant at rest at its scenario's ``r0``;
+the overrides each plant takes are in its module (:mod:`plant_sim.linear_catalog` for the
+paper's linear test plants, :mod:`plant_sim.water_tank`, :mod:`plant_sim.reactor`).
 
-Other plants join with :func:`register`, from their own module, so this one need not
-import them::
+The catalogue names its plants as ``"module:attribute"`` strings, so listing them
+(:func:`plant_names`, which the command-line parsers call for their help text) imports no
+plant, numpy or scipy; :func:`make_plant` imports a plant's module when it is first built.
+Other plants join with :func:`register`, as a factory or as such a string::
 
-    # in plant_sim/water_tank.py
-    from .catalog import register
-    register("water-tank", lambda **kw: WaterTank(**kw))
+    register("my-plant", "mypackage.plants:MyPlant")
 
 A factory is any callable taking keyword overrides and returning a fresh
 :class:`~plant_sim.base.Plant` whose ``name`` is the registered name.
 """
 from __future__ import annotations
 
-import math
-from dataclasses import replace
-from typing import Callable
+from importlib import import_module
 
-from .base import Plant, Scenario
-from .linear import LinearPlant
+# Not typing.TYPE_CHECKING: importing typing costs a command's start-up more than this
+# module's whole work (type checkers read this spelling too).
+TYPE_CHECKING = False
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from .base import Plant
+
+    Factory = Callable[..., Plant]
 
 __all__ = ["PLANTS", "register", "make_plant", "plant_names"]
 
-Factory = Callable[..., Plant]
+#: Registered plants by catalogue name (insertion order is display order): a factory,
+#: or where to import it from (``"module:attribute"``), replaced by the factory itself
+#: when :func:`make_plant` first imports it.
+PLANTS: dict[str, Factory | str] = {
+    "normalized": "plant_sim.linear_catalog:normalized",
+    "second-order": "plant_sim.linear_catalog:second_order",
+    "third-order": "plant_sim.linear_catalog:third_order",
+    "triple-lag": "plant_sim.linear_catalog:triple_lag",
+    "tenth-order": "plant_sim.linear_catalog:tenth_order",
+    "underdamped": "plant_sim.linear_catalog:underdamped",
+    "sopdt": "plant_sim.linear_catalog:sopdt",
+    "reactor": "plant_sim.reactor:Reactor",
+    "water-tank": "plant_sim.water_tank:WaterTank",
+}
 
-#: Registered factories by catalogue name (insertion order is display order).
-PLANTS: dict[str, Factory] = {}
 
-_SCENARIO_KEYS = ("r0", "r", "dt", "duration")
-
-
-def register(name: str, factory: Factory, *, replace_existing: bool = False) -> None:
-    """Add ``factory`` under ``name``; re-registering a name needs ``replace_existing``."""
+def register(name: str, factory: Factory | str, *,
+             replace_existing: bool = False) -> None:
+    """Add ``factory`` (a callable, or ``"module:attribute"`` naming one) under ``name``;
+    re-registering a name needs ``replace_existing``."""
     if name in PLANTS and not replace_existing:
         raise ValueError(f"plant {name!r} is already registered")
+    if isinstance(factory, str) and ":" not in factory:
+        raise ValueError(f"plant {name!r}: expected 'module:attribute', got {factory!r}")
     PLANTS[name] = factory
 
 
 def plant_names() -> list[str]:
-    """Registered plant names, in registration order."""
+    """Registered plant names, in registration order (imports nothing)."""
     return list(PLANTS)
 
 
@@ -62,65 +76,7 @@ def make_plant(name: str, **overrides) -> Plant:
         factory = PLANTS[name]
     except KeyError:
         raise KeyError(f"unknown plant {name!r}; known: {', '.join(PLANTS)}") from None
+    if isinstance(factory, str):
+        module, _, attribute = factory.partition(":")
+        factory = PLANTS[name] = getattr(import_module(module), attribute)
     return factory(**overrides)
-
-
-def _nice_ceil(x: float) -> float:
-    """Smallest of 1, 2, 2.5, 5 x 10^k that is >= x (readable run lengths)."""
-    p = 10.0 ** math.floor(math.log10(x))
-    return next(m * p for m in (1, 2, 2.5, 5, 10) if m * p >= x * (1 - 1e-12))
-
-
-def _linear(name: str, build: Callable[..., LinearPlant],
-            timing: tuple[float, float] | Callable[[dict], tuple[float, float]],
-            params: dict | None = None) -> Factory:
-    """Factory for a linear catalogue plant.
-
-    ``build(**params, **plant_kwargs)`` makes the state space; ``timing`` is the default
-    ``(dt, duration)`` in s, or a function of the parameters giving it.
-    """
-    defaults = dict(params or {})
-
-    def factory(**overrides) -> LinearPlant:
-        unknown = set(overrides) - set(defaults) - {*_SCENARIO_KEYS, "mv_min", "mv_max"}
-        if unknown:
-            raise TypeError(f"{name}: unknown override(s) {sorted(unknown)}")
-        p = {k: overrides.get(k, v) for k, v in defaults.items()}
-        dt, duration = timing(p) if callable(timing) else timing
-        sc = Scenario(0.5, 0.65, dt, duration)
-        sc = replace(sc, **{k: overrides[k] for k in _SCENARIO_KEYS if k in overrides})
-        return build(**p, name=name, scenario=sc, mv_min=overrides.get("mv_min", 0.0),
-                     mv_max=overrides.get("mv_max", 1.0))
-
-    return factory
-
-
-def _sopdt_timing(p: dict) -> tuple[float, float]:
-    """Sample period ``T_major/200`` and run ``6 x (lags + dead time)``, rounded up."""
-    T, b, d = p["T"], p["b"], p["d"]
-    return max(T, b * T) / 200.0, _nice_ceil(6.0 * (T + b * T + d * T))
-
-
-def _cascade(taus, dead_time=0.0):
-    return lambda **kw: LinearPlant.lag_cascade(taus, 1.0, dead_time, **kw)
-
-
-# Sample periods are about 1/200-1/500 of each plant's settling scale; durations about
-# 6-8 times the total lag plus dead time, so a step settles well inside 2 %.
-_NORMALIZED = dict(Kp=1.0, T=1.0, b=0.5, d=0.1, a=0.0)
-register("normalized", _linear("normalized", lambda **kw: LinearPlant.sopdt(
-    **_NORMALIZED, **kw), (0.005, 10.0)))
-# exp(-2s)/((20s+1)(10s+1)) is exactly the SOPDT Kp=1, T=20, b=0.5, d=0.1 (Eq 8).
-register("second-order", _linear("second-order", lambda **kw: LinearPlant.sopdt(
-    1.0, 20.0, 0.5, 0.1, **kw), (0.1, 200.0)))
-register("third-order", _linear("third-order", _cascade([20.0, 10.0, 6.0], 2.0),
-                                (0.1, 250.0)))
-register("triple-lag", _linear("triple-lag", _cascade([1.0, 1.0, 1.0]), (0.01, 20.0)))
-# 0.5 s puts the simple-step 10 % settling time (142.06 s) within 1e-3 s when the band
-# exit is interpolated linearly between samples.
-register("tenth-order", _linear("tenth-order", _cascade([10.0] * 10), (0.5, 600.0)))
-# exp(-2s)/(200 s^2 + 20 s + 1): T = sqrt(200) s, zeta = 20/(2T) = 1/sqrt(2).
-register("underdamped", _linear("underdamped", lambda **kw: LinearPlant.second_order(
-    math.sqrt(200.0), 10.0 / math.sqrt(200.0), 1.0, 2.0, **kw), (0.1, 200.0)))
-# Generic: the parameters are overrides; the defaults make it the normalized plant.
-register("sopdt", _linear("sopdt", LinearPlant.sopdt, _sopdt_timing, _NORMALIZED))

@@ -26,7 +26,8 @@ import sys
 import threading
 
 from runtime import session
-from runtime.cli import (add_site_arguments, loop_name, number, open_session, Parser,
+from runtime.cli import (CliError, add_site_arguments, finite, loop_name, nonnegative,
+                         positive, Parser,
                          read_json, run_main, site_loops, site_settings, Usage)
 
 PROG = "python -m plant_sim"
@@ -43,9 +44,6 @@ def _seed(text: str) -> int:
     return v
 
 
-positive = number(lambda v: v > 0, " > 0")
-nonneg = number(lambda v: v >= 0, " >= 0")
-finite = number(lambda v: True, "")
 
 
 def build_parser() -> Parser:
@@ -54,6 +52,8 @@ def build_parser() -> Parser:
     p.add_argument("--plant", help="catalogue name (--list shows them)")
     p.add_argument("--loop", type=loop_name, help="loop name: 1-64 of A-Z a-z 0-9 _ -")
     p.add_argument("--list", action="store_true", help="list the plants and exit")
+    # The values of plant_sim.config.Mode, spelled out: importing it (dataclasses) would
+    # slow every parser that ddc up builds.
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="clock: lockstep (wait for each MV) or realtime (wall-clock timer)")
     p.add_argument("--speed", type=positive, default=1.0,
@@ -64,7 +64,7 @@ def build_parser() -> Parser:
                    help="wall s without a valid MV before hold / fail-safe (default 2)")
     p.add_argument("--failsafe", type=finite, metavar="MV",
                    help="MV to go to on an MV timeout (default: hold the last MV)")
-    p.add_argument("--noise", type=nonneg, default=0.0, metavar="SD",
+    p.add_argument("--noise", type=nonnegative, default=0.0, metavar="SD",
                    help="measurement noise standard deviation, PV units")
     p.add_argument("--seed", type=_seed, help="seed for the noise (default: fresh)")
     p.add_argument("--r0", type=finite, metavar="PV",
@@ -104,7 +104,6 @@ def _config_argv(path: str, parser: Parser) -> tuple[list[str], dict]:
 
 
 def _build_plant(args, overrides: dict):
-    import plant_sim  # noqa: F401  (registers every plant)
     from plant_sim.catalog import make_plant
     from plant_sim.noise import Disturbed
 
@@ -142,7 +141,6 @@ def run(argv: list[str] | None = None) -> int:
         argv = file_argv + argv
     args = parser.parse_args(argv)
     if args.list:
-        import plant_sim  # noqa: F401
         from plant_sim.catalog import plant_names
         print("\n".join(plant_names()))
         return 0
@@ -173,16 +171,17 @@ def run(argv: list[str] | None = None) -> int:
 
 
 def prepare_loop(args, overrides: dict):
-    """``(plant, mv0, ServiceConfig, args)`` of one loop's options (Usage if unusable;
-    also how ``ddc up`` checks a site before starting it)."""
-    from plant_sim.service import ServiceConfig
+    """``(plant, mv0, PlantServiceConfig, args)`` of one loop's options (Usage if
+    unusable; also how ``ddc up`` checks a site before starting it)."""
+    from plant_sim.config import PlantServiceConfig
 
     plant, mv0 = _build_plant(args, overrides)
     try:
-        cfg = ServiceConfig(loop=args.loop, mode=args.mode,
-                            dt=args.dt or plant.scenario.dt, speed=args.speed,
-                            mv_timeout=args.mv_timeout, failsafe=args.failsafe,
-                            duration=args.duration, status_period=args.status_period)
+        cfg = PlantServiceConfig(loop=args.loop, mode=args.mode,
+                                 dt=args.dt or plant.scenario.dt, speed=args.speed,
+                                 mv_timeout=args.mv_timeout, failsafe=args.failsafe,
+                                 duration=args.duration,
+                                 status_period=args.status_period)
     except ValueError as e:
         raise Usage(f"loop {args.loop}: {e}") from None
     return plant, mv0, cfg, args
@@ -190,23 +189,26 @@ def prepare_loop(args, overrides: dict):
 
 def _serve(plants, zsettings, stop) -> int:
     from plant_sim.service import PlantService, run_plants
+    from runtime.reporting import logger
 
-    zs = open_session(PROG, zsettings)
-    if zs is None:
-        return 1
+    say = logger("plant_sim")
+
+    try:
+        zs = session.open_session(zsettings)
+    except session.SessionError as e:
+        raise CliError(str(e), 1) from None
     services = []
     try:
         for plant, mv0, cfg, args in plants:
             services.append(PlantService(plant, zs, cfg, mv0, noise_sd=args.noise,
                                          seed=args.seed))
-            print(f"plant_sim: {plant.name} on loop {cfg.loop} ({cfg.mode}, dt {cfg.dt:g} s"
-                  f"{f', speed {cfg.speed:g}' if cfg.mode == 'realtime' else ''})",
-                  file=sys.stderr, flush=True)
+            say(f"{plant.name} on loop {cfg.loop} ({cfg.mode}, dt {cfg.dt:g} s"
+                f"{'' if cfg.lockstep else f', speed {cfg.speed:g}'})")
         # Everything built so far lives for the whole run: out of the collector's way, so
         # its passes over the young objects of each sample stay short (latency).
         gc.freeze()
-        print(f"plant_sim: {len(services)} loop(s), zenoh {zsettings.mode} listen "
-              f"{zsettings.listen} connect {zsettings.connect}", file=sys.stderr, flush=True)
+        say(f"{len(services)} loop(s), zenoh {zsettings.mode} listen {zsettings.listen} "
+            f"connect {zsettings.connect}")
         run_plants(services, stop)
         return 1 if any(s.fatal for s in services) else 0
     finally:

@@ -19,18 +19,13 @@ import math
 from typing import Sequence
 
 import numpy as np
-from scipy.linalg import expm
 
 from .base import Plant, Scenario
 from .deadtime import DeadTime
+from .zoh import ZOHCache
 
 __all__ = ["LinearPlant", "lag_cascade", "second_order", "sopdt"]
 
-# Sub-interval lengths are cached at 12 significant digits: the same lengths recur every
-# sample but differ in the last bits because they are differences of accumulated times.
-# Rounding h by <= 5e-13 relative is far below any accuracy that matters here.
-_KEY_DIGITS = 12
-_CACHE_MAX = 256
 #: Up to this many states the state is a list of Python floats propagated by unrolled
 #: arithmetic: numpy's fixed cost per call (about 1 us, several times that with cold
 #: caches between the Zenoh messages of a service) exceeds a small product's work.
@@ -108,8 +103,7 @@ class LinearPlant(Plant):
             raise ValueError("A, B, C, D must be finite")
         if not (math.isfinite(dead_time) and dead_time >= 0):
             raise ValueError(f"dead_time must be finite and >= 0 (got {dead_time})")
-        if not mv_min < mv_max:
-            raise ValueError(f"need mv_min < mv_max (got {mv_min}, {mv_max})")
+        self._check_limits(mv_min, mv_max)
         self.A, self.B, self.C, self.D = A, B, C, float(D)
         self.dead_time = float(dead_time)
         self.pv_offset = float(pv_offset)
@@ -118,21 +112,13 @@ class LinearPlant(Plant):
         self.mv_min, self.mv_max = float(mv_min), float(mv_max)
         if scenario is not None:
             self.scenario = scenario
-        # Augmented generator for exact ZOH discretisation: expm([[A, B], [0, 0]] h).
-        self._M = np.zeros((n + 1, n + 1))
-        self._M[:n, :n], self._M[:n, n] = A, B
-        self._disc_cache: dict[float, tuple] = {}    # rounded h -> (Phi, Gamma, flat)
-        self._exact_cache: dict[float, tuple] = {}   # h as given -> the same entry
+        self._hold = ZOHCache(A, B)
         self._unrolled = _UNROLLED.get(n)
         self._C_flat = tuple(float(c) for c in C)
         # Rest state per unit MV, x = -A^-1 B u; fails loudly for an integrating plant.
         self._x_per_u = (0.0 - np.linalg.solve(A, B)) if n else np.zeros(0)
         self._dc_gain = float(C @ self._x_per_u) + self.D
-        if mv0 is None:
-            mv0 = self.steady_mv(self.scenario.r0)
-            if mv0 is None:
-                mv0 = 0.5 * (self.mv_min + self.mv_max)
-        self.reset(mv0)
+        self.reset(self._rest_mv(mv0))
 
     # -- constructors -------------------------------------------------------------------
 
@@ -217,11 +203,7 @@ class LinearPlant(Plant):
         if self._dc_gain == 0:
             return None
         mv = (pv - self.pv_offset) / self._dc_gain
-        # Tolerate round-off so that steady_mv(steady_pv(K)) is still K.
-        tol = 1e-12 * (self.mv_max - self.mv_min)
-        if not self.mv_min - tol <= mv <= self.mv_max + tol:
-            return None
-        return min(max(mv, self.mv_min), self.mv_max)
+        return self._within_limits(mv)
 
     def reset(self, mv: float) -> None:
         """Rest with the MV at ``mv`` (clipped) for all past time: the dead-time queue
@@ -253,10 +235,7 @@ class LinearPlant(Plant):
         The interval is cut where the delayed input changes, and each piece is propagated
         exactly, so the result does not depend on how time is divided into steps.
         """
-        if not (math.isfinite(dt) and dt >= 0):
-            raise ValueError(f"dt must be finite and >= 0 (got {dt})")
-        if math.isnan(mv):
-            raise ValueError("mv is NaN")
+        self._check_step(dt, mv)
         t0, t1 = self.t, self.t + dt
         self._queue.apply(t0, self.clip(float(mv)))
         self._queue.advance(t0, t1, self._propagate)
@@ -275,29 +254,11 @@ class LinearPlant(Plant):
         """Exact state after holding delayed input ``u`` for ``h`` s."""
         if h <= 0 or self.order == 0:
             return
-        hit = self._exact_cache.get(h) or self._discretise(h)
+        hold = self._hold(h)
         if self._unrolled:
-            self._x = self._unrolled[0](hit[2], hit[3], self._x, u)
+            self._x = self._unrolled[0](hold.phi_flat, hold.gamma_flat, self._x, u)
         else:
-            self._x = hit[0] @ self._x + hit[1] * u
-
-    def _discretise(self, h: float) -> tuple:
-        """``(Phi, Gamma, Phi flat, Gamma flat)`` for a hold of ``h`` s, from one
-        augmented matrix exponential, cached by ``h`` rounded (and by ``h`` itself)."""
-        key = float(f"{h:.{_KEY_DIGITS}g}")
-        hit = self._disc_cache.get(key)
-        if hit is None:
-            if len(self._disc_cache) >= _CACHE_MAX:
-                self._disc_cache.clear()   # irregular step lengths: bound memory
-            E = expm(self._M * key)
-            n = self.order
-            phi, gamma = E[:n, :n].copy(), E[:n, n].copy()
-            hit = self._disc_cache[key] = (phi, gamma, tuple(phi.ravel().tolist()),
-                                           tuple(gamma.tolist()))
-        if len(self._exact_cache) >= _CACHE_MAX:
-            self._exact_cache.clear()
-        self._exact_cache[h] = hit
-        return hit
+            self._x = hold.phi @ self._x + hold.gamma * u
 
 
 lag_cascade = LinearPlant.lag_cascade

@@ -45,8 +45,8 @@ carrying its step size from one :meth:`Reactor.step` to the next.  The problem i
 where the reaction runs hot (``k`` about 17 1/s near 525 K) and, by far the most, where
 the coil outlet approaches the reactor temperature (the chord's slope makes a coil mode
 of about -5600 1/s), which is what the zero-coolant half of a bang-bang sequence does.
-With the default ``rtol = 1e-7`` a 300 s bang-bang run agrees with scipy's Radau at
-``rtol = 1e-10`` to about 1e-7 K in ``theta`` (tests check 1e-4 K).
+The tests hold a 300 s bang-bang run at the default ``rtol = 1e-7`` to within 1e-4 K of
+scipy's Radau at ``rtol = 1e-10`` (the agreement measured is in the README).
 
 Steady states
 -------------
@@ -69,7 +69,6 @@ from scipy.linalg.lapack import dgetrf, dgetrs
 from scipy.optimize import brentq, minimize_scalar
 
 from .base import Plant, Scenario
-from .catalog import register
 
 __all__ = ["CSTRParams", "SteadyState", "Reactor", "lmtd"]
 
@@ -191,8 +190,7 @@ class Reactor(Plant):
                  params: CSTRParams | None = None, rtol: float = 1e-7,
                  mv0: float | None = None, name: str = "reactor") -> None:
         super().__init__()
-        if not mv_min < mv_max:
-            raise ValueError(f"need mv_min < mv_max (got {mv_min}, {mv_max})")
+        self._check_limits(mv_min, mv_max)
         if not (0 <= mv_min and math.isfinite(mv_max)):
             raise ValueError("coolant flow limits must be finite and >= 0")
         if not (math.isfinite(r0) and math.isfinite(r) and 0 < dt < math.inf
@@ -212,11 +210,7 @@ class Reactor(Plant):
         self._ss_cache: dict[float, list[tuple[SteadyState, bool]]] = {}
         self.n_steps = self.n_rejected = 0       # integrator statistics since reset
         self.extinction = self._extinction()
-        if mv0 is None:
-            mv0 = self.steady_mv(self.scenario.r0)
-            if mv0 is None:
-                mv0 = 0.5 * (self.mv_min + self.mv_max)
-        self.reset(mv0)
+        self.reset(self._rest_mv(mv0))
 
     # -- model --------------------------------------------------------------------------
 
@@ -403,12 +397,10 @@ class Reactor(Plant):
         if self.extinction is not None and pv < self.extinction[1]:
             return None
         Fc = self._flow_for(float(self._balance(pv, 0.0)) / (pv - p.thetac0))
-        tol = 1e-12 * (self.mv_max - self.mv_min)
-        if Fc is None or not self.mv_min - tol <= Fc <= self.mv_max + tol:
+        clipped = None if Fc is None else self._within_limits(Fc)
+        if clipped is None or not self.is_stable(self._steady(pv, Fc), Fc):
             return None
-        if not self.is_stable(self._steady(pv, Fc), Fc):
-            return None
-        return min(max(Fc, self.mv_min), self.mv_max)
+        return clipped
 
     def reset(self, mv: float, branch: str = "high") -> None:
         """Rest at coolant flow ``mv`` (clipped) on the ``"high"`` (highest stable) or
@@ -474,10 +466,7 @@ class Reactor(Plant):
     def step(self, dt: float, mv: float) -> float:
         """Hold coolant flow ``mv`` cc/s (clipped) for ``dt`` s (>= 0); return the measured
         temperature at the end, K."""
-        if not (math.isfinite(dt) and dt >= 0):
-            raise ValueError(f"dt must be finite and >= 0 (got {dt})")
-        if math.isnan(mv):
-            raise ValueError("mv is NaN")
+        self._check_step(dt, mv)
         self._Fc = self.clip(float(mv))
         if dt > 0:
             self._x = self._integrate(self._x, self._Fc, dt)
@@ -549,6 +538,3 @@ class Reactor(Plant):
             K.append(k_new)
         # A non-finite stage shows in the error estimate, which then rejects the step.
         return Y + K[-1], K[-1]
-
-
-register("reactor", Reactor)

@@ -40,18 +40,28 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import expm
 
 from .base import Plant, Scenario
-from .catalog import register
 from .deadtime import DeadTime
+from .zoh import ZOHCache
 
 __all__ = ["WaterTank"]
 
-_KEY_DIGITS = 12        # step lengths cached at 12 significant digits, as in linear.py
-_CACHE_MAX = 256
 _PAPER_HEATER = 1.1     # kW: the paper's operating point
 _PAPER_CHANGE = -3.16   # degF: the paper's set-point change
+
+
+def _check_parameters(**values: float) -> None:
+    """Every value finite (the first that is not is named); gain, residence times, dt and
+    duration > 0; pipe delay and heat losses >= 0."""
+    for k, v in values.items():
+        if not math.isfinite(v):
+            raise ValueError(f"{k} must be finite (got {v})")
+    positive = ("gain", "tau1", "tau2", "dt", "duration")
+    if (min(values[k] for k in positive) <= 0
+            or min(values[k] for k in ("pipe_delay", "ua1", "ua2")) < 0):
+        raise ValueError("need gain, tau1, tau2, dt, duration > 0 and "
+                         "pipe_delay, ua1, ua2 >= 0")
 
 
 class WaterTank(Plant):
@@ -94,41 +104,26 @@ class WaterTank(Plant):
                  ua1: float = 0.0, ua2: float = 0.0, mv0: float | None = None,
                  name: str = "water-tank") -> None:
         super().__init__()
-        vals = dict(gain=gain, tau1=tau1, tau2=tau2, pipe_delay=pipe_delay, inlet=inlet,
-                    ambient=ambient, ua1=ua1, ua2=ua2, dt=dt, duration=duration)
-        for k, v in vals.items():
-            if not math.isfinite(v):
-                raise ValueError(f"{k} must be finite (got {v})")
-        if not (gain > 0 and tau1 > 0 and tau2 > 0 and pipe_delay >= 0
-                and ua1 >= 0 and ua2 >= 0 and dt > 0 and duration > 0):
-            raise ValueError("need gain, tau1, tau2, dt, duration > 0 and "
-                             "pipe_delay, ua1, ua2 >= 0")
-        if not mv_min < mv_max:
-            raise ValueError(f"need mv_min < mv_max (got {mv_min}, {mv_max})")
+        _check_parameters(gain=gain, tau1=tau1, tau2=tau2, pipe_delay=pipe_delay,
+                          inlet=inlet, ambient=ambient, ua1=ua1, ua2=ua2, dt=dt,
+                          duration=duration)
+        self._check_limits(mv_min, mv_max)
         self.name = name
         self.mv_min, self.mv_max = float(mv_min), float(mv_max)
         self.gain, self.tau1, self.tau2 = float(gain), float(tau1), float(tau2)
         self.pipe_delay = float(pipe_delay)
         self.ua1, self.ua2 = float(ua1), float(ua2)
         self._A, self._B = self._matrices()
-        n, m = self._B.shape
-        self._M = np.zeros((n + m, n + m))
-        self._M[:n, :n], self._M[:n, n:] = self._A, self._B
-        self._disc_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._hold = ZOHCache(self._A, self._B)
         self._x_per_v = -np.linalg.solve(self._A, self._B)     # rest state per input
         self._u = (0.0, float(inlet), float(ambient))          # [q, T_in, T_amb] now
         if r0 is None:
             r0 = self.steady_pv(_PAPER_HEATER)
             if mv0 is None and self.mv_min <= _PAPER_HEATER <= self.mv_max:
                 mv0 = _PAPER_HEATER       # exactly, not via a round trip
-        if r is None:
-            r = r0 + _PAPER_CHANGE
+        r = r0 + _PAPER_CHANGE if r is None else r
         self.scenario = Scenario(float(r0), float(r), float(dt), float(duration))
-        if mv0 is None:
-            mv0 = self.steady_mv(self.scenario.r0)
-            if mv0 is None:
-                mv0 = 0.5 * (self.mv_min + self.mv_max)
-        self.reset(mv0)
+        self.reset(self._rest_mv(mv0))
 
     # -- model --------------------------------------------------------------------------
 
@@ -192,10 +187,7 @@ class WaterTank(Plant):
         """Heater power (kW) that holds the outlet at ``pv`` degF, None outside the limits."""
         off, slope = self._rest_line()
         mv = (pv - off) / slope
-        tol = 1e-12 * (self.mv_max - self.mv_min)
-        if not self.mv_min - tol <= mv <= self.mv_max + tol:
-            return None
-        return min(max(mv, self.mv_min), self.mv_max)
+        return self._within_limits(mv)
 
     def reset(self, mv: float) -> None:
         """Rest with heater ``mv`` kW (clipped) and the present inlet and ambient
@@ -227,10 +219,7 @@ class WaterTank(Plant):
     def step(self, dt: float, mv: float) -> float:
         """Hold heater power ``mv`` kW (clipped) for ``dt`` s (>= 0); return the outlet
         temperature at the end, degF.  Exact: independent of how time is divided."""
-        if not (math.isfinite(dt) and dt >= 0):
-            raise ValueError(f"dt must be finite and >= 0 (got {dt})")
-        if math.isnan(mv):
-            raise ValueError("mv is NaN")
+        self._check_step(dt, mv)
         self._apply((self.clip(float(mv)), self._u[1], self._u[2]))
         t0, t1 = self.t, self.t + dt
         self._queue.advance(t0, t1, self._propagate)
@@ -254,19 +243,5 @@ class WaterTank(Plant):
     def _propagate(self, delayed: tuple, h: float) -> None:
         if h <= 0:
             return
-        phi, gamma = self._discretise(h)
-        self._x = phi @ self._x + gamma @ np.array(self._u + delayed)
-
-    def _discretise(self, h: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(Phi, Gamma)`` for a hold of ``h`` s, from one augmented matrix exponential."""
-        key = float(f"{h:.{_KEY_DIGITS}g}")
-        hit = self._disc_cache.get(key)
-        if hit is None:
-            if len(self._disc_cache) >= _CACHE_MAX:
-                self._disc_cache.clear()
-            E = expm(self._M * key)
-            hit = self._disc_cache[key] = (E[:3, :3].copy(), E[:3, 3:].copy())
-        return hit
-
-
-register("water-tank", WaterTank)
+        hold = self._hold(h)
+        self._x = hold.phi @ self._x + hold.gamma @ np.array(self._u + delayed)

@@ -110,17 +110,6 @@ def loop_name(text: str) -> str:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def open_session(prog: str, settings):
-    """TEMPORARY (removed once every entry point raises): the session, or None after
-    one line on stderr."""
-    from .session import SessionError, open_session as _open
-    try:
-        return _open(settings)
-    except SessionError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return None
-
-
 def run_main(prog: str, run, argv=None, interrupted: int = 0) -> int:
     """Call ``run(argv)`` and turn errors into one line and an exit code, the one
     convention of every entry point: :class:`CliError` its code (``Usage`` 2),

@@ -157,7 +157,6 @@ def describe(zs, payload=None):
 
 
 def in_process_plant():
-    import plant_sim  # noqa: F401
     from plant_sim.catalog import make_plant
 
     p = make_plant("normalized")
@@ -165,8 +164,27 @@ def in_process_plant():
     return p
 
 
+def _assert_replays_in_process(fresh: list[dict], mvs: dict[int, float]) -> int:
+    """The samples ``fresh`` are bit for bit those of the plant simulated in this process
+    with the same MVs (``mvs[k]`` answering sample k); how many steps saturated."""
+    plant = in_process_plant()
+    assert fresh[0]["pv"] == plant.pv and "mv_applied" not in fresh[0]
+    saturated = 0
+    for k in range(len(fresh) - 1):
+        pv = plant.step(DT, mvs[k])
+        s = fresh[k + 1]
+        assert s["pv"] == pv, k
+        assert s["t"] == plant.t
+        assert s["mv_applied"] == min(max(mvs[k], 0.0), 1.0)
+        assert s["saturated"] is plant.saturated
+        saturated += plant.saturated
+    return saturated
+
+
 # -- (a) lockstep ------------------------------------------------------------------------
 
+# Complexity above 15 by count only: its branches are assertions' `and`s, wait
+# predicates and comprehensions over the samples of one run, read in order.
 def test_lockstep_exchange_every_sample_once_in_order_and_exact():
     n = 500
     mvs = {k: 0.5 + 0.8 * math.sin(k / 7.0) for k in range(n)}   # saturates both ways
@@ -188,18 +206,7 @@ def test_lockstep_exchange_every_sample_once_in_order_and_exact():
     np.testing.assert_allclose(np.diff(t), DT, rtol=0, atol=1e-12)
     assert t[0] == 0.0
 
-    # Bit for bit the same as the plant simulated in this process with the same MVs.
-    plant = in_process_plant()
-    assert fresh[0]["pv"] == plant.pv and "mv_applied" not in fresh[0]
-    saturated = 0
-    for k in range(n):
-        pv = plant.step(DT, mvs[k])
-        s = fresh[k + 1]
-        assert s["pv"] == pv, k
-        assert s["t"] == plant.t
-        assert s["mv_applied"] == min(max(mvs[k], 0.0), 1.0)
-        assert s["saturated"] is plant.saturated
-        saturated += plant.saturated
+    saturated = _assert_replays_in_process(fresh, mvs)
     assert saturated > 50
 
     final = ctl.last_status()
@@ -280,6 +287,8 @@ def bad_payloads(rng, seq):
     return cat, items[int(rng.integers(0, len(items)))]
 
 
+# Complexity above 15 by count only: its branches are assertions' `and`s, wait
+# predicates and comprehensions over the samples of one run, read in order.
 def test_hostile_mv_payloads_are_counted_and_never_applied(rng):
     total_bad = 3000
     sent = dict.fromkeys(codec.CATEGORIES, 0)
@@ -331,6 +340,24 @@ def test_hostile_mv_payloads_are_counted_and_never_applied(rng):
 
 # -- (c) MV timeout ----------------------------------------------------------------------
 
+def _assert_stalled_not_hung(ctl: Controller, zs, stop_at: int) -> None:
+    """Stalled at sample ``stop_at``, not hung: the queryable answers and the pending
+    sample is re-sent, exactly as first sent, while simulated time stands still."""
+    d = describe(zs)
+    assert d["condition"] == "mv_timeout" and d["seq"] == stop_at
+    assert ctl.wait(lambda: sum(m.get("resent", False) and m["seq"] == stop_at
+                                for _, m in ctl.samples) >= 2, 5)
+    time.sleep(0.3)
+    assert max(m["seq"] for _, m in ctl.samples) == stop_at     # time did not move
+    first = next(m for _, m in ctl.samples if m["seq"] == stop_at)
+    for _, m in ctl.samples:                 # a re-send repeats the sample exactly
+        if m["seq"] == stop_at:
+            assert {**m, "resent": True} == {**first, "resent": True}
+    assert first["mv_applied"] == 0.7
+
+
+# Complexity above 15 by count only: its branches are assertions' `and`s, wait
+# predicates and comprehensions over the samples of one run, read in order.
 @pytest.mark.parametrize("failsafe", [None, 0.1])
 def test_lockstep_stall_holds_reports_and_resumes(failsafe):
     timeout = 0.5
@@ -353,18 +380,7 @@ def test_lockstep_stall_holds_reports_and_resumes(failsafe):
             assert st["mv_source"] == "failsafe" and st["mv"] == failsafe
         assert st["counters"]["stalls"] == 1 and st["counters"]["timeouts"] == 1
         assert st["counters"]["samples"] == stop_at + 1 and st["t"] == pytest.approx(stop_at * DT)
-        # Stalled, not hung: the queryable answers and the pending sample is re-sent.
-        d = describe(zs)
-        assert d["condition"] == "mv_timeout" and d["seq"] == stop_at
-        assert ctl.wait(lambda: sum(m.get("resent", False) and m["seq"] == stop_at
-                                    for _, m in ctl.samples) >= 2, 5)
-        time.sleep(0.3)
-        assert max(m["seq"] for _, m in ctl.samples) == stop_at     # time did not move
-        first = next(m for _, m in ctl.samples if m["seq"] == stop_at)
-        for _, m in ctl.samples:                 # a re-send repeats the sample exactly
-            if m["seq"] == stop_at:
-                assert {**m, "resent": True} == {**first, "resent": True}
-        assert first["mv_applied"] == 0.7
+        _assert_stalled_not_hung(ctl, zs, stop_at)
         resumed.set()                            # the next re-send is answered: resume
         assert ctl.wait(lambda: max(m["seq"] for _, m in ctl.samples) >= stop_at + 20, 5)
         assert ctl.status_where(lambda s: s["condition"] == "running"
@@ -521,46 +537,60 @@ class _FailsAt:
         return math.nan if self._n < 0 else pv
 
 
+class _HostedControllers:
+    """Trivial controllers of ``loops`` on ``client``: answer every PV sample with 0.55
+    (h1 every 5th one period late), keep the arrivals (wall s, seq) and last status."""
+
+    def __init__(self, client, loops):
+        self.arrivals = {lp: [] for lp in loops}
+        self.last_status = {}
+        self._writers = {lp: codec.mv_command_encoder(lp) for lp in loops}
+        self._pubs = {lp: client.declare_publisher(keys.mv(lp)) for lp in loops}
+        self._subs = [client.declare_subscriber(keys.pv(lp), self._on_pv(lp)) for lp in loops]
+        self._subs += [client.declare_subscriber(keys.plant_status(lp), self._on_status(lp))
+                       for lp in loops]
+
+    def _on_pv(self, lp):
+        def cb(sample):
+            m = codec.decode("pv_sample", sample.payload.to_bytes(), lp)
+            self.arrivals[lp].append((time.monotonic(), m["seq"]))
+            # h1 answers every 5th sample one period late: the next sample is out.
+            if lp == "h1" and m["seq"] % 5 == 0:
+                time.sleep(0.025)
+            self._pubs[lp].put(self._writers[lp](m["seq"], m["t"], 0.55))
+        return cb
+
+    def _on_status(self, lp):
+        def cb(sample):
+            self.last_status[lp] = codec.decode("plant_status", sample.payload.to_bytes(), lp)
+        return cb
+
+
+# Complexity above 15 by count only: its branches are assertions' `and`s, wait
+# predicates and comprehensions over the samples of one run, read in order.
 def test_hosted_plants_are_phased_isolated_and_keep_latency_histograms():
     """run_plants: realtime plants of one process tick phased over the period; one plant
     failing stops that loop only; late MVs are counted; the histograms add up."""
-    import plant_sim  # noqa: F401
     from plant_sim.catalog import make_plant
-    from plant_sim.service import LATENCY_BINS, PlantService, ServiceConfig, run_plants
+    from plant_sim.config import PlantServiceConfig
+    from plant_sim.service import PlantService, run_plants
+    from plant_sim.timing import LATENCY_BINS
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     zs = session.open_session(session.Settings("peer", [ep], []))
     client = session.open_session(session.Settings("peer", [], [ep]))
     loops = ["h0", "h1", "h2"]
     try:
-        services, arrivals = [], {lp: [] for lp in loops}
+        services = []
         for i, lp in enumerate(loops):
             p = make_plant("normalized")
             p.reset(0.5)
             if lp == "h2":
                 p = _FailsAt(p, 30)
-            services.append(PlantService(p, zs, ServiceConfig(
+            services.append(PlantService(p, zs, PlantServiceConfig(
                 loop=lp, mode="realtime", dt=0.02, status_period=0.2), 0.5))
-        writers = {lp: codec.mv_command_encoder(lp) for lp in loops}
-        pubs = {lp: client.declare_publisher(keys.mv(lp)) for lp in loops}
-        last_status = {}
-
-        def on_pv(lp):
-            def cb(sample):
-                m = codec.decode("pv_sample", sample.payload.to_bytes(), lp)
-                arrivals[lp].append((time.monotonic(), m["seq"]))
-                # h1 answers every 5th sample one period late: the next sample is out.
-                if lp == "h1" and m["seq"] % 5 == 0:
-                    time.sleep(0.025)
-                pubs[lp].put(writers[lp](m["seq"], m["t"], 0.55))
-            return cb
-
-        def on_status(lp):
-            def cb(sample):
-                last_status[lp] = codec.decode("plant_status", sample.payload.to_bytes(), lp)
-            return cb
-        subs = [client.declare_subscriber(keys.pv(lp), on_pv(lp)) for lp in loops]
-        subs += [client.declare_subscriber(keys.plant_status(lp), on_status(lp)) for lp in loops]
+        ctl = _HostedControllers(client, loops)
+        arrivals, last_status = ctl.arrivals, ctl.last_status
         time.sleep(0.5)                                   # subscriptions in place
         stop = threading.Event()
         th = threading.Thread(target=run_plants, args=(services, stop))

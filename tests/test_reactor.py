@@ -127,6 +127,7 @@ def test_lmtd_matches_quadrature_including_near_equal():
         assert lmtd(x, x) == x
 
 
+# Complexity above 15 by count only: every branch is an assertion's comprehension.
 def test_lmtd_crossing_arguments_is_smooth_and_finite():
     # x and y crossing each other (thetac crossing thetac0): smooth through x = y.
     y = 100.0 + np.linspace(-1e-2, 1e-2, 2001)
