@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 SUITES = ("bench.method_bench", "bench.plant_bench", "bench.sim_bench", "bench.loop_bench",
-          "bench.loops_bench")
+          "bench.loops_bench", "bench.codec_bench", "bench.startup_bench")
 
 
 def _generic(rows: list[dict]) -> list[tuple]:

@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 from typing import Iterator, NamedTuple
 
-import numpy as np
 import zstandard
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
@@ -157,39 +156,81 @@ class McapLog:
         self.close()
 
 
-def _records(path):
-    """Records of ``path`` in file order (chunks decompressed), stopping quietly at the
-    truncated tail of a crashed file: the stream reader needs no footer or summary.
+# What a stream of records can end in: a cut in a record's length (the stream reader's
+# short read then fails in ``struct``), inside a chunk (its short data fails in
+# ``zstandard``), or bytes that are not a record at all.
+_CUT = (McapError, EOFError, ValueError, OSError, AssertionError, struct.error,
+        zstandard.ZstdError)
 
-    A cut can fall anywhere: in a record's length (the stream reader's short read then
-    fails in ``struct``) or inside a chunk (its short data fails in ``zstandard``)."""
+
+def _stream(f, skip_magic: bool):
+    """Records of the open file ``f`` in file order (chunks decompressed), stopping
+    quietly where they stop being whole: the stream reader needs no footer or summary."""
+    try:
+        yield from StreamReader(f, skip_magic=skip_magic).records
+    except _CUT:
+        return
+
+
+def _records(path):
+    """Records of ``path`` in file order, up to the truncated tail of a crashed file."""
     with open(path, "rb") as f:
-        try:
-            yield from StreamReader(f, skip_magic=False).records
-        except (McapError, EOFError, ValueError, OSError, AssertionError, struct.error,
-                zstandard.ZstdError):
-            return
+        yield from _stream(f, skip_magic=False)
+
+
+class _Decoder:
+    """Records, in file order, to :class:`LogMessage`: the one decoder of reading and
+    tailing.
+
+    A message names its channel, a channel its schema, each by an id defined by an
+    earlier record, so the decoder keeps those it has seen.  A message on an unknown
+    channel, or whose data is not JSON, is skipped.
+
+    Parameters
+    ----------
+    topics : iterable of str, optional
+        Only messages on these topics (default all).
+
+    Attributes
+    ----------
+    finished : bool
+        The footer has been seen: the writer closed the file.
+    """
+
+    def __init__(self, topics=None) -> None:
+        self._schemas: dict[int, str] = {}
+        self._channels: dict[int, tuple[str, str]] = {}
+        self._wanted = set(topics) if topics else None
+        self.finished = False
+
+    def take(self, rec) -> LogMessage | None:
+        """The message ``rec`` holds, or None (another record, or one skipped)."""
+        if isinstance(rec, Message):       # first: nearly every record is one
+            where = self._channels.get(rec.channel_id)
+            if where is None or (self._wanted is not None and where[0] not in self._wanted):
+                return None
+            try:
+                msg = json.loads(rec.data)
+            except ValueError:
+                return None
+            return LogMessage(where[0], where[1], msg, rec.log_time, rec.publish_time)
+        if isinstance(rec, Schema):
+            self._schemas[rec.id] = rec.name
+        elif isinstance(rec, Channel):
+            self._channels[rec.id] = (rec.topic, self._schemas.get(rec.schema_id, ""))
+        elif isinstance(rec, Footer):
+            self.finished = True
+        return None
 
 
 def read_messages(path, topics=None) -> Iterator[LogMessage]:
     """Every readable message of ``path`` in file order, also from a file cut short by
     a crash (everything up to its last flush).  ``topics``: only these."""
-    schemas, channels = {}, {}
-    wanted = set(topics) if topics else None
+    decoder = _Decoder(topics)
     for rec in _records(path):
-        if isinstance(rec, Schema):
-            schemas[rec.id] = rec.name
-        elif isinstance(rec, Channel):
-            channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
-        elif isinstance(rec, Message) and rec.channel_id in channels:
-            topic, kind = channels[rec.channel_id]
-            if wanted is not None and topic not in wanted:
-                continue
-            try:
-                msg = json.loads(rec.data)
-            except ValueError:
-                continue
-            yield LogMessage(topic, kind, msg, rec.log_time, rec.publish_time)
+        m = decoder.take(rec)
+        if m is not None:
+            yield m
 
 
 def is_mcap(path) -> bool:
@@ -212,6 +253,20 @@ def is_complete(path) -> bool:
             and b[-len(MAGIC):] == MAGIC)
 
 
+def _whole_records(data: bytes, start: int) -> int:
+    """Where the whole records of ``data`` from ``start`` end (each record: opcode,
+    8-byte length, body); a footer ends them too."""
+    end = start
+    while end + 9 <= len(data):
+        op, n = data[end], int.from_bytes(data[end + 1:end + 9], "little")
+        if end + 9 + n > len(data):
+            break
+        end += 9 + n
+        if op == Opcode.FOOTER:
+            break
+    return end
+
+
 class Tail:
     """Follow an MCAP file while it grows, like ``tail -f``.
 
@@ -232,10 +287,12 @@ class Tail:
 
     def __init__(self, path) -> None:
         self.path = Path(path)
-        self.finished = False
         self._pos = 0
-        self._schemas: dict[int, str] = {}
-        self._channels: dict[int, tuple[str, str]] = {}
+        self._decoder = _Decoder()
+
+    @property
+    def finished(self) -> bool:
+        return self._decoder.finished
 
     def poll(self) -> list[LogMessage]:
         """Messages appended since the last poll, in file order.
@@ -254,48 +311,22 @@ class Tail:
             data = f.read()
         start = 0
         if self._pos == 0:
-            if len(data) < len(MAGIC):
-                if MAGIC.startswith(data):
-                    return []
-                raise ValueError(f"{self.path} is not an MCAP file")
+            if len(data) < len(MAGIC) and MAGIC.startswith(data):
+                return []                  # the magic is still being written
             if data[:len(MAGIC)] != MAGIC:
                 raise ValueError(f"{self.path} is not an MCAP file")
             start = len(MAGIC)
-        end = start
-        while end + 9 <= len(data):              # whole records only: opcode, length, body
-            op, n = data[end], int.from_bytes(data[end + 1:end + 9], "little")
-            if end + 9 + n > len(data):
-                break
-            end += 9 + n
-            if op == Opcode.FOOTER:
-                break
+        end = _whole_records(data, start)
+        if end == start:
+            return []
         out = []
-        if end > start:
-            reader = StreamReader(io.BytesIO(data[start:end]), skip_magic=True)
-            try:
-                for rec in reader.records:
-                    self._take(rec, out)
-            except (McapError, EOFError):          # the end of the complete records
-                pass
-            except (ValueError, struct.error, zstandard.ZstdError):  # corrupt: skip it
-                pass
-            self._pos += end
+        # A corrupt record ends this batch; the position still moves past it.
+        for rec in _stream(io.BytesIO(data[start:end]), skip_magic=True):
+            m = self._decoder.take(rec)
+            if m is not None:
+                out.append(m)
+        self._pos += end
         return out
-
-    def _take(self, rec, out: list) -> None:
-        if isinstance(rec, Schema):
-            self._schemas[rec.id] = rec.name
-        elif isinstance(rec, Channel):
-            self._channels[rec.id] = (rec.topic, self._schemas.get(rec.schema_id, ""))
-        elif isinstance(rec, Message) and rec.channel_id in self._channels:
-            topic, kind = self._channels[rec.channel_id]
-            try:
-                msg = json.loads(rec.data)
-            except ValueError:
-                return
-            out.append(LogMessage(topic, kind, msg, rec.log_time, rec.publish_time))
-        elif isinstance(rec, Footer):
-            self.finished = True
 
 
 def read_metadata(path) -> dict:
@@ -340,6 +371,7 @@ def read_record(path, loop: str | None = None) -> dict:
         else:
             other.setdefault(m.kind, []).append(m.msg)
     seqs = sorted(s for s in pv if s in mv)
+    import numpy as np                     # only here: a writer or a follower needs none
     return {"seq": np.array(seqs, dtype=int),
             "t": np.array([pv[s][0] for s in seqs], dtype=float),
             "pv": np.array([pv[s][1] for s in seqs], dtype=float),

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from schemas.mcaplog import McapLog, read_messages, read_metadata, read_record, recover
+from schemas.mcaplog import McapLog, Tail, read_messages, read_metadata, read_record, recover
 
 
 def write_loop(log, n, t0=0.0, dt=0.1, loop="L1"):
@@ -82,3 +82,60 @@ def test_kill_minus_9_loses_at_most_the_flush_interval_and_recovers(tmp_path):
     assert summary.statistics.message_count == n
     with pytest.raises(ValueError):
         recover(out, out)
+
+
+def _grown(src, dst, cuts):
+    """Yield after writing each prefix ``src[:cut]`` to ``dst`` (a file being written)."""
+    data = src.read_bytes()
+    for cut in cuts:
+        dst.write_bytes(data[:cut])
+        yield cut
+
+
+def test_tail_of_a_growing_file_gives_what_read_messages_gives(tmp_path):
+    # One decoder serves both: a file followed while it grows, cut at arbitrary points
+    # (inside the magic, a record's length, a chunk), yields every message once, in order.
+    p = tmp_path / "a.mcap"
+    with McapLog(p, flush_interval=1e9, metadata={"loop": {"name": "L1"}}) as log:
+        for k in range(6):
+            write_loop(log, 30, t0=3.0 * k)
+            log.flush()
+    whole = list(read_messages(p))
+    size = p.stat().st_size
+    rng = np.random.default_rng(7)
+    cuts = [0, 3, 8, 9, 20] + sorted(rng.integers(21, size, 40).tolist()) + [size]
+    grown = tmp_path / "grown.mcap"
+    tail, got = Tail(grown), []
+    for cut in _grown(p, grown, cuts):
+        got += tail.poll()
+        assert tail.finished == (cut == size)
+    assert got == whole and len(got) == 360
+    assert tail.poll() == []
+
+
+def test_tail_and_read_messages_agree_on_a_crashed_file(tmp_path):
+    p = tmp_path / "a.mcap"
+    log = McapLog(p, flush_interval=1e9)
+    write_loop(log, 50)
+    log.flush()
+    first = log.size
+    write_loop(log, 50, t0=5.0)
+    log.flush()
+    cut = tmp_path / "cut.mcap"
+    data = p.read_bytes()
+    cut.write_bytes(data[:first + 100])              # inside the second chunk
+    log.close()
+    read = list(read_messages(cut))
+    assert len(read) == 100                           # the first chunk's messages only
+    tail = Tail(cut)
+    assert tail.poll() == read and not tail.finished
+    assert [m.topic for m in read_messages(cut, topics=["ddc/L1/mv"])] == ["ddc/L1/mv"] * 50
+
+
+def test_tail_refuses_a_file_that_is_not_mcap(tmp_path):
+    p = tmp_path / "x.mcap"
+    p.write_bytes(b"\x89MC")
+    assert Tail(p).poll() == []                      # the magic is still being written
+    p.write_bytes(b"not an mcap file")
+    with pytest.raises(ValueError, match="not an MCAP file"):
+        Tail(p).poll()

@@ -14,6 +14,9 @@ import json
 import math
 import re
 import string
+import subprocess
+import sys
+import textwrap
 import time
 from importlib import resources
 from pathlib import Path
@@ -23,7 +26,9 @@ import numpy as np
 import pytest
 
 from runtime import session
-from schemas import codec, keys
+from schemas import _writers, codec, keys
+from schemas._common import type_name
+from schemas._compile import compile_check
 from schemas.codec import KINDS, MAX_PAYLOAD, WireError
 
 EXPECTED_KINDS = {"pv_sample", "mv_command", "setpoint", "controller_status", "plant_status",
@@ -74,7 +79,7 @@ def test_compiler_refuses_keywords_it_does_not_check():
                 {"$ref": "http://elsewhere/x.json"}, {"enum": [1, 2]},
                 {"type": "strnig"}):
         with pytest.raises(codec.SchemaError):
-            codec._compile(bad, bad, True)
+            compile_check(bad, bad, True)
 
 
 # -- the reference validator (test only) ------------------------------------------------
@@ -168,40 +173,56 @@ def generate(node, root, rng):
         return None
     if t == "boolean":
         return bool(rng.integers(0, 2))
-    if t == "integer":
-        lo = node.get("minimum", -1000)
-        hi = min(node.get("maximum", lo + 10**6), 2**53 - 1)
-        return int(rng.choice([lo, hi, rng.integers(lo, min(hi, lo + 10**6) + 1)]))
-    if t == "number":
-        lo = node.get("minimum", node.get("exclusiveMinimum", -1e6))
-        x = float(lo + abs(rng.normal()) * 10.0 ** rng.integers(-3, 7))
-        if x == node.get("exclusiveMinimum"):
-            x = math.nextafter(x, math.inf)
-        if rng.random() < 0.1 and x == int(x) and abs(x) < 2**53:
-            return int(x)                       # an integer is a valid number
-        return x
-    if t == "string":
-        if "pattern" in node:
-            n = rng.integers(max(1, node.get("minLength", 1)), 12)
-            return "".join(rng.choice(list(_NAME_CHARS), n))
-        n = rng.integers(node.get("minLength", 0), min(node.get("maxLength", 30), 30) + 1)
-        return "".join(rng.choice(list(_TEXT_CHARS), n))
-    if t == "array":
-        lo = node.get("minItems", 0)
-        n = rng.integers(lo, min(node.get("maxItems", 5), max(lo, 5)) + 1)
-        return [generate(node.get("items", True), root, rng) for _ in range(n)]
-    if t == "object" or t is None:
-        props = node.get("properties", {})
-        out = {}
-        for k, sub in props.items():
-            if k in node.get("required", ()) or rng.random() < 0.6:
-                out[k] = generate(sub, root, rng)
-        addl = node.get("additionalProperties", True)
-        if addl is not False and not props:
-            for i in range(rng.integers(0, 4)):
-                out[f"x{i}"] = generate(addl, root, rng)
-        return out
-    raise AssertionError(node)
+    if t not in _GENERATORS:
+        raise AssertionError(node)
+    return _GENERATORS[t](node, root, rng)
+
+
+def _gen_integer(node, root, rng):
+    lo = node.get("minimum", -1000)
+    hi = min(node.get("maximum", lo + 10**6), 2**53 - 1)
+    return int(rng.choice([lo, hi, rng.integers(lo, min(hi, lo + 10**6) + 1)]))
+
+
+def _gen_number(node, root, rng):
+    lo = node.get("minimum", node.get("exclusiveMinimum", -1e6))
+    x = float(lo + abs(rng.normal()) * 10.0 ** rng.integers(-3, 7))
+    if x == node.get("exclusiveMinimum"):
+        x = math.nextafter(x, math.inf)
+    if rng.random() < 0.1 and x == int(x) and abs(x) < 2**53:
+        return int(x)                       # an integer is a valid number
+    return x
+
+
+def _gen_string(node, root, rng):
+    if "pattern" in node:
+        n = rng.integers(max(1, node.get("minLength", 1)), 12)
+        return "".join(rng.choice(list(_NAME_CHARS), n))
+    n = rng.integers(node.get("minLength", 0), min(node.get("maxLength", 30), 30) + 1)
+    return "".join(rng.choice(list(_TEXT_CHARS), n))
+
+
+def _gen_array(node, root, rng):
+    lo = node.get("minItems", 0)
+    n = rng.integers(lo, min(node.get("maxItems", 5), max(lo, 5)) + 1)
+    return [generate(node.get("items", True), root, rng) for _ in range(n)]
+
+
+def _gen_object(node, root, rng):
+    props = node.get("properties", {})
+    out = {}
+    for k, sub in props.items():
+        if k in node.get("required", ()) or rng.random() < 0.6:
+            out[k] = generate(sub, root, rng)
+    addl = node.get("additionalProperties", True)
+    if addl is not False and not props:
+        for i in range(rng.integers(0, 4)):
+            out[f"x{i}"] = generate(addl, root, rng)
+    return out
+
+
+_GENERATORS = {"integer": _gen_integer, "number": _gen_number, "string": _gen_string,
+               "array": _gen_array, "object": _gen_object}
 
 
 def valid_message(kind, rng):
@@ -397,10 +418,15 @@ def _agree(kind, data, loop):
     return _same(fast[1], full[1]) if fast[0] == "ok" else fast[1] == full[1]
 
 
+def _fast(kind):
+    """The generated fast check of ``kind`` (compiled on first use), or None."""
+    return codec._prepare(kind) if kind not in codec._FAST else codec._FAST[kind]
+
+
 def test_hot_kinds_have_a_fast_check():
-    assert set(HOT) <= set(codec._FAST)
+    assert all(_fast(k) is not None for k in HOT)
     # Only flat schemas get one; the others always take the full path.
-    assert "plant_status" not in codec._FAST and "plant_description" not in codec._FAST
+    assert _fast("plant_status") is None and _fast("plant_description") is None
 
 
 _HOT_EDGES = [
@@ -482,9 +508,9 @@ def test_fast_path_agrees_with_the_full_path(rng):
             if not _agree(kind, d, loop):
                 bad.append((kind, loop, d[:200], _outcome(codec.decode, kind, d, loop),
                             _outcome(codec._decode_full, kind, d, loop, None)))
-        if kind in codec._FAST:
+        if _fast(kind) is not None:
             try:
-                taken += codec._FAST[kind](json.loads(data.decode("utf-8")), loop)
+                taken += _fast(kind)(json.loads(data.decode("utf-8")), loop)
             except (ValueError, RecursionError):
                 pass
     assert not bad, f"{len(bad)} differences, e.g. {bad[:3]}"
@@ -494,7 +520,7 @@ def test_fast_path_agrees_with_the_full_path(rng):
 
 def test_fast_check_accepts_only_what_jsonschema_accepts(rng):
     for kind, data in corpus(rng, per_kind=200) + _hot_corpus(rng, 500):
-        fast = codec._FAST.get(kind)
+        fast = _fast(kind)
         if fast is None:
             continue
         try:
@@ -508,8 +534,8 @@ def test_fast_check_accepts_only_what_jsonschema_accepts(rng):
 
 def _validate_full(kind, msg, loop):
     if type(msg) is not dict:
-        raise WireError(f"not a JSON object (got {codec._type_name(msg)})")
-    codec._run(codec._DECODE[kind], msg, loop)
+        raise WireError(f"not a JSON object (got {type_name(msg)})")
+    codec._run(codec._check(codec._DECODE, kind), msg, loop)
     return msg
 
 
@@ -526,8 +552,10 @@ def test_validate_fast_and_full_agree(rng):
 
 def test_fast_path_without_orjson(monkeypatch, rng):
     with_orjson = codec.pv_sample_encoder("t1"), codec.mv_command_encoder("t1")
+    for kind in HOT:                    # compiled (and orjson looked up) before the patch
+        _fast(kind)
     monkeypatch.setattr(codec, "_orjson", None)
-    monkeypatch.setattr(codec, "_DUMPS", None)
+    monkeypatch.setattr(_writers, "_DUMPS", None)
     for i, (kind, data) in enumerate(_hot_corpus(rng, 300)):
         assert _agree(kind, data, [None, "t1", "t2"][i % 3]), (kind, data)
     wpv, wmv = codec.pv_sample_encoder("t1"), codec.mv_command_encoder("t1")
@@ -742,7 +770,8 @@ def test_decode_accepts_str_bytearray_memoryview():
 
 
 def test_decode_cost_per_pv_sample_is_small():
-    # The hot-path budget: well under 20 us per PV sample (jsonschema needs ~40 us).
+    # The hot-path budget: well under 20 us per PV sample (python -m bench.codec_bench
+    # gives the figure beside json.loads + jsonschema).
     data = codec.pv_sample_encoder("t1")(123456, 617.25, 0.5123456789012345,
                                          0.6123456789, False)
     best = math.inf
@@ -752,6 +781,35 @@ def test_decode_cost_per_pv_sample_is_small():
             codec.decode("pv_sample", data, "t1")
         best = min(best, (time.perf_counter() - t0) / 2000)
     assert best < 20e-6, f"{best * 1e6:.1f} us per PV sample"
+
+
+def test_import_compiles_nothing_and_first_use_compiles_one_kind():
+    # A fresh interpreter: importing the codec reads no schema file and loads neither the
+    # compiler nor orjson; the first decode of a kind compiles that kind alone.
+    code = textwrap.dedent("""
+        import sys
+        from schemas import codec
+        heavy = {"schemas._compile", "schemas._fast", "schemas._writers", "orjson"}
+        assert not heavy & set(sys.modules), heavy & set(sys.modules)
+        assert not codec._SCHEMAS and not codec._FAST
+        codec.decode("mv_command", b'{"loop":"a","seq":1,"t":0.5,"mv":0.5}')
+        assert set(codec._FAST) == set(codec._SCHEMAS) == {"mv_command"}
+        assert "pv_sample" in codec.KINDS and len(codec._SCHEMAS) == 1
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr
+
+
+def test_a_bad_schema_fails_at_the_first_use_of_its_kind(monkeypatch):
+    monkeypatch.setitem(codec._SCHEMAS, "mv_command",
+                        {**codec.schema("mv_command"), "oneOf": [{"type": "object"}]})
+    for table in (codec._FAST, codec._DECODE, codec._ENCODE):
+        monkeypatch.delitem(table, "mv_command", raising=False)
+    with pytest.raises(codec.SchemaError):
+        codec.decode("mv_command", _mv())
+    with pytest.raises(codec.SchemaError):
+        codec.encode("mv_command", GOOD_MV)
 
 
 # -- keys --------------------------------------------------------------------------------
