@@ -243,31 +243,7 @@ def from_dict(doc: dict, path: str = "<site>") -> SiteSpec:
     loops = doc.get("loop")
     if not isinstance(loops, list) or not loops:
         raise SiteError(f"{path}: no loops (add [[loop]] tables)")
-    extra = set(site) - {"name", "clock", "speed", "processes", "record", "connect"}
-    if extra:
-        raise SiteError(f"{path} [site]: unknown key(s) {', '.join(sorted(extra))}")
-    clock = site.get("clock", "lockstep")
-    if clock not in CLOCKS:
-        raise SiteError(f"{path} [site]: clock must be one of {', '.join(CLOCKS)} (got {clock!r})")
-    speed = site.get("speed", 1.0)
-    if not (_is_num(speed) and math.isfinite(speed) and speed > 0):
-        raise SiteError(f"{path} [site]: speed must be a number > 0 (got {speed!r})")
-    processes = site.get("processes", "shared")
-    if processes not in PROCESSES:
-        raise SiteError(f"{path} [site]: processes must be one of {', '.join(PROCESSES)} "
-                        f"(got {processes!r})")
-    record = site.get("record", True)
-    if not isinstance(record, bool):
-        raise SiteError(f"{path} [site]: record must be true or false")
-    connect = site.get("connect")
-    if connect is not None:
-        try:
-            check_endpoint(connect)
-        except ValueError as e:
-            raise SiteError(f"{path} [site]: connect: {e}") from None
-    name = site.get("name", Path(path).stem)
-    if not isinstance(name, str) or not name.strip():
-        raise SiteError(f"{path} [site]: name must be a non-empty string")
+    head = _site_table(site, path)
     specs, seen = [], set()
     for i, raw in enumerate(loops):
         where = f"{path} [[loop]] #{i + 1}"
@@ -276,13 +252,45 @@ def from_dict(doc: dict, path: str = "<site>") -> SiteSpec:
         if raw.keys() & _MODEL_SOURCES:     # the loop's own model source replaces the default's
             for k in _MODEL_SOURCES:
                 base.pop(k, None)
-        values = {**base, **raw}
-        spec = _loop(values, where)
+        spec = _loop({**base, **raw}, where)
         if spec.name in seen:
             raise SiteError(f"{where}: loop name {spec.name!r} used twice")
         seen.add(spec.name)
         specs.append(spec)
-    return SiteSpec(path, name, clock, float(speed), processes, record, connect, specs)
+    return SiteSpec(path, head["name"], head["clock"], head["speed"], head["processes"],
+                    head["record"], head["connect"], specs)
+
+
+def _site_table(site: dict, path: str) -> dict:
+    """The checked keys of ``[site]`` with their defaults (SiteError naming the bad one)."""
+    where = f"{path} [site]"
+    extra = set(site) - {"name", "clock", "speed", "processes", "record", "connect"}
+    if extra:
+        raise SiteError(f"{where}: unknown key(s) {', '.join(sorted(extra))}")
+    clock = site.get("clock", "lockstep")
+    if clock not in CLOCKS:
+        raise SiteError(f"{where}: clock must be one of {', '.join(CLOCKS)} (got {clock!r})")
+    speed = site.get("speed", 1.0)
+    if not (_is_num(speed) and math.isfinite(speed) and speed > 0):
+        raise SiteError(f"{where}: speed must be a number > 0 (got {speed!r})")
+    processes = site.get("processes", "shared")
+    if processes not in PROCESSES:
+        raise SiteError(f"{where}: processes must be one of {', '.join(PROCESSES)} "
+                        f"(got {processes!r})")
+    record = site.get("record", True)
+    if not isinstance(record, bool):
+        raise SiteError(f"{where}: record must be true or false")
+    connect = site.get("connect")
+    if connect is not None:
+        try:
+            check_endpoint(connect)
+        except ValueError as e:
+            raise SiteError(f"{where}: connect: {e}") from None
+    name = site.get("name", Path(path).stem)
+    if not isinstance(name, str) or not name.strip():
+        raise SiteError(f"{where}: name must be a non-empty string")
+    return {"name": name, "clock": clock, "speed": float(speed), "processes": processes,
+            "record": record, "connect": connect}
 
 
 def _table(v, where: str) -> dict:
@@ -292,14 +300,26 @@ def _table(v, where: str) -> dict:
 
 
 def _loop(values: dict, where: str) -> LoopSpec:
-    name = values.get("name")
+    name = _name(values.get("name"), where)
+    where = f"{where} ({name})"
+    group = _check_loop_keys(values, where)
+    overrides = values.get("overrides", {})
+    values = {**PLANT_DEFAULTS.get(str(values["plant"]), {}), **_model_source(values, where)}
+    return LoopSpec(name, group, _service_args(name, values, where), dict(overrides),
+                    dict(values))
+
+
+def _name(name, where: str) -> str:
     if not isinstance(name, str):
         raise SiteError(f"{where}: every loop needs a name = \"...\"")
     try:
-        keys.check_loop(name)
+        return keys.check_loop(name)
     except ValueError as e:
         raise SiteError(f"{where}: {e}") from None
-    where = f"{where} ({name})"
+
+
+def _check_loop_keys(values: dict, where: str) -> str:
+    """Check a loop's keys, its plant, group and overrides; returns its group."""
     unknown = set(values) - set(LOOP_KEYS) - _OTHER_KEYS
     if unknown:
         raise SiteError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
@@ -311,17 +331,26 @@ def _loop(values: dict, where: str) -> LoopSpec:
     except (ValueError, TypeError):
         raise SiteError(f"{where}: group must be a name of A-Z a-z 0-9 _ - "
                         f"(got {group!r})") from None
-    overrides = values.get("overrides", {})
-    if not isinstance(overrides, dict):
+    if not isinstance(values.get("overrides", {}), dict):
         raise SiteError(f"{where}: overrides must be a table of plant parameters")
+    return group
+
+
+def _model_source(values: dict, where: str) -> dict:
+    """``values`` with exactly one model source: a model, a model file, or (by default)
+    ``identify = true``."""
     given = [k for k in ("model", "model_file") if k in values]
     if len(given) + (values.get("identify") is True) > 1:
         raise SiteError(f"{where}: give one of model, model_file, identify = true")
     if values.get("identify") is False and not given:
         raise SiteError(f"{where}: identify = false needs a model or model_file")
     if not given and "identify" not in values:
-        values = {**values, "identify": True}
-    values = {**PLANT_DEFAULTS.get(str(values["plant"]), {}), **values}
+        return {**values, "identify": True}
+    return values
+
+
+def _service_args(name: str, values: dict, where: str) -> dict[str, list[str]]:
+    """Each service's command-line words for the loop's keys (:data:`LOOP_KEYS`)."""
     args = {s: ["--loop", name] for s in SERVICES}
     for key, v in values.items():
         if key in _OTHER_KEYS:
@@ -329,11 +358,11 @@ def _loop(values: dict, where: str) -> LoopSpec:
         service, option, conv = LOOP_KEYS[key]
         try:
             if conv is None:
-                given = [option] if _flag(v, key) else []
+                words = [option] if _flag(v, key) else []
             else:       # one token: a value may start with '-' (Kp < 0, LO < 0)
-                given = [f"{option}={conv(v, key)}"]
+                words = [f"{option}={conv(v, key)}"]
         except ValueError as e:
             raise SiteError(f"{where}: {e}") from None
         for s in (service, *_ALSO.get(key, ())):
-            args[s] += given
-    return LoopSpec(name, group, args, dict(overrides), dict(values))
+            args[s] += words
+    return args

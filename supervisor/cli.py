@@ -94,27 +94,23 @@ def loop_config(args, request_log: str | None):
                             status_period=args.status_period)
 
 
-def run(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(sys.argv[1:] if argv is None else list(argv))
+def _configs(args):
+    """``(site or None, [(SupervisorConfig, describe timeout s), ...])`` of the command
+    line (Usage if unusable)."""
     if args.site:
         site, loops = site_loops(args, "supervisor", build_parser,
                                  allow=("request_log", "describe_timeout", "status_period"))
         logdir = args.request_log
-        cfgs = [(loop_config(ns, None if logdir is None else f"{logdir}/{ns.loop}.jsonl"),
-                 ns.describe_timeout) for _, ns in loops]
-    else:
-        if not args.loop:
-            raise Usage("--loop is required (or --site FILE)")
-        site, cfgs = None, [(loop_config(args, args.request_log), args.describe_timeout)]
-    try:
-        zsettings = site_settings(args, site) if site else session.settings_from_args(args)
-    except ValueError as e:
-        raise Usage(str(e)) from None
+        return site, [(loop_config(ns, None if logdir is None else f"{logdir}/{ns.loop}.jsonl"),
+                       ns.describe_timeout) for _, ns in loops]
+    if not args.loop:
+        raise Usage("--loop is required (or --site FILE)")
+    return None, [(loop_config(args, args.request_log), args.describe_timeout)]
 
+
+def _request_logs(cfgs) -> list:
+    """One open request log per loop (Usage, the opened ones closed, if one cannot be)."""
     from .requestlog import RequestLog
-    from runtime.startup import describe_once, start_when_described
-
-    from .service import ConfigError, SupervisorService, run_supervisors
 
     logs = []
     try:
@@ -124,7 +120,45 @@ def run(argv: list[str] | None = None) -> int:
         for lg in logs:
             lg.close()
         raise Usage(f"cannot open the request log {e.filename}: {e.strerror or e}") from None
+    return logs
 
+
+def _start(zs, services, cfgs, site, stop) -> tuple[int | None, list]:
+    """Start each service once its plant describes itself: ``(exit code or None to go
+    on, describe threads)``.  One loop waits here (no plant within the timeout -> 1); a
+    site's loops each start as soon as their plant answers."""
+    from runtime.startup import describe_once, start_when_described
+
+    from .service import ConfigError
+
+    if site is None:
+        (service,), ((cfg, timeout),) = services, cfgs
+        desc = describe_once(PROG, zs, cfg.loop, timeout, stop)
+        if isinstance(desc, int):          # no description (1) or stopped (0)
+            return desc, []
+        try:
+            service.start(desc)
+        except ConfigError as e:
+            raise Usage(str(e)) from None
+        return None, []
+    by_loop = {s.loop: s for s in services}
+    return None, start_when_described(
+        zs, list(by_loop), cfgs[0][1], stop, lambda loop, desc: by_loop[loop].start(desc),
+        lambda loop, text: print(f"supervisor: loop {loop}: {text}", file=sys.stderr,
+                                 flush=True))
+
+
+def run(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else list(argv))
+    site, cfgs = _configs(args)
+    try:
+        zsettings = site_settings(args, site) if site else session.settings_from_args(args)
+    except ValueError as e:
+        raise Usage(str(e)) from None
+
+    from .service import SupervisorService, run_supervisors
+
+    logs = _request_logs(cfgs)
     # Handlers first: a SIGTERM during start-up (waiting for the plant) still ends cleanly.
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -139,21 +173,9 @@ def run(argv: list[str] | None = None) -> int:
     services = [SupervisorService(zs, cfg, lg, wake) for (cfg, _), lg in zip(cfgs, logs)]
     threads = []
     try:
-        if site is None:                     # one loop: no plant within the timeout -> 1
-            (service,), ((cfg, timeout),) = services, cfgs
-            desc = describe_once(PROG, zs, cfg.loop, timeout, stop)
-            if isinstance(desc, int):      # no description (1) or stopped (0)
-                return desc
-            try:
-                service.start(desc)
-            except ConfigError as e:
-                raise Usage(str(e)) from None
-        else:                                # each loop as soon as its plant answers
-            by_loop = {s.loop: s for s in services}
-            threads = start_when_described(
-                zs, list(by_loop), cfgs[0][1], stop, lambda loop, desc: by_loop[loop].start(desc),
-                lambda loop, text: print(f"supervisor: loop {loop}: {text}", file=sys.stderr,
-                                         flush=True))
+        code, threads = _start(zs, services, cfgs, site, stop)
+        if code is not None:
+            return code
         run_supervisors(services, stop)
         return 0
     finally:

@@ -392,16 +392,33 @@ def optimize_reactor(reactor, econ: ReactorEconomics | None = None, *,
     if end is None:
         return OptimumResult("infeasible", "the high-temperature branch is not stable "
                              "at any allowed coolant flow", **priced)
-    fmin, fmax = _fc_limits(reactor, econ)
-    if fmin > fmax:
-        return OptimumResult("infeasible", f"coolant limits do not overlap the reactor's "
-                             f"{reactor.mv_min:g}..{reactor.mv_max:g} cc/s",
-                             branch_end=end, **priced)
-    if fmin > end.Fc:
-        return OptimumResult("infeasible", f"Fc_min = {fmin:g} cc/s is beyond the end of "
-                             f"the stable high branch ({end.Fc:.4g} cc/s, {end.theta:.2f} K)",
-                             branch_end=end, **priced)
+    try:
+        fmin, fmax = _fc_limits(reactor, econ)
+        (lo_name, lo), (hi_name, hi) = _interval(reactor, econ, end, fmin, fmax)
+        best = _best_theta(reactor, econ, lo, hi)
+        return _optimum(reactor, econ, end, best, (lo_name, lo), (hi_name, hi), fmin, fmax,
+                        priced)
+    except _NoOptimum as e:
+        return OptimumResult(e.status, e.reason, branch_end=end, **e.extra, **priced)
 
+
+class _NoOptimum(Exception):
+    """The search ends without an optimum: ``status`` and ``reason`` of the result."""
+
+    def __init__(self, status: str, reason: str, **extra) -> None:
+        super().__init__(reason)
+        self.status, self.reason, self.extra = status, reason, extra
+
+
+def _interval(reactor, econ, end, fmin: float, fmax: float):
+    """``((lo constraint, lo K), (hi constraint, hi K))``: the admissible temperatures
+    on the stable high branch (on it the temperature falls as the coolant flow rises)."""
+    if fmin > fmax:
+        raise _NoOptimum("infeasible", f"coolant limits do not overlap the reactor's "
+                         f"{reactor.mv_min:g}..{reactor.mv_max:g} cc/s")
+    if fmin > end.Fc:
+        raise _NoOptimum("infeasible", f"Fc_min = {fmin:g} cc/s is beyond the end of "
+                         f"the stable high branch ({end.Fc:.4g} cc/s, {end.theta:.2f} K)")
     lows = [("quench_margin", end.theta + econ.quench_margin)]
     if fmax < end.Fc:
         lows.append(("Fc_max", float(_high_state(reactor, fmax).theta)))
@@ -411,16 +428,19 @@ def optimize_reactor(reactor, econ: ReactorEconomics | None = None, *,
     lo_name, lo = max(lows, key=lambda c: c[1])
     hi_name, hi = min(highs, key=lambda c: c[1])
     if lo > hi + 1e-9:
-        return OptimumResult(
+        raise _NoOptimum(
             "infeasible",
             f"no admissible set point: {lo_name} needs theta >= {lo:.3f} K but "
             f"{hi_name} needs theta <= {hi:.3f} K (stable high branch "
             f"{end.theta:.2f}..{end.theta_top:.2f} K, quench margin "
-            f"{econ.quench_margin:g} K)",
-            theta_bounds=(lo, hi), branch_end=end, **priced)
+            f"{econ.quench_margin:g} K)", theta_bounds=(lo, hi))
+    return (lo_name, lo), (hi_name, max(hi, lo))   # equal limits meeting up to round-off
 
-    hi = max(hi, lo)                    # equal limits meeting up to round-off
 
+def _best_theta(reactor, econ, lo: float, hi: float) -> float:
+    """The most profitable admissible temperature in [lo, hi], K: a grid scan (several
+    local maxima are still handled), the best point refined by a bounded Brent search,
+    an end of the interval taken when it is at least as good."""
     def neg(theta: float) -> float:
         v = profit_rate(reactor, econ, theta)
         return math.inf if v is None else -v
@@ -431,9 +451,8 @@ def optimize_reactor(reactor, econ: ReactorEconomics | None = None, *,
         grid = np.linspace(lo, hi, _GRID)
         vals = np.array([neg(t) for t in grid])
         if not np.isfinite(vals).any():
-            return OptimumResult("failed", "no admissible steady state found on the "
-                                 f"interval {lo:.3f}..{hi:.3f} K",
-                                 theta_bounds=(lo, hi), branch_end=end, **priced)
+            raise _NoOptimum("failed", "no admissible steady state found on the "
+                             f"interval {lo:.3f}..{hi:.3f} K", theta_bounds=(lo, hi))
         i = int(np.argmin(vals))
         a, b = grid[max(i - 1, 0)], grid[min(i + 1, _GRID - 1)]
         res = minimize_scalar(neg, bounds=(a, b), method="bounded",
@@ -443,22 +462,27 @@ def optimize_reactor(reactor, econ: ReactorEconomics | None = None, *,
     # (Brent's bounded search never evaluates the bounds themselves).
     best = min(cands, key=lambda t: (neg(t), 0 if t in (lo, hi) else 1))
     if not math.isfinite(neg(best)):
-        return OptimumResult("failed", f"the optimum search found no admissible steady "
-                             f"state near {best:.3f} K", theta_bounds=(lo, hi),
-                             branch_end=end, **priced)
+        raise _NoOptimum("failed", f"the optimum search found no admissible steady "
+                         f"state near {best:.3f} K", theta_bounds=(lo, hi))
+    return best
+
+
+def _optimum(reactor, econ, end, best, low, high, fmin, fmax, priced) -> OptimumResult:
+    """The result at temperature ``best``, checked against the reactor's steady state
+    and its stability; ``low``/``high``: (constraint, K) of the interval's ends."""
+    (lo_name, lo), (hi_name, hi) = low, high
     active = None
     if best - lo <= 10 * _XATOL:
         active = lo_name
     elif hi - best <= 10 * _XATOL:
         active = hi_name
-
     Fc = min(max(float(reactor.steady_mv(best)), fmin), fmax)
     ss = _high_state(reactor, Fc)
     stable = reactor.is_stable(ss, Fc)
     if not stable or abs(ss.theta - best) > 1e-5:
-        return OptimumResult("failed", f"check failed at {best:.4f} K, {Fc:.5f} cc/s: "
-                             f"steady state {ss.theta:.4f} K, stable={stable}",
-                             theta_bounds=(lo, hi), branch_end=end, **priced)
+        raise _NoOptimum("failed", f"check failed at {best:.4f} K, {Fc:.5f} cc/s: "
+                         f"steady state {ss.theta:.4f} K, stable={stable}",
+                         theta_bounds=(lo, hi))
     EA, rev, cool, feed, degr = _parts(reactor, econ, best, Fc)
     why = ("interior optimum" if active is None
            else f"at the {active} constraint ({best:.3f} K)")

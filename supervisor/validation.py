@@ -36,7 +36,7 @@ import math
 from dataclasses import dataclass, field
 
 from controller.models import SOPDT
-from controller.switching import SwitchingResult, switching_times
+from controller.switching import SwitchingResult, SwitchStatus, switching_times
 from schemas import codec
 from schemas.codec import WireError
 
@@ -194,58 +194,73 @@ def check_setpoint(r, ctx: Context, *, preview: bool = False,
                         "non_finite")
     r = float(r)
     d = Decision(REFUSED, "", r=r, preview=preview)
+    why = _not_ready(r, ctx)
+    if why is not None:
+        d.category, d.reason = why
+        d.rest = ctx.rest if why[0] == "controller_busy" else None
+        return d
+    rest = d.rest = ctx.rest
+    direction = d.direction = "up" if r >= rest.r0 else "down"
+    notes = [f"from r0={_fmt(rest.r0)}, m0={_fmt(rest.m0)} ({rest.note})"]
+    d.model = _model_for(ctx, direction, notes)
+    res = d.plan = switching_times(d.model, rest.r0, r, ctx.mv_max, ctx.mv_min, rest.m0)
+    notes += res.warnings
+    if res.status == SwitchStatus.INFEASIBLE:
+        d.category, d.reason = "infeasible", res.reason
+        return d
+    if res.status == SwitchStatus.INVALID:
+        d.category, d.reason = "plan_invalid", f"cannot plan: {res.reason}"
+        return d
+    left = _lockout_left(ctx) if apply_lockout else None
+    if left is not None:
+        d.category = "lockout"
+        d.reason = (f"ramp lock-out: {_fmt(left)} s of {_fmt(ctx.lockout)} s "
+                    f"left after the change at t={_fmt(ctx.last_change_t)} s")
+        return d
+    d.status = PREVIEWED if preview else ACCEPTED
+    if res.status == SwitchStatus.DEGENERATE:
+        head = f"r={_fmt(r)} equals the rest PV: no transient needed"
+    else:
+        head = f"t2={_fmt(res.t2)} s, t4={_fmt(res.t4)} s, t5={_fmt(res.t5)} s"
+    d.reason = "; ".join([head, *notes])
+    return d
+
+
+def _not_ready(r: float, ctx: Context) -> tuple[str, str] | None:
+    """``(category, reason)`` when ``ctx`` cannot take the set point ``r`` whatever the
+    plan (out of range, no plant, model or rest point yet, controller busy), else None."""
     if ctx.pv_range is not None:
         lo, hi = ctx.pv_range
         if not lo <= r <= hi:
-            d.category = "out_of_range"
-            d.reason = f"r={_fmt(r)} is outside the PV range [{_fmt(lo)}, {_fmt(hi)}]"
-            return d
+            return "out_of_range", f"r={_fmt(r)} is outside the PV range [{_fmt(lo)}, {_fmt(hi)}]"
     if ctx.mv_min is None or ctx.mv_max is None:
-        d.category, d.reason = "no_plant", "MV limits unknown: no plant description yet"
-        return d
+        return "no_plant", "MV limits unknown: no plant description yet"
     if not ctx.models:
-        d.category = "no_model"
-        d.reason = "no model known yet (waiting for the controller's model_update)"
-        return d
-    rest = d.rest = ctx.rest
-    if rest is None:
-        d.category = "no_state"
-        d.reason = "no rest point yet (no controller status with PV and MV)"
-        return d
+        return "no_model", "no model known yet (waiting for the controller's model_update)"
+    if ctx.rest is None:
+        return "no_state", "no rest point yet (no controller status with PV and MV)"
     if ctx.busy is not None:
-        d.category, d.reason = "controller_busy", ctx.busy
-        return d
-    direction = d.direction = "up" if r >= rest.r0 else "down"
-    other = "down" if direction == "up" else "up"
+        return "controller_busy", ctx.busy
+    return None
+
+
+def _model_for(ctx: Context, direction: str, notes: list[str]) -> SOPDT:
+    """The model of ``direction``, else the other one (saying so in ``notes``): the
+    controller plans with what it has too."""
     model = ctx.models.get(direction)
-    notes = [f"from r0={_fmt(rest.r0)}, m0={_fmt(rest.m0)} ({rest.note})"]
     if model is None:
-        # The controller plans with what it has too; say which model was used.
+        other = "down" if direction == "up" else "up"
         model = ctx.models[other]
         notes.append(f"no {direction} model known: planned with the {other} model")
-    d.model = model
-    res = d.plan = switching_times(model, rest.r0, r, ctx.mv_max, ctx.mv_min, rest.m0)
-    notes += res.warnings
-    if res.status == "infeasible":
-        d.category, d.reason = "infeasible", res.reason
-        return d
-    if res.status == "invalid":
-        d.category, d.reason = "plan_invalid", f"cannot plan: {res.reason}"
-        return d
-    if apply_lockout and ctx.lockout > 0 and ctx.last_change_t is not None:
-        since = (ctx.t if ctx.t is not None else ctx.last_change_t) - ctx.last_change_t
-        if since < ctx.lockout:
-            d.category = "lockout"
-            d.reason = (f"ramp lock-out: {_fmt(ctx.lockout - since)} s of {_fmt(ctx.lockout)} s "
-                        f"left after the change at t={_fmt(ctx.last_change_t)} s")
-            return d
-    d.status = PREVIEWED if preview else ACCEPTED
-    if res.status == "degenerate":
-        d.reason = "; ".join([f"r={_fmt(r)} equals the rest PV: no transient needed", *notes])
-    else:
-        d.reason = "; ".join([f"t2={_fmt(res.t2)} s, t4={_fmt(res.t4)} s, "
-                              f"t5={_fmt(res.t5)} s", *notes])
-    return d
+    return model
+
+
+def _lockout_left(ctx: Context) -> float | None:
+    """Seconds of the ramp lock-out still to run after the last change, or None."""
+    if ctx.lockout <= 0 or ctx.last_change_t is None:
+        return None
+    since = (ctx.t if ctx.t is not None else ctx.last_change_t) - ctx.last_change_t
+    return ctx.lockout - since if since < ctx.lockout else None
 
 
 def validate_request(payload, ctx: Context) -> Decision:
