@@ -23,12 +23,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import numpy as np
-
-from schemas.mcaplog import is_complete, read_record
-
-from .metrics import summary
-from .transient_log import parse_name
+# numpy, mcap (through schemas.mcaplog) and the metrics load on first read, so that
+# `ddc log --help` and listing commands start without them.
 
 __all__ = ["read_summary", "file_time", "file_state", "STALE_S", "MODEL_KEYS"]
 
@@ -40,6 +36,7 @@ MODEL_KEYS = ("Kp", "T", "b", "d", "a")
 
 def file_time(path: Path) -> str:
     """``YYYY-mm-dd HH:MM:SS`` from the file name, else its modification time."""
+    from .transient_log import parse_name
     name = parse_name(path.name)
     if name:
         ts = name[1]
@@ -50,6 +47,7 @@ def file_time(path: Path) -> str:
 def file_state(path: Path) -> str:
     """``complete``, ``writing`` (no footer yet) or ``crashed`` (no footer, and
     unchanged for :data:`STALE_S`)."""
+    from schemas.mcaplog import is_complete
     if is_complete(path):
         return "complete"
     return "writing" if time.time() - path.stat().st_mtime < STALE_S else "crashed"
@@ -58,6 +56,10 @@ def file_state(path: Path) -> str:
 def read_summary(path) -> tuple[dict, dict]:
     """``(info, record)`` of one transient file: ``info`` its summary (plain data, JSON
     ready; times in plant s), ``record`` :func:`schemas.mcaplog.read_record`."""
+    from schemas.mcaplog import is_complete, read_record
+
+    from .transient_log import parse_name
+
     path = Path(path)
     rec = read_record(path)
     msgs = rec["messages"]
@@ -133,8 +135,10 @@ def _change(started: dict, plan: dict, rec: dict, setpoints: list, step: bool):
 def _figures(rec: dict, r0, r, t_start: float) -> dict | None:
     """:func:`controller.metrics.summary` of the change, when there is one and at least
     two samples from ``t_start``."""
+    from .metrics import summary
+
     t = rec["t"]
-    if int(np.count_nonzero(t >= t_start)) < 2 or r0 is None or r is None or r == r0:
+    if int((t >= t_start).sum()) < 2 or r0 is None or r is None or r == r0:
         return None
     return summary(t, rec["pv"], r0, r, t_change=t_start)
 

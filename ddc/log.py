@@ -19,15 +19,19 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from controller.transient_file import MODEL_KEYS, STALE_S, file_time, read_summary
-from schemas.mcaplog import Tail, is_complete, is_mcap, read_metadata, recover
 
 from .common import CliError, Parser, fmt, positive, print_json
 
 
 # -- finding and reading files ------------------------------------------------------------
+
+def _mcap():
+    """:mod:`schemas.mcaplog`, loaded on first use: listing the commands or asking for
+    help needs neither mcap nor zstandard."""
+    from schemas import mcaplog
+    return mcaplog
+
 
 def runs_dir(args) -> Path:
     """``--runs``, else ``$DDC_STATE/runs``, else ``runs``."""
@@ -45,7 +49,7 @@ def check_file(path) -> Path:
     if not p.is_file():
         raise CliError(f"{p}: not a file", code=1)
     try:
-        ok = is_mcap(p)
+        ok = _mcap().is_mcap(p)
     except OSError as e:
         raise CliError(f"cannot read {p}: {e.strerror}", code=1) from None
     if not ok:
@@ -160,7 +164,7 @@ def _list_row(f: Path, runs: Path) -> dict:
     """One row of ``ddc log list`` (file relative to ``runs``)."""
     rel = str(f.relative_to(runs))
     try:
-        if not is_mcap(f):
+        if not _mcap().is_mcap(f):
             raise ValueError
         info, _ = read_summary(f)
     except (OSError, ValueError):
@@ -264,6 +268,8 @@ def run_plot(args) -> int:
         raise CliError(f"{path}: fewer than two PV samples with their MV to plot", code=1)
     out = args.output or str(path.with_suffix(".png"))
     t = rec["t"] - info["t_start"]
+    import numpy as np
+
     sp = np.where(t >= 0, info["r"] if info["r"] is not None else np.nan,
                   info["r0"] if info["r0"] is not None else np.nan)
     plan = info["plan"] or {}
@@ -272,7 +278,7 @@ def run_plot(args) -> int:
              f"{_model_text(info['model'])}; 2 % settling {_secs(m.get('settling_2'))}"
              + ("" if info["complete"] else " (incomplete file)"))
     # The controller's metadata names the units (empty for the dimensionless plants).
-    meta = read_metadata(path).get("transient", {})
+    meta = _mcap().read_metadata(path).get("transient", {})
     units = {k: f", {meta[k]}" if meta.get(k) else "" for k in ("pv_units", "mv_units")}
     transient_figure(t, rec["mv"], rec["pv"], sp, out, title=title,
                      marks={k: plan.get(k) for k in ("t2", "t4", "t5")},
@@ -312,7 +318,7 @@ def follow_line(m) -> str | None:
 def run_follow(args) -> int:
     path = _follow_target(args)
     print(f"following {path} (Ctrl-C to stop)", file=sys.stderr, flush=True)
-    tail = Tail(path)
+    tail = _mcap().Tail(path)
     shown = {"samples": 0, "events": 0}
     last_growth = time.monotonic()
     try:
@@ -348,7 +354,7 @@ def _follow_target(args) -> Path:
     return files[-1]
 
 
-def _poll(tail: Tail) -> list:
+def _poll(tail) -> list:
     try:
         return tail.poll()
     except ValueError as e:
@@ -374,9 +380,9 @@ def run_recover(args) -> int:
         raise CliError("the output must differ from FILE", code=1)
     if out.exists() and not args.force:
         raise CliError(f"{out} exists (use --force to overwrite it)", code=1)
-    state = "complete" if is_complete(src) else "incomplete: no footer"
+    state = "complete" if _mcap().is_complete(src) else "incomplete: no footer"
     try:
-        n = recover(src, out)
+        n = _mcap().recover(src, out)
     except OSError as e:
         raise CliError(f"cannot write {out}: {e.strerror}", code=1) from None
     print(f"recovered {n} messages from {src} ({state}) -> {out}")

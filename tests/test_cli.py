@@ -208,11 +208,11 @@ def test_every_command_is_listed_with_its_own_help_line():
     assert own == {name: text for name, (_, text) in COMMANDS.items()}
 
 
-_HEAVY = ("numpy", "scipy", "zenoh", "mcap", "matplotlib", "plant_sim.linear", "controller")
+_HEAVY = ("numpy", "scipy", "zenoh", "mcap", "zstandard", "matplotlib", "plant_sim.linear")
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["status"], ["setpoint", "--help"],
-                                  ["up", "--help"], ["down"]])
+                                  ["log", "--help"], ["up", "--help"], ["down"]])
 def test_a_command_loads_only_what_it_needs(argv, tmp_path):
     """Sub-commands are imported when chosen, plants are named without importing them:
     listing or refusing imports none of the heavy modules (what makes start-up slow)."""
