@@ -38,13 +38,14 @@ from runtime.startup import operating_limits
 from schemas import codec, keys
 from schemas.codec import WireError
 
+from .ledger import Ledger
 from .requestlog import RequestLog, record
-from .validation import (ACCEPTED, INVALID, REFUSED, Context, Decision, check_setpoint,
-                         controller_busy, reply_message, rest_from_status, validate_request)
+from .validation import (ACCEPTED, INVALID, REFUSED, Context, Decision, advance,
+                         check_setpoint, observe_model, observe_status, reply_message,
+                         validate_request)
 
 __all__ = ["SupervisorConfig", "SupervisorService", "run_supervisors", "ConfigError"]
 
-_MAX_SEQ = 2**53 - 1
 _REJECT_LOG_PERIOD = 5.0     # wall s between log lines about one kind of bad wire input
 _STATUS_GAP = 0.1            # wall s: fewest between two statuses sent early (a flood of
                              # bad input must not become a flood of statuses)
@@ -154,14 +155,9 @@ class SupervisorService:
             self.ctx.models = {"up": cfg.model, "down": cfg.model}
         self.desc: dict | None = None
         self.sources: list[tuple[str, object]] = []
-        # Set-point numbers start from the wall clock in ms: the controller ignores a seq
-        # not above the last it applied, so a restarted supervisor must not count from 0.
-        self._seq = time.time_ns() // 1_000_000
-        self.counters = dict.fromkeys(("requests", "accepted", "previewed", "refused",
-                                       "invalid", "published", "auto_refused"), 0)
+        # Set-point numbers start from the wall clock in ms (see Ledger).
+        self.ledger = Ledger(loop, time.time_ns() // 1_000_000)
         self.rejections = Rejections(_INPUTS, codec.CATEGORIES, _REJECT_LOG_PERIOD)
-        self._last_setpoint: dict | None = None
-        self._last_decision: dict | None = None
         self._waiting_said = False
         self._closed = False
         self._start_wall = time.monotonic()
@@ -232,32 +228,14 @@ class SupervisorService:
             self._reject(kind, e)
             return None
 
-    def _advance(self, t) -> None:
-        """Plant time moves forward only (a late or repeated message cannot rewind it)."""
-        if t is not None and (self.ctx.t is None or t > self.ctx.t):
-            self.ctx.t = float(t)
-
-    def _set_model(self, direction: str, model: SOPDT, why: str) -> None:
-        dirs = ("up", "down") if direction == "both" else (direction,)
-        changed = [d for d in dirs if self.ctx.models.get(d) != model]
-        for d in dirs:
-            self.ctx.models[d] = model
-        if changed:
-            self._say(f"model {'/'.join(changed)} from {why}: {model}")
-
     def _on_status(self, sample) -> None:
         msg = self._decoded("controller_status", sample)
         if msg is None:
             return
         with self._lock:
-            self._advance(msg["t"])
-            self.ctx.rest = rest_from_status(msg)
-            busy = controller_busy(msg)
-            if busy != self.ctx.busy:
-                self._say(f"controller {'busy: ' + busy if busy else 'ready for set points'}")
-            self.ctx.busy = busy
-            for d, m in (msg.get("models") or {}).items():
-                self._set_model(d, SOPDT.from_dict(m), "controller status")
+            lines = observe_status(self.ctx, msg)
+        for line in lines:
+            self._say(line)
         self._wake.set()
 
     def _on_model(self, sample) -> None:
@@ -265,9 +243,11 @@ class SupervisorService:
         if msg is None:
             return
         with self._lock:
-            self._advance(msg["t"])
-            self._set_model(msg["direction"], SOPDT.from_dict(msg["model"]),
-                            f"model_update seq {msg['seq']} ({msg['source']})")
+            advance(self.ctx, msg["t"])
+            line = observe_model(self.ctx, msg["direction"], SOPDT.from_dict(msg["model"]),
+                                 f"model_update seq {msg['seq']} ({msg['source']})")
+        if line:
+            self._say(line)
         self._wake.set()
 
     def _on_pv(self, sample) -> None:
@@ -275,50 +255,29 @@ class SupervisorService:
         if msg is None:
             return
         with self._lock:
-            self._advance(msg["t"])
+            advance(self.ctx, msg["t"])
         self._wake.set()
 
     # -- decisions (under the lock) ----------------------------------------------------------
 
     def _publish(self, d: Decision, origin: str) -> int | None:
         """Publish accepted decision ``d``; its seq, or None (``d`` turned refused)."""
-        seq = self._seq
-        msg = {"loop": self.loop, "seq": seq, "r": d.r,
-               "source": (d.source or origin)[:128]}
-        if self.ctx.t is not None:
-            msg["t"] = self.ctx.t
-        if d.request_id is not None:
-            msg["request_id"] = d.request_id
+        msg = self.ledger.setpoint(d, origin, self.ctx.t)
         try:
             self._pub.put(codec.encode("setpoint", msg))
         except Exception as e:
             d.status, d.category = REFUSED, "publish_failed"
             d.reason = f"could not publish the set point: {type(e).__name__}: {e}"
             return None
-        self._seq = min(seq + 1, _MAX_SEQ)
-        self.counters["published"] += 1
         self.ctx.last_change_t = self.ctx.t
-        self._last_setpoint = {"seq": seq, "r": msg["r"], "source": msg["source"],
-                               "t": self.ctx.t}
-        return seq
+        return self.ledger.published(msg, self.ctx.t)
 
     def _account(self, d: Decision, origin: str, seq: int | None) -> None:
         """Count, log to stderr and to the request log."""
-        if origin == "operator":
-            self.counters["requests"] += 1
-            self.counters[d.status] += 1
-        elif not d.ok:
-            self.counters["auto_refused"] += 1
-        self._last_decision = {"origin": origin, "status": d.status, "category": d.category,
-                               "r": d.r, "reason": str(d.reason)[:1000]}
+        line = self.ledger.decided(d, origin, seq)
         self._pacer.soon()
         self._wake.set()                         # the status says so at once
-        who = origin + (f" {d.source!r}" if d.source and d.source != origin else "")
-        rid = f" id={d.request_id}" if d.request_id else ""
-        r = "?" if d.r is None else f"{d.r:g}"
-        what = d.status + (f" ({d.category})" if d.category else "")
-        what += f" seq={seq}" if seq is not None else ""
-        self._say(f"request from {who}{rid}: r={r}: {what}: {d.reason}")
+        self._say(line)
         try:
             self.log.write(record(d, self.loop, origin, t=self.ctx.t, seq=seq))
         except (OSError, ValueError) as e:       # a full disk must not stop the service
@@ -402,8 +361,9 @@ class SupervisorService:
                 "condition": self._condition(),
                 "busy": None if ctx.busy is None else str(ctx.busy)[:200],
                 "sources": [o for o, _ in self.sources], "lockout_until": until,
-                "last_setpoint": self._last_setpoint, "last_decision": self._last_decision,
-                "counters": dict(self.counters),
+                "last_setpoint": self.ledger.last_setpoint,
+                "last_decision": self.ledger.last_decision,
+                "counters": dict(self.ledger.counters),
                 "rejected": self.rejections.snapshot(),
                 "last_reject": self.rejections.last}
 
@@ -455,12 +415,8 @@ class SupervisorService:
         self.publish_status()                    # under the lock: after any decision
         undeclare(self._pub_status, self._token, self._pub)
         self._pub_status = None
-        c = self.counters
         bad = {k: n for k, v in self.rejections.by_kind.items() if (n := sum(v.values()))}
-        self._say(f"stopped: {c['requests']} requests ({c['accepted']} accepted, "
-             f"{c['previewed']} previewed, {c['refused']} refused, {c['invalid']} invalid), "
-             f"{c['published']} set points published, {c['auto_refused']} schedule/optimizer "
-             f"set points refused, bad wire input {bad or 'none'}")
+        self._say(f"stopped: {self.ledger.summary(bad)}")
         self.log.close()
 
 

@@ -153,6 +153,39 @@ def controller_busy(msg: dict) -> str | None:
     return None
 
 
+def advance(ctx: Context, t) -> None:
+    """Plant time moves forward only (a late or repeated message cannot rewind it)."""
+    if t is not None and (ctx.t is None or t > ctx.t):
+        ctx.t = float(t)
+
+
+def observe_model(ctx: Context, direction: str, model: SOPDT, why: str) -> str | None:
+    """Mirror the controller's ``model`` for ``direction`` (``up``, ``down`` or
+    ``both``); the log line when it changed anything (``why``: where it came from)."""
+    dirs = ("up", "down") if direction == "both" else (direction,)
+    changed = [d for d in dirs if ctx.models.get(d) != model]
+    for d in dirs:
+        ctx.models[d] = model
+    return f"model {'/'.join(changed)} from {why}: {model}" if changed else None
+
+
+def observe_status(ctx: Context, msg: dict) -> list[str]:
+    """Take what a decoded ``controller_status`` says into ``ctx`` (plant time, rest
+    point, busy, models); the log lines of what changed."""
+    advance(ctx, msg["t"])
+    ctx.rest = rest_from_status(msg)
+    lines = []
+    busy = controller_busy(msg)
+    if busy != ctx.busy:
+        lines.append(f"controller {'busy: ' + busy if busy else 'ready for set points'}")
+    ctx.busy = busy
+    for d, m in (msg.get("models") or {}).items():
+        line = observe_model(ctx, d, SOPDT.from_dict(m), "controller status")
+        if line:
+            lines.append(line)
+    return lines
+
+
 def decode_request(payload, loop: str) -> tuple[dict | None, Decision | None]:
     """Decode a query payload: ``(request, None)`` or ``(None, invalid decision)``."""
     if payload is None or len(payload) == 0:
