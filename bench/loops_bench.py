@@ -131,9 +131,6 @@ def _worst(values) -> float:
 
 def measure(n: int, seconds: float, processes: str = "shared", settle: float = 3.0) -> dict:
     """One site of ``n`` loops: the figures of the module docstring."""
-    from runtime.session import Settings, open_session
-    from ddc.setpoint import request
-
     tmp = Path(tempfile.mkdtemp(prefix=f"ddc-bench-{n}-"))
     cfg, state = tmp / "site.toml", tmp / "state"
     cfg.write_text(site_text(n, processes))
@@ -144,35 +141,51 @@ def measure(n: int, seconds: float, processes: str = "shared", settle: float = 3
     up_s = time.monotonic() - t0
     try:
         info = json.loads((state / "site.json").read_text())
-        loops = info["loops"]
         pids = {f.stem: int(f.read_text()) for f in (state / "pids").glob("*.pid")}
-        session = open_session(Settings("client", connect=[info["endpoint"]]))
-        watch = _Watch(session, loops)
-        try:
-            time.sleep(settle)
-            first = watch.snapshot()
-            cpu0 = {k: _cpu(p) for k, p in pids.items()}
-            w0 = time.monotonic()
-            # One change per loop, spread over the first fifth of the window.
-            refused = 0
-            for i, lp in enumerate(loops):
-                r = 71.5 if i % 2 == 0 else 0.62
-                if request(session, lp, r, timeout=5.0)["status"] != "accepted":
-                    refused += 1
-                time.sleep(max(0.0, w0 + (i + 1) * seconds / 5 / n - time.monotonic()))
-            time.sleep(max(0.0, w0 + seconds - time.monotonic()))
-            window = time.monotonic() - w0
-            cpu1 = {k: _cpu(p) for k, p in pids.items()}
-            rss = sum(_pss(p) for p in pids.values())
-            time.sleep(1.1)                       # a status sent after the window
-            last = watch.snapshot()
-        finally:
-            watch.close()
-            session.close()
+        w = _window(info, pids, seconds, settle)
     finally:
         _ddc("down", "--state", str(state))
         shutil.rmtree(tmp, ignore_errors=True)
-    cpu = sum(cpu1[k] - cpu0[k] for k in pids)
+    return {"loops": n, "processes": processes, "n_processes": len(pids), "up_s": up_s,
+            **_figures(n, info["loops"], pids, w)}
+
+
+def _window(info: dict, pids: dict, seconds: float, settle: float) -> dict:
+    """Watch the running site for ``seconds`` after ``settle``, one set-point change per
+    loop spread over the first fifth: the plant statuses at both ends, CPU and memory."""
+    from ddc.setpoint import request
+    from runtime.session import Settings, open_session
+
+    loops = info["loops"]
+    session = open_session(Settings("client", connect=[info["endpoint"]]))
+    watch = _Watch(session, loops)
+    try:
+        time.sleep(settle)
+        first = watch.snapshot()
+        cpu0 = {k: _cpu(p) for k, p in pids.items()}
+        w0 = time.monotonic()
+        refused = 0
+        for i, lp in enumerate(loops):
+            r = 71.5 if i % 2 == 0 else 0.62
+            if request(session, lp, r, timeout=5.0)["status"] != "accepted":
+                refused += 1
+            time.sleep(max(0.0, w0 + (i + 1) * seconds / 5 / len(loops) - time.monotonic()))
+        time.sleep(max(0.0, w0 + seconds - time.monotonic()))
+        window = time.monotonic() - w0
+        cpu1 = {k: _cpu(p) for k, p in pids.items()}
+        rss = sum(_pss(p) for p in pids.values())
+        time.sleep(1.1)                       # a status sent after the window
+        last = watch.snapshot()
+    finally:
+        watch.close()
+        session.close()
+    return {"first": first, "last": last, "window": window, "refused": refused,
+            "cpu": {k: cpu1[k] - cpu0[k] for k in pids}, "rss": rss}
+
+
+def _figures(n: int, loops: list, pids: dict, w: dict) -> dict:
+    """The site's figures from the window ``w`` (:func:`_window`)."""
+    first, last, window = w["first"], w["last"], w["window"]
     missing = [lp for lp in loops if lp not in last or lp not in first]
     if missing:
         raise RuntimeError(f"{n} loops: no plant status from {missing[:5]}")
@@ -182,20 +195,19 @@ def measure(n: int, seconds: float, processes: str = "shared", settle: float = 3
                    for lp in loops)
     lat = [_p99(first[lp], last[lp], "lateness_hist") for lp in loops]
     mvl = [_p99(first[lp], last[lp], "mv_latency_hist") for lp in loops]
-    steps = delta("samples")
+    cpu = sum(w["cpu"].values())
     # Steps due between the two status snapshots of each loop (their own wall clocks).
     due = sum((last[lp]["wall_time"] - first[lp]["wall_time"]) / PERIOD for lp in loops)
-    startup_late_ms = 1e3 * max(last[lp].get("max_lateness", 0.0) for lp in loops)
-    return {"loops": n, "processes": processes, "n_processes": len(pids),
-            "max_lateness_since_start_ms": startup_late_ms,
-            "window_s": window, "up_s": up_s, "cpu_s": cpu,
+    return {"max_lateness_since_start_ms":
+            1e3 * max(last[lp].get("max_lateness", 0.0) for lp in loops),
+            "window_s": window, "cpu_s": cpu,
             "cpu_per_loop_pct": 100 * cpu / window / n,
             "site_cpu_pct_of_machine": 100 * cpu / window / (os.cpu_count() or 1),
-            "by_process": {k: round(100 * (cpu1[k] - cpu0[k]) / window, 1) for k in pids},
+            "by_process": {k: round(100 * c / window, 1) for k, c in w["cpu"].items()},
             "lateness_p99_ms": 1e3 * _worst(lat), "mv_latency_p99_ms": 1e3 * _worst(mvl),
             "missed_deadlines": delta("missed_deadlines"), "mv_late": delta("mv_late"),
-            "steps": steps, "steps_expected": round(due),
-            "rss_mb": rss, "refused": refused}
+            "steps": delta("samples"), "steps_expected": round(due),
+            "rss_mb": w["rss"], "refused": w["refused"]}
 
 
 def run(sizes=(1, 10, 50), seconds: float = 15.0, per_loop: int = 10) -> list[dict]:
