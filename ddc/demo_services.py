@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import queue
 import shutil
@@ -87,17 +88,9 @@ def _first_refitted(folder: Path, timeout: float):
 
 def run(args) -> int:
     t_start = time.monotonic()
-    if args.plant not in plant_names():
-        raise CliError(f"unknown plant {args.plant!r}; choose from {', '.join(plant_names())}")
-    plant = make_plant(args.plant)
+    plant, changes, optimizer = _scenario(args)
     true = true_model(plant)
     dt = args.dt or plant.scenario.dt
-    optimizer = args.plant == "reactor" and not args.changes
-    changes = args.changes or ([] if optimizer else default_changes(plant))
-    for r in changes:                      # refuse before starting anything
-        if plant.steady_mv(r) is None:
-            raise CliError(f"set point {r:g} {plant.pv_units} cannot be held at rest with "
-                           f"{plant.mv_min:g}..{plant.mv_max:g} {plant.mv_units}", code=1)
     runs = Path(args.runs or f"runs/demo-{args.plant}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     tmp_state = args.state is None
     state = args.state or tempfile.mkdtemp(prefix="ddc-demo-")
@@ -105,63 +98,14 @@ def run(args) -> int:
     what = ("set points chosen by the economic optimizer as coolant prices change hourly"
             if optimizer else f"set points {', '.join(f'{c:g}' for c in changes)} {plant.pv_units}")
     print(f"timeopt-ddc demo: {plant.name} over Zenoh (lockstep, loopback), dt {dt:g} s, {what}")
-    up_args = argparse.Namespace(
-        state=state, config=None, users=None, acl_per_loop=False, plant=args.plant, loop=loop, lockstep=True, speed=None, dt=args.dt,
-        model=args.model, identify=args.model is None, per_direction=optimizer,
-        noise=args.noise, runs=str(runs), port=None, timeout=60.0,
-        supervisor_args=(f"--optimizer reactor --price-schedule {REACTOR_PRICES}"
-                         if optimizer else ""))
-    failures: list[str] = []
+
+    def row(i, path: Path, fit: dict) -> list[str]:
+        return _row(i, path, args.plant, dt, true, fit, plant)
+
     try:
-        up.run(up_args)
-        info = {"endpoint": __import__("json").loads((Path(state) / "site.json").read_text())["endpoint"]}
-        session = connect(info)
-        q, subs = _listen(session, loop)
-        seen: set = set()
-        try:
-            if args.model is None:
-                # Lockstep is fast: the step test and the controller's return to the
-                # operating point may be over before this client subscribed, so take
-                # them from the files the controller wrote.
-                path, fit = _first_refitted(runs / loop, 120.0)
-                steps = sorted((runs / loop).glob(f"{loop}-*-steptest-*.mcap"))
-                ident = _fit_in(steps[0]) if steps else None
-                if ident:
-                    print(f"step test: initial model {SOPDT.from_dict(ident)}")
-                if true is not None:
-                    print(f"true plant:            {true}")
-                print()
-                print(header())
-                failures += _row(0, path, args.plant, dt, true, fit, plant)
-                seen.add(str(path))
-            else:
-                print()
-                print(header())
-            for i in range(1, REACTOR_CHANGES + 1) if optimizer else ():
-                _, fit = _wait(q, lambda k, m: k == "fit_result" and m.get("file")
-                               and m.get("source") != "identify"
-                               and str(Path(m["file"])) not in seen, 4 * TRANSIENT_TIMEOUT,
-                               f"the optimizer's set-point change {i}")
-                seen.add(str(Path(fit["file"])))
-                failures += _row(i, Path(fit["file"]), args.plant, dt, true, fit, plant)
-            for i, r in enumerate(changes, 1):
-                while not q.empty():          # only what this change causes counts
-                    q.get_nowait()
-                rep = request(session, loop, r, source="ddc demo")
-                if rep["status"] != "accepted":
-                    failures.append(f"set point {r:g} {rep['status']}: {rep['reason']}")
-                    print(f"{i:>2} set point {r:g}: {rep['status']}: {rep['reason']}")
-                    continue
-                tol = 1e-9 * max(1.0, abs(r))
-                _, fit = _wait(q, lambda k, m: k == "fit_result" and m.get("file")
-                               and abs((m.get("r") if m.get("r") is not None
-                                        else math.inf) - r) <= tol,
-                               TRANSIENT_TIMEOUT, f"the refit of transient {i}")
-                failures += _row(i, Path(fit["file"]), args.plant, dt, true, fit, plant)
-        finally:
-            for s in subs:
-                s.undeclare()
-            session.close()
+        up.run(_up_args(args, state, loop, runs, optimizer))
+        failures = _transients(args.model, Path(state), loop, runs / loop, optimizer, changes,
+                               true, row)
     finally:
         down.run(argparse.Namespace(state=state, timeout=10.0))
         if tmp_state:
@@ -171,6 +115,105 @@ def run(args) -> int:
     print(f"done in {time.monotonic() - t_start:.1f} s" +
           (f"; FAILED: {'; '.join(failures)}" if failures else ""))
     return 1 if failures else 0
+
+
+def _scenario(args):
+    """``(plant, operator set-point changes, optimizer on)``; CliError before anything
+    starts for an unknown plant or a set point the plant cannot hold at rest."""
+    if args.plant not in plant_names():
+        raise CliError(f"unknown plant {args.plant!r}; choose from {', '.join(plant_names())}")
+    plant = make_plant(args.plant)
+    optimizer = args.plant == "reactor" and not args.changes
+    changes = args.changes or ([] if optimizer else default_changes(plant))
+    for r in changes:
+        if plant.steady_mv(r) is None:
+            raise CliError(f"set point {r:g} {plant.pv_units} cannot be held at rest with "
+                           f"{plant.mv_min:g}..{plant.mv_max:g} {plant.mv_units}", code=1)
+    return plant, changes, optimizer
+
+
+def _up_args(args, state: str, loop: str, runs: Path, optimizer: bool) -> argparse.Namespace:
+    """``ddc up`` of the demo's one lockstep loop (a step test first without --model)."""
+    return argparse.Namespace(
+        state=state, config=None, users=None, acl_per_loop=False, plant=args.plant, loop=loop, lockstep=True, speed=None, dt=args.dt,
+        model=args.model, identify=args.model is None, per_direction=optimizer,
+        noise=args.noise, runs=str(runs), port=None, timeout=60.0,
+        supervisor_args=(f"--optimizer reactor --price-schedule {REACTOR_PRICES}"
+                         if optimizer else ""))
+
+
+def _transients(model, state: Path, loop: str, folder: Path, optimizer: bool,
+                changes: list[float], true, row) -> list[str]:
+    """Print the table of the demo's transients (the return after the step test, the
+    optimizer's set-point changes, then the operator's); the failures."""
+    info = {"endpoint": json.loads((state / "site.json").read_text())["endpoint"]}
+    session = connect(info)
+    q, subs = _listen(session, loop)
+    try:
+        failures, seen = _table_start(model, folder, loop, true, row)
+        if optimizer:
+            failures += _optimizer_changes(q, seen, row)
+        failures += _operator_changes(session, q, loop, changes, row)
+    finally:
+        for s in subs:
+            s.undeclare()
+        session.close()
+    return failures
+
+
+def _table_start(model, folder: Path, loop: str, true, row) -> tuple[list[str], set[str]]:
+    """Print the identified and true models and the table header; with a step test also
+    the row of the return after it.  ``(failures, transient files shown)``."""
+    if model is not None:
+        print()
+        print(header())
+        return [], set()
+    # Lockstep is fast: the step test and the controller's return to the operating point
+    # may be over before this client subscribed, so take them from the files the
+    # controller wrote.
+    path, fit = _first_refitted(folder, 120.0)
+    steps = sorted(folder.glob(f"{loop}-*-steptest-*.mcap"))
+    ident = _fit_in(steps[0]) if steps else None
+    if ident:
+        print(f"step test: initial model {SOPDT.from_dict(ident)}")
+    if true is not None:
+        print(f"true plant:            {true}")
+    print()
+    print(header())
+    return row(0, path, fit), {str(path)}
+
+
+def _optimizer_changes(q, seen: set[str], row) -> list[str]:
+    """The rows of the economic optimizer's set-point changes (``seen`` grows)."""
+    failures = []
+    for i in range(1, REACTOR_CHANGES + 1):
+        _, fit = _wait(q, lambda k, m: k == "fit_result" and m.get("file")
+                       and m.get("source") != "identify"
+                       and str(Path(m["file"])) not in seen, 4 * TRANSIENT_TIMEOUT,
+                       f"the optimizer's set-point change {i}")
+        seen.add(str(Path(fit["file"])))
+        failures += row(i, Path(fit["file"]), fit)
+    return failures
+
+
+def _operator_changes(session, q, loop: str, changes: list[float], row) -> list[str]:
+    """Request each set point of ``changes`` in turn and print the row of its transient."""
+    failures = []
+    for i, r in enumerate(changes, 1):
+        while not q.empty():          # only what this change causes counts
+            q.get_nowait()
+        rep = request(session, loop, r, source="ddc demo")
+        if rep["status"] != "accepted":
+            failures.append(f"set point {r:g} {rep['status']}: {rep['reason']}")
+            print(f"{i:>2} set point {r:g}: {rep['status']}: {rep['reason']}")
+            continue
+        tol = 1e-9 * max(1.0, abs(r))
+        _, fit = _wait(q, lambda k, m: k == "fit_result" and m.get("file")
+                       and abs((m.get("r") if m.get("r") is not None
+                                else math.inf) - r) <= tol,
+                       TRANSIENT_TIMEOUT, f"the refit of transient {i}")
+        failures += row(i, Path(fit["file"]), fit)
+    return failures
 
 
 def _row(i, path: Path, plant_name: str, dt: float, true, fit: dict, plant) -> list[str]:

@@ -11,6 +11,7 @@ so two sites (or two test runs) with different state directories never touch eac
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -112,21 +113,26 @@ class Site:
         running = self.running()
         order = sorted(running, key=lambda s: (s == "router", s))
         for group in ([s for s in order if s != "router"], [s for s in order if s == "router"]):
-            for s in group:
-                try:
-                    os.kill(running[s], signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-            end = time.monotonic() + timeout
-            while time.monotonic() < end and any(_alive(running[s]) for s in group):
-                time.sleep(0.05)
-            for s in group:
-                if _alive(running[s]):
-                    try:
-                        os.killpg(running[s], signal.SIGKILL)
-                    except ProcessLookupError:
-                        pass
-                    notes.append(f"{s} did not stop in {timeout:g} s: killed")
+            notes += _stop({s: running[s] for s in group}, timeout)
         for f in self.pids.glob("*.pid") if self.pids.exists() else []:
             f.unlink(missing_ok=True)
         return notes
+
+
+def _stop(pids: dict[str, int], timeout: float) -> list[str]:
+    """SIGTERM every process of ``pids`` (``{service: pid}``), wait up to ``timeout`` s for
+    them to exit, then SIGKILL the process group of each one still alive; a note per
+    service killed."""
+    for pid in pids.values():
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGTERM)
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and any(_alive(pid) for pid in pids.values()):
+        time.sleep(0.05)
+    notes = []
+    for s, pid in pids.items():
+        if _alive(pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(pid, signal.SIGKILL)
+            notes.append(f"{s} did not stop in {timeout:g} s: killed")
+    return notes

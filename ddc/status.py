@@ -123,38 +123,54 @@ def bad_input(r: dict) -> dict[str, int | None]:
 
 
 def _one(r: dict, want: set[str], wait: float) -> None:
+    missing = want - set(r["alive"])
     print(f"loop {r['loop']} ({r['plant']}): alive {', '.join(r['alive']) or 'nothing'}"
-          + (f"; missing {', '.join(sorted(want - set(r['alive'])))}"
-             if want - set(r["alive"]) else ""))
+          + (f"; missing {', '.join(sorted(missing))}" if missing else ""))
     c, p = r.get("controller_status"), r.get("plant_status")
     if p:
         print(f"plant       t {fmt(p.get('t'), 's')}  PV {fmt(p.get('pv'))}  MV {fmt(p.get('mv'))}"
               f"  {p.get('mode', '')} {p.get('condition', '')}")
     if c:
-        model = (c.get("models") or {}).get("up") or {}
-        print(f"controller  mode {c.get('mode')}  {c.get('condition', '')}  SP {fmt(c.get('sp'))}"
-              f"  PV {fmt(c.get('pv'))}  MV {fmt(c.get('mv'))}")
-        if model:
-            print(f"model       Kp {fmt(model.get('Kp'))}  T {fmt(model.get('T'), 's')}  "
-                  f"b {fmt(model.get('b'))}  d {fmt(model.get('d'))}")
+        _print_controller(c)
     s = r.get("supervisor_status")
     if s:
-        n, last = s["counters"], s.get("last_setpoint")
-        busy = f" ({s['busy']})" if s.get("busy") else ""
-        print(f"supervisor  {s['condition']}{busy}  requests {n['requests']} ({n['accepted']} "
-              f"accepted, {n['refused']} refused, {n['invalid']} invalid)  set points "
-              f"{n['published']}" + (f", last {fmt(last['r'])} from {last['source']}"
-                                     if last else ""))
-    bad = bad_input(r)
-    if bad:
-        print("bad input   " + ", ".join(f"{who} {'?' if n is None else n}"
-                                         for who, n in bad.items()) + " rejected")
-        for who, kind in _REPORTERS:             # each service's own latest reason
-            why = (r.get(kind) or {}).get("last_reject")
-            if bad.get(who) and why:
-                print(f"            {who}: {why[:120]}")
+        print(_supervisor_line(s))
+    _print_bad_input(r)
     if not c and not p and not s:
         print(f"no status messages within {wait:g} s")
+
+
+def _print_controller(c: dict) -> None:
+    """The controller's mode, SP, PV and MV, and its model (of increases) if it has one."""
+    model = (c.get("models") or {}).get("up") or {}
+    print(f"controller  mode {c.get('mode')}  {c.get('condition', '')}  SP {fmt(c.get('sp'))}"
+          f"  PV {fmt(c.get('pv'))}  MV {fmt(c.get('mv'))}")
+    if model:
+        print(f"model       Kp {fmt(model.get('Kp'))}  T {fmt(model.get('T'), 's')}  "
+              f"b {fmt(model.get('b'))}  d {fmt(model.get('d'))}")
+
+
+def _supervisor_line(s: dict) -> str:
+    """The supervisor's condition, request counters and last set point."""
+    n, last = s["counters"], s.get("last_setpoint")
+    busy = f" ({s['busy']})" if s.get("busy") else ""
+    return (f"supervisor  {s['condition']}{busy}  requests {n['requests']} ({n['accepted']} "
+            f"accepted, {n['refused']} refused, {n['invalid']} invalid)  set points "
+            f"{n['published']}" + (f", last {fmt(last['r'])} from {last['source']}"
+                                   if last else ""))
+
+
+def _print_bad_input(r: dict) -> None:
+    """Rejected wire input by service, then each service's own latest reason."""
+    bad = bad_input(r)
+    if not bad:
+        return
+    print("bad input   " + ", ".join(f"{who} {'?' if n is None else n}"
+                                     for who, n in bad.items()) + " rejected")
+    for who, kind in _REPORTERS:
+        why = (r.get(kind) or {}).get("last_reject")
+        if bad.get(who) and why:
+            print(f"            {who}: {why[:120]}")
 
 
 def _table(rows: list[dict], want: set[str], wait: float) -> None:
@@ -162,19 +178,32 @@ def _table(rows: list[dict], want: set[str], wait: float) -> None:
     print(f"{'loop':<14} {'plant':<13} {'alive':<6} {'cond':<8} {'mode':<11} "
           f"{'SP':>10} {'PV':>10} {'MV':>10} {'t, s':>10} {'bad':>5}  model Kp, T")
     for r in rows:
-        alive = "".join(s[0].upper() if s in r["alive"] else "-" for s in order)
-        c, p = r.get("controller_status") or {}, r.get("plant_status") or {}
-        m = (c.get("models") or {}).get("up") or {}
-        cond = c.get("condition") or ("?" if not p else p.get("condition", "?"))
-        model = f"{fmt(m.get('Kp'))}, {fmt(m.get('T'))}" if m else "-"
-        bad = bad_input(r)
-        bad = ("?" if None in bad.values() else str(sum(bad.values()))) if bad else "-"
-        print(f"{r['loop']:<14} {str(r['plant']):<13} {alive:<6} {cond:<8} "
-              f"{str(c.get('mode', '-')):<11} {fmt(c.get('sp')):>10} {fmt(c.get('pv', p.get('pv'))):>10} "
-              f"{fmt(c.get('mv', p.get('mv'))):>10} {fmt(p.get('t', c.get('t'))):>10} "
-              f"{bad:>5}  {model}")
+        print(_table_row(r, order))
     silent = [r["loop"] for r in rows if not r.get("controller_status")]
     if silent:
         print(f"no controller status within {wait:g} s from: {', '.join(silent[:10])}"
               + (" ..." if len(silent) > 10 else ""))
     print(f"alive: {' '.join(f'{s[0].upper()}={s}' for s in order)}")
+
+
+def _table_row(r: dict, order: list[str]) -> str:
+    """One loop's line of the table: the controller's figures, the plant's where the
+    controller has not reported."""
+    alive = "".join(s[0].upper() if s in r["alive"] else "-" for s in order)
+    c, p = r.get("controller_status") or {}, r.get("plant_status") or {}
+    m = (c.get("models") or {}).get("up") or {}
+    cond = c.get("condition") or ("?" if not p else p.get("condition", "?"))
+    model = f"{fmt(m.get('Kp'))}, {fmt(m.get('T'))}" if m else "-"
+    return (f"{r['loop']:<14} {str(r['plant']):<13} {alive:<6} {cond:<8} "
+            f"{str(c.get('mode', '-')):<11} {fmt(c.get('sp')):>10} {fmt(c.get('pv', p.get('pv'))):>10} "
+            f"{fmt(c.get('mv', p.get('mv'))):>10} {fmt(p.get('t', c.get('t'))):>10} "
+            f"{_bad_total(r):>5}  {model}")
+
+
+def _bad_total(r: dict) -> str:
+    """Rejected wire input of every service of a loop, "?" if a count is unknown, "-"
+    without any status."""
+    bad = bad_input(r)
+    if not bad:
+        return "-"
+    return "?" if None in bad.values() else str(sum(bad.values()))

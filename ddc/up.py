@@ -231,6 +231,33 @@ def run(args) -> int:
     loops = [lp.name for lp in site_spec.loops]
     router = ["-m", "runtime.router", "--listen", endpoint]
     auth = None
+    per_loop = _acl_per_loop(args, site_spec)
+    if args.users:
+        auth = _auth(args.users, site.dir / "auth", loops, per_loop)
+        router += _router_acl_args(args.users, loops, per_loop)
+    site_file = _frozen_site_file(args.config, site)
+    requests = str(site.dir / "requests")
+    cmds = commands(site_spec, site_file, runs, requests, zargs,
+                    (args.supervisor_args or "").split())
+    if auth:
+        _add_auth_files(cmds, auth, loops, per_loop)
+    operator = {"endpoint": endpoint, "auth_file": auth and auth["operator"]}
+    site.write_info({"site": site_spec.name, "config": site_file, "loops": loops,
+                     "loop": loops[0], "plants": {lp.name: lp.plant for lp in site_spec.loops},
+                     "plant": site_spec.loops[0].plant, "processes": site_spec.processes,
+                     "clock": site_spec.clock, "endpoint": endpoint, "runs": runs,
+                     "auth_file": operator["auth_file"],
+                     "services": list(_services(site_spec)),
+                     "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+                     "commands": {"router": router, **cmds}})
+    procs = _start_services(site, router, cmds, operator, loops, set(_services(site_spec)),
+                            args.timeout)
+    _print_started(site, site_spec, endpoint, cmds, procs, runs, requests)
+    return 0
+
+
+def _acl_per_loop(args, site_spec) -> bool:
+    """``--acl-per-loop``, refused without ``--users`` or for processes hosting several loops."""
     per_loop = bool(args.acl_per_loop)
     if per_loop and not args.users:
         raise CliError("--acl-per-loop needs --users FILE")
@@ -238,53 +265,73 @@ def run(args) -> int:
         raise CliError("--acl-per-loop needs a site of one process per service and loop "
                        "(processes = \"per-loop\"): a process hosting several loops has "
                        "one identity")
-    if args.users:
-        auth = _auth(args.users, site.dir / "auth", loops, per_loop)
-        router += ["--users", str(Path(args.users).resolve()), "--acl", ",".join(loops)]
-        router += ["--acl-per-loop"] if per_loop else []
-    site_file = None
-    if args.config:         # the services read a frozen copy: editing the file later
-        site_file = str((site.dir / "site.toml").resolve())   # changes nothing running
-        shutil.copyfile(args.config, site_file)
-    requests = str(site.dir / "requests")
-    cmds = commands(site_spec, site_file, runs, requests, zargs,
-                    (args.supervisor_args or "").split())
-    if auth:
-        for name, argv in cmds.items():         # name: SERVICE, SERVICE-GROUP, SERVICE-LOOP
-            role, _, rest = name.partition("-")
-            loop = rest or (loops[0] if len(loops) == 1 else None)
-            argv += ["--auth-file", auth[acl.username(role, loop, per_loop)]]
-    site.write_info({"site": site_spec.name, "config": site_file, "loops": loops,
-                     "loop": loops[0], "plants": {lp.name: lp.plant for lp in site_spec.loops},
-                     "plant": site_spec.loops[0].plant, "processes": site_spec.processes,
-                     "clock": site_spec.clock, "endpoint": endpoint, "runs": runs,
-                     "auth_file": auth and auth["operator"],
-                     "services": list(_services(site_spec)),
-                     "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-                     "commands": {"router": router, **cmds}})
+    return per_loop
+
+
+def _router_acl_args(users_file: str, loops: list[str], per_loop: bool) -> list[str]:
+    """The router's arguments to authenticate every client and apply the site ACL."""
+    return (["--users", str(Path(users_file).resolve()), "--acl", ",".join(loops)]
+            + (["--acl-per-loop"] if per_loop else []))
+
+
+def _frozen_site_file(config: str | None, site) -> str | None:
+    """The services read a frozen copy of the site file (None without one): editing the
+    file later changes nothing running."""
+    if not config:
+        return None
+    site_file = str((site.dir / "site.toml").resolve())
+    shutil.copyfile(config, site_file)
+    return site_file
+
+
+def _add_auth_files(cmds: dict[str, list[str]], auth: dict[str, str], loops: list[str],
+                    per_loop: bool) -> None:
+    """Give each service process the credentials of its identity (in place)."""
+    for name, argv in cmds.items():         # name: SERVICE, SERVICE-GROUP, SERVICE-LOOP
+        role, _, rest = name.partition("-")
+        loop = rest or (loops[0] if len(loops) == 1 else None)
+        argv += ["--auth-file", auth[acl.username(role, loop, per_loop)]]
+
+
+def _start_services(site, router: list[str], cmds: dict[str, list[str]], operator: dict,
+                    loops: list[str], want: set[str], timeout: float) -> dict:
+    """Start the router, then (once it answers) every service process, and wait until
+    every service of every loop is alive; ``{process name: Popen}``.  On any failure
+    everything started is stopped again."""
     procs = {"router": site.start("router", router)}
     try:
-        session = None
-        end = time.monotonic() + args.timeout
-        while session is None:
-            if procs["router"].poll() is not None or time.monotonic() > end:
-                raise CliError("the router did not start: " + " | ".join(site.tail("router", 3)), 1)
-            try:
-                session = connect({"endpoint": endpoint, "auth_file": auth and auth["operator"]})
-            except CliError:
-                time.sleep(0.2)
+        session = _connect_router(site, procs["router"], operator, timeout)
         # The plants own the clock: start them first, the controllers ask them for limits.
         for name, argv in cmds.items():
             procs[name] = site.start(name, argv)
-        missing = _wait_alive(session, loops, set(_services(site_spec)), args.timeout, procs)
+        missing = _wait_alive(session, loops, want, timeout, procs)
         session.close()
         if missing:
             when = ("during start-up" if "exited" in missing
-                    else f"not alive after {args.timeout:g} s")
+                    else f"not alive after {timeout:g} s")
             raise CliError(f"{when}: {_why(site, missing, cmds)}", code=1)
     except BaseException:
         site.stop_all(timeout=5.0)
         raise
+    return procs
+
+
+def _connect_router(site, router, operator: dict, timeout: float):
+    """An operator session, retried until the router answers (CliError if it exits or
+    does not answer within ``timeout`` s)."""
+    end = time.monotonic() + timeout
+    while True:
+        if router.poll() is not None or time.monotonic() > end:
+            raise CliError("the router did not start: " + " | ".join(site.tail("router", 3)), 1)
+        try:
+            return connect(operator)
+        except CliError:
+            time.sleep(0.2)
+
+
+def _print_started(site, site_spec, endpoint: str, cmds: dict, procs: dict, runs: str,
+                   requests: str) -> None:
+    loops = [lp.name for lp in site_spec.loops]
     what = (f"loop {loops[0]} on {site_spec.loops[0].plant}" if len(loops) == 1 else
             f"site {site_spec.name}: {len(loops)} loops in {len(cmds)} service processes "
             f"({site_spec.processes})")
@@ -292,7 +339,6 @@ def run(args) -> int:
     for name in ("router", *cmds):
         print(f"  {name:<18} pid {procs[name].pid:<8} log {site.logs / (name + '.log')}")
     print(f"  transients -> {runs}; set-point requests -> {requests}")
-    return 0
 
 
 def _wait_alive(session, loops, want, timeout, procs) -> dict[str, set[str]]:

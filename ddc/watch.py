@@ -43,40 +43,52 @@ def render(loop: str, desc: dict, ctl: dict | None, plant: dict | None, trend,
     if ctl is None:
         lines.append("  waiting for the controller's status...")
     else:
-        lines.append(f"  PV {fmt(ctl.get('pv'), pu):>16}   SP {fmt(ctl.get('sp'), pu):>16}   "
-                     f"MV {fmt(ctl.get('mv'), mu):>14}")
-        mode = ctl.get("mode", "?")
-        line = f"  mode {mode:<10} {ctl.get('condition', '')}"
-        plan = ctl.get("plan") or {}
-        if mode in NEXT and ctl.get("time_left") is not None:
-            key, what = NEXT[mode]
-            line += f"   {key} in {ctl['time_left']:.1f} s ({what})"
-        if plan:
-            line += f"   plan t2 {fmt(plan.get('t2'))} t4 {fmt(plan.get('t4'))} t5 {fmt(plan.get('t5'))} s"
-        lines.append(line)
-        models = ctl.get("models") or {}
-        m = models.get("up") or {}
-        if m:
-            lines.append(f"  model Kp {fmt(m.get('Kp'))}  T {fmt(m.get('T'), 's')}  "
-                         f"b {fmt(m.get('b'))}  d {fmt(m.get('d'))}")
+        lines += _controller_lines(ctl, pu, mu)
     if plant:
         lines.append(f"  plant {plant.get('mode', '')} {plant.get('condition', '')}  "
                      f"MV held {fmt(plant.get('mv'), mu)}")
     if ctl is not None and not sup:
         lines.append("  supervisor: no status")
     if sup:
-        last, dec = sup.get("last_setpoint"), sup.get("last_decision")
-        line = f"  supervisor {sup.get('condition', '?')}"
-        if last:
-            line += f"  last SP {fmt(last.get('r'), pu)} from {last.get('source')}"
-        if dec:
-            line += (f"  last decision {dec.get('status')}"
-                     + (f" ({dec['category']})" if dec.get("category") else ""))
-        lines.append(line)
+        lines.append(_supervisor_line(sup, pu))
     if trend:
         lines.append(f"  PV trend {min(trend):.4g} .. {max(trend):.4g} {pu}")
         lines.append(f"  {sparkline(trend)}")
     return "\n".join(lines)
+
+
+def _controller_lines(ctl: dict, pu: str, mu: str) -> list[str]:
+    """PV, SP and MV; the mode with the countdown to its next switch and the plan; the
+    model (of increases) if the controller has one."""
+    lines = [f"  PV {fmt(ctl.get('pv'), pu):>16}   SP {fmt(ctl.get('sp'), pu):>16}   "
+             f"MV {fmt(ctl.get('mv'), mu):>14}"]
+    mode = ctl.get("mode", "?")
+    line = f"  mode {mode:<10} {ctl.get('condition', '')}"
+    plan = ctl.get("plan") or {}
+    if mode in NEXT and ctl.get("time_left") is not None:
+        key, what = NEXT[mode]
+        line += f"   {key} in {ctl['time_left']:.1f} s ({what})"
+    if plan:
+        line += f"   plan t2 {fmt(plan.get('t2'))} t4 {fmt(plan.get('t4'))} t5 {fmt(plan.get('t5'))} s"
+    lines.append(line)
+    models = ctl.get("models") or {}
+    m = models.get("up") or {}
+    if m:
+        lines.append(f"  model Kp {fmt(m.get('Kp'))}  T {fmt(m.get('T'), 's')}  "
+                     f"b {fmt(m.get('b'))}  d {fmt(m.get('d'))}")
+    return lines
+
+
+def _supervisor_line(sup: dict, pu: str) -> str:
+    """The supervisor's condition, the last set point it published and its last decision."""
+    last, dec = sup.get("last_setpoint"), sup.get("last_decision")
+    line = f"  supervisor {sup.get('condition', '?')}"
+    if last:
+        line += f"  last SP {fmt(last.get('r'), pu)} from {last.get('source')}"
+    if dec:
+        line += (f"  last decision {dec.get('status')}"
+                 + (f" ({dec['category']})" if dec.get("category") else ""))
+    return line
 
 
 def run(args) -> int:
