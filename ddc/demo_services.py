@@ -39,7 +39,8 @@ def default_changes(plant) -> list[float]:
 
 
 def _listen(session, loop: str):
-    """A queue of (kind, msg) for the controller's fits, models and events."""
+    """A queue of (kind, msg) for the controller's fits, models, events and status and the
+    supervisor's status."""
     q: queue.Queue = queue.Queue()
 
     def sub(key, kind):
@@ -52,7 +53,8 @@ def _listen(session, loop: str):
 
     subs = [sub(keys.fit(loop), "fit_result"), sub(keys.model(loop), "model_update"),
             sub(keys.event(loop), "transient_event"),
-            sub(keys.controller_status(loop), "controller_status")]
+            sub(keys.controller_status(loop), "controller_status"),
+            sub(keys.supervisor_status(loop), "supervisor_status")]
     return q, subs
 
 
@@ -151,6 +153,10 @@ def _transients(model, state: Path, loop: str, folder: Path, optimizer: bool,
     q, subs = _listen(session, loop)
     try:
         failures, seen = _table_start(model, folder, loop, true, row)
+        # A given model means no step test to wait for: the first request must still wait
+        # until the supervisor knows where the process rests (it refuses before).
+        _wait(q, lambda k, m: k == "supervisor_status" and m["condition"] == "ready", 60.0,
+              "the supervisor to be ready for set points")
         if optimizer:
             failures += _optimizer_changes(q, seen, row)
         failures += _operator_changes(session, q, loop, changes, row)

@@ -124,6 +124,16 @@ def test_demo_over_services_exits_0_and_reaches_the_optimum(tmp_path):
     assert len(list((tmp_path / "demo").glob("*.png"))) == 5
 
 
+def test_demo_from_a_given_model_waits_for_the_supervisor_and_exits_0(tmp_path):
+    """With --model there is no step test: the first request must wait until the
+    supervisor knows the rest point, not be refused ("no rest point yet")."""
+    code, out, err = ddc("demo", "--runs", str(tmp_path), "--model",
+                         "12.09,151.8,0.5336,0.1627", "--changes", "70.5", timeout=300)
+    assert code == 0, out + err
+    rows = [l for l in out.splitlines() if l[:2].strip().isdigit() and "->" in l]
+    assert len(rows) == 1 and "refused" not in out
+
+
 def test_reactor_demo_optimizer_drives_both_directions_without_quench(tmp_path):
     """``ddc demo --plant reactor``: the optimizer moves the set point up and down as prices
     change; every transient settles (2 % band) with direction-specific models."""
