@@ -107,61 +107,119 @@ def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
     """
     m0 = rest_mv(plant, r0)
     plant.reset(m0)
-    K, k = plant.mv_max, plant.mv_min
+    change = _Change(plant, r0, r, dt, duration, m0)
     if policy in ("programmed", "step"):
-        mf = rest_mv(plant, r)
-        if policy == "step":
-            t2 = t4 = 0.0
-        u1, u2 = (K, k) if mf > m0 else (k, K)
-        d = (dead_time if dead_time is not None else model.dead_time if model
-             else getattr(plant, "dead_time", 0.0))
-        t5 = t4 + d if policy == "programmed" else None
-        pid = None
-        if handoff and policy == "programmed":
-            if model is None:
-                raise ValueError("--handoff pid needs a model for the PID tuning")
-            pid = pid_from_model(model, k, K, tau_c, dt=dt, u0=m0, setpoint=r0)
-
-        def decide(t, y):
-            if t < 0:
-                u = m0
-            elif t < t2:
-                u = u1
-            elif t < t4:
-                u = u2
-            elif pid is None or t < t5:
-                u = mf
-            elif pid.mode == "MANUAL":
-                return pid.set_auto(t, y, r, mf)
-            else:
-                return pid.update(t, y)
-            if pid is not None:
-                pid.track(t, y, u)
-            return u
-
-        t_, mv, pv, sp = _loop(plant, decide, dt, duration, r0, r)
-        return Run(t_, mv, pv, sp, r0, r, t2 if policy == "programmed" else None,
-                   t4 if policy == "programmed" else None, t5, model)
+        return _run_sequence(change, policy, t2, t4, model, handoff, dead_time, tau_c)
     if model is None:
         raise ValueError(f"policy {policy!r} needs a model")
     if policy == "pid":
-        pid = pid_from_model(model, k, K, tau_c, dt=dt, u0=m0, setpoint=r0)
-        started = []
-
-        def decide(t, y):
-            if not started:
-                started.append(True)
-                return pid.set_auto(t, y, r0, m0)
-            if t >= 0:
-                pid.setpoint = r
-            return pid.update(t, y)
-
-        t_, mv, pv, sp = _loop(plant, decide, dt, duration, r0, r)
-        return Run(t_, mv, pv, sp, r0, r, model=model)
+        return _run_pid(change, model, tau_c)
     if policy != "auto":
         raise ValueError(f"unknown policy {policy!r}")
-    ctl = TimeOptimalController(model, k, K, dt=dt, mv0=m0, setpoint=r0, handoff=handoff,
+    return _run_auto(change, model, handoff, tau_c, switch_timing)
+
+
+@dataclass(frozen=True)
+class _Change:
+    """What every policy of :func:`run_change` shares: the plant (reset to rest at
+    ``r0`` with the MV at ``m0``), the change ``r0 -> r`` and the sampling."""
+
+    plant: Plant
+    r0: float
+    r: float
+    dt: float
+    duration: float
+    m0: float
+
+    def loop(self, decide):
+        """The sampled loop under ``decide(t, pv) -> mv``: arrays t, mv, pv, sp."""
+        return _loop(self.plant, decide, self.dt, self.duration, self.r0, self.r)
+
+    def pid(self, model: SOPDT, tau_c):
+        """The SIMC-tuned PID for ``model``, bumpless from rest at ``r0``."""
+        p = self.plant
+        return pid_from_model(model, p.mv_min, p.mv_max, tau_c, dt=self.dt, u0=self.m0,
+                              setpoint=self.r0)
+
+
+def _run_sequence(ch: _Change, policy: str, t2, t4, model, handoff, dead_time,
+                  tau_c) -> Run:
+    """``programmed`` and ``step``: one bound until t2, the other until t4, then the
+    exact final MV (held, or handed to the PID at t5 = t4 + dead time)."""
+    K, k = ch.plant.mv_max, ch.plant.mv_min
+    mf = rest_mv(ch.plant, ch.r)
+    programmed = policy == "programmed"
+    if not programmed:
+        t2 = t4 = 0.0
+    u1, u2 = (K, k) if mf > ch.m0 else (k, K)
+    d = (dead_time if dead_time is not None else model.dead_time if model
+         else getattr(ch.plant, "dead_time", 0.0))
+    t5 = t4 + d if programmed else None
+    pid = None
+    if handoff and programmed:
+        if model is None:
+            raise ValueError("--handoff pid needs a model for the PID tuning")
+        pid = ch.pid(model, tau_c)
+    decide = _sequence_decide(ch, (u1, u2, mf), (t2, t4, t5), pid)
+    t_, mv, pv, sp = ch.loop(decide)
+    return Run(t_, mv, pv, sp, ch.r0, ch.r, t2 if programmed else None,
+               t4 if programmed else None, t5, model)
+
+
+def _sequence_decide(ch: _Change, mvs, times, pid):
+    """``decide(t, pv)`` for :func:`_run_sequence`: rest, ``u1`` until t2, ``u2`` until
+    t4, ``mf``; from t5 the PID (``pid`` None: ``mf`` held), which tracks the MV
+    before."""
+    u1, u2, mf = mvs
+    t2, t4, t5 = times
+    m0, r = ch.m0, ch.r
+
+    def decide(t, y):
+        if t < 0:
+            u = m0
+        elif t < t2:
+            u = u1
+        elif t < t4:
+            u = u2
+        elif pid is None or t < t5:
+            u = mf
+        elif pid.mode == "MANUAL":
+            return pid.set_auto(t, y, r, mf)
+        else:
+            return pid.update(t, y)
+        if pid is not None:
+            pid.track(t, y, u)
+        return u
+
+    return decide
+
+
+def _run_pid(ch: _Change, model: SOPDT, tau_c) -> Run:
+    """``pid``: the SIMC-tuned PID alone, in AUTO from the first sample, its set point
+    moved to ``r`` at t = 0."""
+    pid = ch.pid(model, tau_c)
+    r0, r, m0 = ch.r0, ch.r, ch.m0
+    started = []
+
+    def decide(t, y):
+        if not started:
+            started.append(True)
+            return pid.set_auto(t, y, r0, m0)
+        if t >= 0:
+            pid.setpoint = r
+        return pid.update(t, y)
+
+    t_, mv, pv, sp = ch.loop(decide)
+    return Run(t_, mv, pv, sp, ch.r0, ch.r, model=model)
+
+
+def _run_auto(ch: _Change, model: SOPDT, handoff: bool, tau_c, switch_timing) -> Run:
+    """``auto``: the full controller logic, the set point requested at t = 0; a
+    transient still open at the end is closed so that its record is in the run."""
+    ctl = TimeOptimalController(model, ch.plant.mv_min, ch.plant.mv_max, dt=ch.dt,
+                                mv0=ch.m0, setpoint=ch.r0, handoff=handoff,
                                 preroll=PREROLL, tau_c=tau_c, switch_timing=switch_timing)
+    r, dt = ch.r, ch.dt
     events = []
 
     def decide(t, y):
@@ -171,14 +229,14 @@ def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
         events.extend(ctl.pop_events())
         return u
 
-    t_, mv, pv, sp = _loop(plant, decide, dt, duration, r0, r)
+    t_, mv, pv, sp = ch.loop(decide)
     events.extend(ctl.pop_events())
     if ctl.transient is not None:                 # still open at the end: close it
         ctl._finish(ctl.transient)
         events.extend(ctl.pop_events())
     started = next((e for e in events if e["kind"] == "transient_started"), None)
     plan = started["plan"] if started else {}
-    return Run(t_, mv, pv, sp, r0, r, plan.get("t2"), plan.get("t4"), plan.get("t5"),
+    return Run(t_, mv, pv, sp, ch.r0, ch.r, plan.get("t2"), plan.get("t4"), plan.get("t5"),
                model, events, [e["transient"] for e in events if e["kind"] == "transient_done"])
 
 
@@ -292,28 +350,10 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
     for _ in range(max_samples):
         if not todo and ctl.transient is None and wait <= 0:
             break
-        if ctl.transient is None and ctl.mode == "REGULATING":
-            wait -= 1
-            if wait <= 0 and todo:
-                ctl.request_setpoint(todo.pop(0))
+        wait = _request_next(ctl, todo, wait)
         mv = ctl.on_sample(t, y)
-        for ev in ctl.pop_events():
-            if ev["kind"] == "setpoint_refused":
-                raise ValueError(f"set point {ev['r']:g} refused: {ev['reason']}")
-            if ev["kind"] != "transient_done":
-                continue
-            tr = ev["transient"]
-            rec = tr.record()
-            # The rest MV is the pre-roll mean the plan used, not the first (noisy) row.
-            fit = refit(*rec, model0=tr.model, m0=tr.m_ref, rel_rms_limit=rel_rms_limit)
-            adopted = fit.accepted
-            if adopted:
-                ctl.set_model(fit.model, tr.direction if per_direction else None)
-                if retune:
-                    ctl.retune_pid()
-            row = CampaignRow(tr.r0, tr.r, tr.model, tr.plan_dict(),
-                              summary(rec[0], rec[2], tr.r0, tr.r, t_change=tr.t_start),
-                              fit.to_dict(), adopted, rec)
+        for tr in _finished_transients(ctl):
+            row = _learn(ctl, tr, per_direction, rel_rms_limit, retune)
             rows.append(row)
             if on_row:
                 on_row(row)
@@ -323,3 +363,40 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
     else:
         raise RuntimeError("campaign did not finish within max_samples")
     return rows
+
+
+def _request_next(ctl: TimeOptimalController, todo: list, wait: int) -> int:
+    """Count down the rest between changes while no transient is open (in REGULATING),
+    and request the next set point of ``todo`` when it has run out; the new count."""
+    if ctl.transient is None and ctl.mode == "REGULATING":
+        wait -= 1
+        if wait <= 0 and todo:
+            ctl.request_setpoint(todo.pop(0))
+    return wait
+
+
+def _finished_transients(ctl: TimeOptimalController):
+    """The transients the controller closed on this sample, in order; ValueError for a
+    refused set point."""
+    for ev in ctl.pop_events():
+        if ev["kind"] == "setpoint_refused":
+            raise ValueError(f"set point {ev['r']:g} refused: {ev['reason']}")
+        if ev["kind"] == "transient_done":
+            yield ev["transient"]
+
+
+def _learn(ctl: TimeOptimalController, tr, per_direction: bool,
+           rel_rms_limit: float | None, retune: bool) -> CampaignRow:
+    """Refit one finished transient's record from the model it used, adopt an accepted
+    fit (and re-tune the PID), and describe it as a :class:`CampaignRow`."""
+    rec = tr.record()
+    # The rest MV is the pre-roll mean the plan used, not the first (noisy) row.
+    fit = refit(*rec, model0=tr.model, m0=tr.m_ref, rel_rms_limit=rel_rms_limit)
+    adopted = fit.accepted
+    if adopted:
+        ctl.set_model(fit.model, tr.direction if per_direction else None)
+        if retune:
+            ctl.retune_pid()
+    return CampaignRow(tr.r0, tr.r, tr.model, tr.plan_dict(),
+                       summary(rec[0], rec[2], tr.r0, tr.r, t_change=tr.t_start),
+                       fit.to_dict(), adopted, rec)

@@ -1,6 +1,7 @@
 """``ddc sim``: one set-point change on a named plant, in process (no services)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 
 from controller.models import SOPDT
 from controller.modes import DEFAULT_SWITCH_TIMING, SWITCH_TIMINGS
@@ -64,13 +65,48 @@ def build_plant(args):
     return plant
 
 
+@dataclass(frozen=True)
+class _Setup:
+    """The change to simulate, with the plant's scenario filling what was not given."""
+
+    r0: float
+    r: float
+    dt: float
+    duration: float
+    policy: str      # "programmed", "step", "auto" or "pid"
+    handoff: bool    # hand over to the PID at t5
+
+
 def run(args) -> int:
+    _check_sequence(args)
+    plant = build_plant(args)
+    s = _setup(args, plant.scenario)
+    model, ident, result = _simulate(args, plant, s)
+    figs = result.metrics()
+    out = {"plant": plant.name, "policy": s.policy, "r0": s.r0, "r": s.r, "dt": s.dt,
+           "duration": s.duration, **figs}
+    if model is not None:
+        out["model"] = model.to_dict()
+    if ident is not None:
+        out["identified"] = ident
+    _write_files(args, plant, s, result)
+    if args.json:
+        print_json(out)
+    else:
+        _print_human(plant, s, model, ident, figs)
+    return 0
+
+
+def _check_sequence(args) -> None:
+    """``--t2`` and ``--t4`` come together, in order."""
     if (args.t2 is None) != (args.t4 is None):
         raise CliError("--t2 and --t4 go together")
     if args.t2 is not None and not 0 <= args.t2 <= args.t4:
         raise CliError("need 0 <= t2 <= t4")
-    plant = build_plant(args)
-    sc = plant.scenario
+
+
+def _setup(args, sc) -> _Setup:
+    """The change, the sampling and the policy from ``args`` and the scenario ``sc``."""
     r0 = sc.r0 if args.r0 is None else args.r0
     r = sc.r if args.r is None else args.r
     dt = args.dt or sc.dt
@@ -80,47 +116,52 @@ def run(args) -> int:
     policy = ("programmed" if args.t2 is not None else "step" if args.step else
               "auto" if args.auto else "pid")
     handoff = (args.handoff or ("pid" if policy == "auto" else "none")) == "pid"
+    return _Setup(r0, r, dt, duration, policy, handoff)
+
+
+def _simulate(args, plant, s: _Setup):
+    """Identify a model by a step test when one is needed and not given, then run the
+    change: ``(model, identification or None, Run)``; a plant or model that cannot make
+    the change exits 1."""
     model, ident = args.model, None
     try:
-        if model is None and (policy in ("auto", "pid") or handoff):
-            model, ident = identify_by_step_test(plant, r0, r, dt, duration)
-        result = run_change(plant, r0, r, dt, duration, policy=policy, t2=args.t2,
-                            t4=args.t4, model=model, handoff=handoff,
+        if model is None and (s.policy in ("auto", "pid") or s.handoff):
+            model, ident = identify_by_step_test(plant, s.r0, s.r, s.dt, s.duration)
+        result = run_change(plant, s.r0, s.r, s.dt, s.duration, policy=s.policy,
+                            t2=args.t2, t4=args.t4, model=model, handoff=s.handoff,
                             switch_timing=args.switch_timing)
     except ValueError as e:
         raise CliError(str(e), code=1) from None
-    figs = result.metrics()
-    out = {"plant": plant.name, "policy": policy, "r0": r0, "r": r, "dt": dt,
-           "duration": duration, **figs}
-    if model is not None:
-        out["model"] = model.to_dict()
-    if ident is not None:
-        out["identified"] = ident
+    return model, ident, result
+
+
+def _write_files(args, plant, s: _Setup, result) -> None:
+    """``--csv`` and ``--png``."""
     if args.csv:
         write_csv(args.csv, result)
     if args.png:
         from .plots import transient_figure
         transient_figure(result.t, result.mv, result.pv, result.sp, args.png,
-                         title=f"{plant.name}: {r0:g} -> {r:g} ({policy})",
+                         title=f"{plant.name}: {s.r0:g} -> {s.r:g} ({s.policy})",
                          marks={"t2": result.t2, "t4": result.t4, "t5": result.t5},
                          pv_label=f"{plant.pv_name} {plant.pv_units}".strip(),
                          mv_label=f"{plant.mv_name} {plant.mv_units}".strip())
-    if args.json:
-        print_json(out)
-    else:
-        u = plant.pv_units
-        print(f"{plant.name}: {r0:g} -> {r:g} {u}, {policy}, dt {dt:g} s")
-        if model is not None:
-            print(f"model         {model}" + ("   (identified by a step test)" if ident else ""))
-        for key in ("t2", "t4", "t5"):
-            if figs[key] is not None:
-                print(f"{key:<14}{fmt(figs[key], 's')}")
-        print(f"settling 10 % {fmt(figs['settling_10'], 's')}")
-        print(f"settling 2 %  {fmt(figs['settling_2'], 's')}")
-        print(f"overshoot     {figs['overshoot_pct']:.3g} %")
-        print(f"IAE           {fmt(figs['iae'], (u + ' s').strip())}")
-        print(f"final PV      {fmt(figs['final_pv'], u)}")
-    return 0
+
+
+def _print_human(plant, s: _Setup, model, ident, figs: dict) -> None:
+    """The run's figures, one a line."""
+    u = plant.pv_units
+    print(f"{plant.name}: {s.r0:g} -> {s.r:g} {u}, {s.policy}, dt {s.dt:g} s")
+    if model is not None:
+        print(f"model         {model}" + ("   (identified by a step test)" if ident else ""))
+    for key in ("t2", "t4", "t5"):
+        if figs[key] is not None:
+            print(f"{key:<14}{fmt(figs[key], 's')}")
+    print(f"settling 10 % {fmt(figs['settling_10'], 's')}")
+    print(f"settling 2 %  {fmt(figs['settling_2'], 's')}")
+    print(f"overshoot     {figs['overshoot_pct']:.3g} %")
+    print(f"IAE           {fmt(figs['iae'], (u + ' s').strip())}")
+    print(f"final PV      {fmt(figs['final_pv'], u)}")
 
 
 def write_csv(path: str, run) -> None:
