@@ -608,7 +608,7 @@ class TimeOptimalController:
         """Plain-data status for displays: mode, set point, MV, plan and time left, model,
         PID terms, counters."""
         tr = self.transient
-        # Plain str, not the enums: the wire codec checks for exact str.
+        # Plain data for displays and the wire: the modes as their str values.
         out = {"mode": str(self.mode), "t": self.t, "pv": self.pv, "sp": self.setpoint,
                "mv": self.mv, "pid_mode": str(self.pid.mode), "pid": self.pid.terms._asdict(),
                "models": {d: m.to_dict() for d, m in self.models.items()},

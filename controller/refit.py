@@ -206,8 +206,8 @@ class FitResult:
         return self.verdict == ACCEPTED
 
     def to_dict(self) -> dict:
-        """Plain, JSON-safe dict (non-finite floats become None; the verdict a plain str,
-        as the wire codec wants exact ``str`` values)."""
+        """Plain, JSON-safe dict (non-finite floats become None; the verdict a plain
+        str, so the dict is plain data wherever it goes)."""
         def f(x):
             return float(x) if x is not None and math.isfinite(x) else None
         model = self.model.to_dict() if self.model else dict.fromkeys(("Kp", "T", "b", "d", "a"))

@@ -348,7 +348,7 @@ class ControllerService:
     def _answer(self, seq: int, t: float, pv: float, data: bytes) -> None:
         ctl = self.ctl
         mv = ctl.on_sample(t, pv)
-        mv_data = self._write_mv(seq, t, mv, str(ctl.mode))
+        mv_data = self._write_mv(seq, t, mv, ctl.mode)
         self._put("mv", mv_data)                 # first: the plant waits for it
         self.counters["mv_sent"] += 1
         self.order.answered(seq, t, mv, mv_data)

@@ -85,7 +85,7 @@ class SwitchingResult:
         return self.status in USABLE
 
     def to_dict(self) -> dict:
-        """Plain dict; ``status`` a plain ``str`` (the wire codec wants exact ``str``)."""
+        """Plain dict; ``status`` a plain ``str`` (plain data wherever it goes)."""
         out = {k: getattr(self, k) for k in (
             "status", "t2", "t4", "t5", "first_bound", "second_bound", "m0", "mf",
             "reason", "warnings")}

@@ -108,9 +108,8 @@ def status_message(st: dict, *, condition: str, identifying: bool, models_known:
     """``controller_status`` fields from :meth:`TimeOptimalController.status` ``st``
     and the service's ``extra`` fields (counters are merged); ``models`` is null unless
     ``models_known`` (the mode logic holds a placeholder until identified)."""
-    # str(): enum members (modes, conditions) go on the wire as their plain values.
-    msg = {"t": st["t"], "mode": str(st["mode"]), "condition": str(condition),
-           "pid_mode": str(st["pid_mode"]), "pv": st["pv"], "sp": st["sp"], "mv": st["mv"],
+    msg = {"t": st["t"], "mode": st["mode"], "condition": condition,
+           "pid_mode": st["pid_mode"], "pv": st["pv"], "sp": st["sp"], "mv": st["mv"],
            "pid": plain(st["pid"]), "plan": plain(st["plan"]),
            "models": st["models"] if models_known else None,
            "identifying": identifying}

@@ -69,7 +69,7 @@ class PlantServiceConfig:
             raise ValueError(f"duration must be finite and > 0 (got {self.duration!r})")
         if self.failsafe is not None and not math.isfinite(self.failsafe):
             raise ValueError(f"failsafe must be finite (got {self.failsafe!r})")
-        # A plain str, not the enum member: it goes on the wire as it is.
+        # Stored as the plain value: the config is plain data (site files, statuses).
         self.mode = Mode(self.mode).value
 
     @property

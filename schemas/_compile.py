@@ -127,7 +127,9 @@ def _typed_check(node, types, root, coerce):
 
     def check(x):
         h = handler(type(x))
-        x = h(x) if h is not None else other(x)
+        if h is None:
+            return other(x)      # checks the plain value, its enum included
+        x = h(x)
         if enum is not None:
             enum(x)
         return x

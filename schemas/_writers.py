@@ -139,11 +139,11 @@ def mv_command_encoder(loop: str, modes: frozenset):
                     and (mv >= 1e-4 or mv <= -1e-4 or mv == 0.0)):
                 if mode is None:
                     return dumps({"loop": loop, "seq": seq, "t": t, "mv": mv})
-                if type(mode) is str and mode in modes:
+                if isinstance(mode, str) and mode in modes:
                     return dumps({"loop": loop, "seq": seq, "t": t, "mv": mv, "mode": mode})
             elif mode is None:
                 return f'{head}{seq},"t":{t!r},"mv":{mv!r}}}'.encode()
-            elif type(mode) is str and mode in modes:
+            elif isinstance(mode, str) and mode in modes:
                 return f'{head}{seq},"t":{t!r},"mv":{mv!r},"mode":"{mode}"}}'.encode()
         return checked(seq, t, mv, mode)
     return write

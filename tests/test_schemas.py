@@ -902,3 +902,23 @@ def test_wire_doc_names_every_key_message_and_required_field():
         assert f"**`{kind}`**" in doc or f"`{kind}`" in doc, kind
         for field in codec.schema(kind)["required"]:
             assert f"`{field}`" in doc, (kind, field)
+
+
+def test_str_enum_members_encode_as_their_values_and_bad_ones_are_still_rejected():
+    """A StrEnum member (the controller's modes) is a str: the codec checks and writes
+    its value, on the checked path and the per-sample writer alike."""
+    import enum
+
+    class M(enum.StrEnum):
+        BANG1 = "BANG1"
+        BOGUS = "BOGUS"
+
+    msg = {"loop": "L1", "seq": 3, "t": 1.5, "mv": 0.25}
+    assert codec.encode("mv_command", {**msg, "mode": M.BANG1}) == \
+        codec.encode("mv_command", {**msg, "mode": "BANG1"})
+    write = codec.mv_command_encoder("L1")
+    assert write(3, 1.5, 0.25, M.BANG1) == write(3, 1.5, 0.25, "BANG1")
+    with pytest.raises(codec.WireError):
+        codec.encode("mv_command", {**msg, "mode": M.BOGUS})
+    with pytest.raises(codec.WireError):
+        write(3, 1.5, 0.25, M.BOGUS)
