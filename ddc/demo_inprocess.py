@@ -15,28 +15,17 @@ from pathlib import Path
 import numpy as np
 
 from controller.models import SOPDT
-from plant_sim.catalog import make_plant, plant_names
-from plant_sim.noise import Disturbed
 from ddc.inprocess import identify_by_step_test, run_campaign
 
 from .common import CliError
 from .demo_rows import comparisons, header, row_line, true_model
-
-
-def _plant(args):
-    try:
-        plant = make_plant(args.plant)
-    except KeyError:
-        raise CliError(f"unknown plant {args.plant!r}; choose from {', '.join(plant_names())}")
-    if args.noise < 0:
-        raise CliError("--noise must be >= 0")
-    return Disturbed(plant, noise_sd=args.noise, seed=args.seed) if args.noise > 0 else plant
+from .sim import build_plant
 
 
 def run(args) -> int:
     """The campaign in process: identify (or --model), then the changes."""
     t_start = time.monotonic()
-    plant = _plant(args)
+    plant = build_plant(args)
     sc = plant.scenario
     dt = args.dt or sc.dt
     changes = args.changes or [sc.r, sc.r0, sc.r, sc.r0]
@@ -52,7 +41,7 @@ def run(args) -> int:
         print(f"initial model (given):      {model0}")
     else:
         try:
-            model0, ident = identify_by_step_test(_plant(args), sc.r0, sc.r, dt, sc.duration)
+            model0, ident = identify_by_step_test(build_plant(args), sc.r0, sc.r, dt, sc.duration)
         except ValueError as e:
             raise CliError(f"step test failed: {e}", code=1) from None
         print(f"step test ({ident['dm']:+.3g} {plant.mv_units}): initial model {model0}"

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from controller.models import SOPDT
 from controller.modes import DEFAULT_SWITCH_TIMING, SWITCH_TIMINGS
 from plant_sim.catalog import make_plant, plant_names
 from plant_sim.noise import Disturbed
@@ -13,7 +12,6 @@ from ddc.inprocess import identify_by_step_test, run_change
 from .common import CliError, finite, fmt, model_arg, positive, print_json
 
 
-#: ``KP,T,B,D[,A]`` (b, d, a as fractions of T) as an argparse type.
 def add_parser(sub) -> None:
     p = sub.add_parser("sim", help="simulate one set-point change on a named plant",
                        description="One set-point change on a plant of method.md section 4, "
@@ -48,8 +46,10 @@ def add_parser(sub) -> None:
 
 
 def build_plant(args):
+    """The catalogue plant ``args.plant`` (MV limits ``args.K``/``args.k`` where the
+    command has them), wrapped in ``args.noise`` measurement noise when > 0."""
     over = {k: getattr(args, a) for k, a in (("mv_max", "K"), ("mv_min", "k"))
-            if getattr(args, a) is not None}
+            if getattr(args, a, None) is not None}
     try:
         plant = make_plant(args.plant, **over)
     except KeyError:
