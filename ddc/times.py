@@ -1,6 +1,7 @@
 """``ddc times``: switching times for one set-point change, or a JSON Lines batch."""
 from __future__ import annotations
 
+import json
 import math
 import sys
 
@@ -71,8 +72,13 @@ def print_human(res: SwitchingResult) -> None:
 def _parse_line(line: bytes) -> tuple[dict | None, str]:
     try:
         obj = orjson.loads(line)
-    except orjson.JSONDecodeError as e:
-        return None, f"not JSON: {e}"
+    except orjson.JSONDecodeError:
+        # orjson is strict; the stdlib reads NaN and 1e400 (then refused by the solver
+        # with its own reason) and says why a line is not JSON as it always did.
+        try:
+            obj = json.loads(line)
+        except ValueError as e:
+            return None, f"not JSON: {e}"
     if not isinstance(obj, dict):
         return None, "each line must be a JSON object"
     if not _REQUIRED.issubset(obj):
@@ -113,9 +119,7 @@ def run_batch(path: str) -> int:
         res = SwitchingResult("invalid", reason=why) if why else next(solved)
         if not res.usable:
             worst = 1
-        # orjson writes strict JSON: a non-finite figure is null, as print_json writes it.
-        out.append(orjson.dumps(res.to_dict(), option=orjson.OPT_SERIALIZE_NUMPY))
-    sys.stdout.flush()
-    sys.stdout.buffer.write(b"\n".join(out) + (b"\n" if out else b""))
-    sys.stdout.buffer.flush()
+        out.append(json.dumps(res.to_dict()))
+    if out:
+        sys.stdout.write("\n".join(out) + "\n")
     return worst

@@ -224,3 +224,12 @@ def test_a_command_loads_only_what_it_needs(argv, tmp_path):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        timeout=60, env=env)
     assert p.stdout.strip().splitlines()[-1] == "[]", p.stdout + p.stderr
+
+
+def test_batch_reads_nan_and_overflow_like_json_and_the_solver_says_why():
+    lines = ['{"Kp":1,"T":NaN,"b":0.5,"r0":0.5,"r":0.65,"K":1,"k":0}',
+             '{"Kp":1,"T":1e400,"b":0.5,"r0":0.5,"r":0.65,"K":1,"k":0}', "not json"]
+    code, out, _ = ddc("times", "--batch", "-", stdin="\n".join(lines) + "\n")
+    reasons = [json.loads(line)["reason"] for line in out.splitlines()]
+    assert code == 1 and reasons[0] == "T must be a finite number (got nan)"
+    assert reasons[1] == "T must be a finite number (got inf)" and reasons[2].startswith("not JSON")
