@@ -208,10 +208,14 @@ class ControllerService:
     def _guarded(self, what: str, handle, *args) -> None:
         """``handle(*args)`` under the lock; a bug in it is logged, the service goes on."""
         with self._lock:
-            try:
-                handle(*args)
-            except Exception as e:
-                self._say(f"internal error {what}: {type(e).__name__}: {e}")
+            self._safely(what, handle, *args)
+
+    def _safely(self, what: str, handle, *args) -> None:
+        """``handle(*args)`` (lock held); a bug in it is logged, the service goes on."""
+        try:
+            handle(*args)
+        except Exception as e:
+            self._say(f"internal error {what}: {type(e).__name__}: {e}")
 
     def _reject(self, kind: str, e: WireError) -> None:
         line = self.rejections.count(kind, e.category, e.reason, time.monotonic())
@@ -262,7 +266,7 @@ class ControllerService:
                 msg = codec.decode("pv_sample", data, self.loop)
             except WireError as e:
                 return self._reject("pv_sample", e)
-            self._guarded("handling a sample", self._sample, msg, data)
+            self._safely("handling a sample", self._sample, msg, data)
 
     def _sample(self, msg: dict, data: bytes) -> None:
         seq, t, held = msg["seq"], msg["t"], msg.get("mv_applied")
@@ -435,7 +439,7 @@ class ControllerService:
             self.pacer.soon()
         self.recorder.flush_idle()
         # Early statuses are not held back (min_gap 0): a trip is published at once.
-        if self.pacer.early or self.pacer.due(now):
+        if self.pacer.due(now):
             self._publish_status()
 
     def watch(self, now: float) -> None:

@@ -367,17 +367,21 @@ class SupervisorService:
                 "rejected": self.rejections.snapshot(),
                 "last_reject": self.rejections.last}
 
-    def publish_status(self) -> bool:
-        """Publish the status now (once the service has started); False if the put
-        failed (what it said is then still to be said)."""
+    def publish_status(self, now: float | None = None) -> bool:
+        """Publish the status now (once the service has started; ``now``: monotonic wall
+        s, default the clock); False if the put failed (what it said is then still to
+        be said)."""
         if self._pub_status is None:
             return True
         with self._lock:
             msg = self.status()
+            # Sent as built: whatever happens from here on is said by the next status.
+            self._pacer.sent(time.monotonic() if now is None else now)
         try:
             self._pub_status.put(codec.encode("supervisor_status", msg))
         except Exception as e:                   # the status is not worth stopping for
             with self._lock:
+                self._pacer.soon()
                 failing, self._status_failing = self._status_failing, True
             if not failing:
                 self._say(f"status publish failed: {type(e).__name__}: {e}")
@@ -397,11 +401,7 @@ class SupervisorService:
                 self._pacer.soon()
             due = self._pacer.due(now)
         if due:
-            ok = self.publish_status()
-            with self._lock:
-                self._pacer.sent(now)
-                if not ok:
-                    self._pacer.soon()
+            self.publish_status(now)
 
     def close(self) -> None:
         """Publish a last status (condition stopped), undeclare everything and say what
