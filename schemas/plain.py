@@ -1,9 +1,9 @@
 """Plain JSON values: the one cleaner every writer of JSON uses.
 
-``plain(x)`` returns a copy of ``x`` that strict JSON can hold: dicts with string keys and
-lists (tuples become lists), numpy scalars and arrays as Python numbers and lists, non-finite floats
-(NaN, +-inf) as ``None``.  numpy is never imported here; its types are recognised by
-their ``item``/``tolist`` methods.
+``plain(x)`` returns a copy of ``x`` that strict JSON can hold: dicts with string keys
+and lists (tuples become lists), numpy scalars and arrays as Python numbers and lists,
+non-finite floats (NaN, +-inf) as ``None``, anything else as its ``str``.  numpy is never
+imported here; its types are recognised by their ``tolist`` method.
 """
 from __future__ import annotations
 
@@ -26,4 +26,4 @@ def plain(x):
         return plain(x.tolist())
     if hasattr(x, "__float__"):             # any other real number type
         return plain(float(x))
-    return x
+    return str(x)                           # anything else as its text (a Path, an Enum)
