@@ -63,7 +63,7 @@ _WRITES = {
 # Reading, for every identity.  The router forwards to a client only what that client
 # asked for (its subscribers, its queries), so allowing every egress message type is
 # no more than "may read".  The router's own token lives under ddc/_site.
-_SITE = f"{keys.ROOT}/_site/**"
+_SITE = keys.site_all()
 _READ_EGRESS = ["put", "declare_subscriber", "declare_queryable", "query", "reply",
                 "liveliness_token"]
 _READ_INGRESS = ["declare_subscriber", "liveliness_query", "declare_liveliness_subscriber"]

@@ -21,10 +21,14 @@ import sys
 import threading
 
 from runtime import acl
+from runtime.cli import CliError, Parser, Usage, run_main
+from runtime.reporting import logger
 from runtime.session import (DEFAULT_ENDPOINT, SessionError, Settings, load_config,
                              open_session, parse_endpoints)
+from schemas import keys
 
 PROG = "python -m runtime.router"
+say = logger("router")
 
 
 def _loops(text: str) -> list[str]:
@@ -35,9 +39,9 @@ def _loops(text: str) -> list[str]:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> Parser:
+    p = Parser(prog=PROG, description=__doc__,
+               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--listen", type=parse_endpoints, default=None, metavar="ENDPOINTS",
                    help=f"endpoints to listen on (default: the file's, else {DEFAULT_ENDPOINT})")
     p.add_argument("--connect", type=parse_endpoints, default=None, metavar="ENDPOINTS",
@@ -122,19 +126,17 @@ def settings_from_args(args) -> tuple[Settings, str]:
                      config_file=args.config), "; ".join(notes))
 
 
-def main(argv=None) -> int:
+def run(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         settings, notes = settings_from_args(args)
     except ValueError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
+        raise Usage(str(e)) from None
     if args.print_config:
         try:
             print(config_json(settings))
         except Exception as e:                     # zenoh refuses a value
-            print(f"{PROG}: error: {str(e).splitlines()[0]}", file=sys.stderr)
-            return 2
+            raise Usage(str(e).splitlines()[0]) from None
         return 0
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -142,16 +144,18 @@ def main(argv=None) -> int:
     try:
         session = open_session(settings)
     except SessionError as e:                      # zenoh refuses: port in use, bad endpoint
-        print(f"router: {e}", file=sys.stderr)
-        return 1
-    print(f"router: listening on {', '.join(settings.listen)}" + (f" ({notes})" if notes else ""),
-          file=sys.stderr, flush=True)
-    token = session.liveliness().declare_token("ddc/_site/alive/router")
+        raise CliError(str(e), 1) from None
+    say(f"listening on {', '.join(settings.listen)}" + (f" ({notes})" if notes else ""))
+    token = session.liveliness().declare_token(keys.router_alive())
     stop.wait()
     token.undeclare()
     session.close()
-    print("router: stopped", file=sys.stderr, flush=True)
+    say("stopped")
     return 0
+
+
+def main(argv=None) -> int:
+    return run_main(PROG, run, argv)
 
 
 if __name__ == "__main__":

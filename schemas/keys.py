@@ -14,6 +14,7 @@ One loop (one plant, its controller, its supervisor) owns the subtree ``ddc/<loo
     ddc/<loop>/plant/describe       queryable: reply plant_description
     ddc/<loop>/supervisor/request   queryable: query setpoint_request, reply setpoint_reply
     ddc/<loop>/alive/<service>      liveliness token while <service> runs
+    ddc/_site/alive/router          liveliness token while the router runs
 
 A loop or service name is 1-64 characters from ``[A-Za-z0-9_-]``, so it can never
 contain a Zenoh wildcard (``*``, ``$*``, ``**``) or a separator.
@@ -26,7 +27,7 @@ __all__ = ["ROOT", "NAME_PATTERN", "SERVICES", "TOPICS", "QUERYABLES", "check_lo
            "check_service", "pv", "mv", "setpoint", "model", "event", "fit",
            "controller_status", "plant_status", "supervisor_status", "plant_describe",
            "supervisor_request",
-           "alive", "alive_all", "loop_all", "topic_of"]
+           "alive", "alive_all", "router_alive", "site_all", "loop_all", "topic_of"]
 
 ROOT = "ddc"
 NAME_PATTERN = r"[A-Za-z0-9_-]{1,64}"
@@ -133,6 +134,16 @@ def alive(loop: str, service: str) -> str:
 def alive_all(loop: str) -> str:
     """Key expression matching every liveliness token of ``loop``."""
     return _key(loop, "alive/*")
+
+
+def router_alive() -> str:
+    """Liveliness token of the site's router (under ``ddc/_site``: no loop's name)."""
+    return f"{ROOT}/_site/alive/router"
+
+
+def site_all() -> str:
+    """Key expression matching the site's own keys (not any loop's)."""
+    return f"{ROOT}/_site/**"
 
 
 def loop_all(loop: str) -> str:
