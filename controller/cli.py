@@ -27,11 +27,10 @@ from pathlib import Path
 from runtime import session
 from schemas import keys
 from runtime.cli import (CliError, add_site_arguments, arg_type, close_hosted, finite,
-                         loop_name, number, parse_range, Parser, positive, read_json,
+                         loop_name, number, parse_number, parse_range, Parser, positive, read_json,
                          run_main, site_loops, site_settings, Usage)
-from runtime.reporting import logger
 
-from .models import SOPDT
+from .models import PARAMS, SOPDT
 from .modes import DEFAULT_SWITCH_TIMING, SWITCH_TIMINGS
 
 PROG = "python -m controller"
@@ -42,7 +41,8 @@ _mv_limits = arg_type(lambda text: parse_range(text, "MV limits"))
 
 def log(loop: str, text: str) -> None:
     """One line on stderr in the name of loop ``loop``'s controller."""
-    logger(f"controller[{loop}]")(text)
+    from .service import loop_logger
+    loop_logger(loop)(text)
 
 
 def _tuning(text: str):
@@ -50,17 +50,14 @@ def _tuning(text: str):
     if text in (ROBUST, TIGHT):
         return text
     try:
-        v = float(text)
+        return parse_number(text, check=lambda v: v >= 0)
     except ValueError:
-        raise ValueError(f"expected {ROBUST}, {TIGHT} or a closed-loop time constant in s, "
-                         f"got {text!r}") from None
-    if not (v >= 0 and v < float("inf")):
-        raise ValueError(f"a closed-loop time constant must be finite and >= 0: {text!r}")
-    return v
+        raise ValueError(f"expected {ROBUST}, {TIGHT} or a closed-loop time constant in s "
+                         f"(finite, >= 0), got {text!r}") from None
 
 
 def _model_of(d, where: str) -> SOPDT:
-    if not isinstance(d, dict) or not {"Kp", "T"} <= set(d) <= {"Kp", "T", "b", "d", "a"}:
+    if not isinstance(d, dict) or not {"Kp", "T"} <= set(d) <= set(PARAMS):
         raise Usage(f"{where}: expected an object with Kp, T and optionally b, d, a")
     try:
         m = SOPDT.from_dict(d)

@@ -31,8 +31,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-__all__ = ["SOPDT", "ModelState", "step_response", "response", "response_from_state",
+__all__ = ["PARAMS", "SOPDT", "ModelState", "step_response", "response", "response_from_state",
            "propagate", "output", "free_response"]
+
+
+#: The model parameters, in the order of every file, message and command line.
+PARAMS = ("Kp", "T", "b", "d", "a")
 
 
 @dataclass(frozen=True)
@@ -75,7 +79,7 @@ class SOPDT:
 
         Valid means finite, ``Kp != 0``, ``T > 0``, ``b >= 0``, ``d >= 0``.
         """
-        for name in ("Kp", "T", "b", "d", "a"):
+        for name in PARAMS:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v):
                 return f"{name} must be a finite number (got {v!r})"

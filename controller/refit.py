@@ -41,7 +41,7 @@ import numpy as np
 from scipy.optimize import OptimizeResult, least_squares
 
 from . import identify
-from .models import SOPDT, response
+from .models import PARAMS, SOPDT, response
 
 __all__ = ["FitResult", "FitFigures", "FitLimits", "Verdict", "judge", "refit", "ACCEPTED",
            "REJECTED", "MIN_SAMPLES", "MAX_NFEV", "MAX_COND", "B_HOLD", "MAX_REL_STDERR",
@@ -210,7 +210,7 @@ class FitResult:
         str, so the dict is plain data wherever it goes)."""
         def f(x):
             return float(x) if x is not None and math.isfinite(x) else None
-        model = self.model.to_dict() if self.model else dict.fromkeys(("Kp", "T", "b", "d", "a"))
+        model = self.model.to_dict() if self.model else dict.fromkeys(PARAMS)
         return {**{k: f(v) for k, v in model.items()},
                 "rms": f(self.rms), "stderr": {k: f(v) for k, v in self.stderr.items()},
                 "verdict": str(self.verdict), "reason": self.reason, "n": self.n,

@@ -81,6 +81,11 @@ _OWN = ("pv_received", "resent_answered", "stale_samples", "mv_sent", "setpoints
         "setpoints_stale", "watchdog_trips", "plant_restarts", "publish_errors")
 
 
+def loop_logger(loop: str):
+    """The stderr log line of loop ``loop``'s controller (``controller[L]: text``)."""
+    return logger(f"controller[{loop}]")
+
+
 @dataclass
 class ServiceConfig:
     """How the controller runs (wall times in s).
@@ -134,7 +139,7 @@ class ControllerService:
         self._plant_mv = plant["mv"]
         self._desc_mv, self._desc_wall = None, 0.0   # a re-description (plant restart)
         self._lock = threading.RLock()
-        self._log = logger(f"controller[{self.loop}]")
+        self._log = loop_logger(self.loop)
         self.ctl: TimeOptimalController | None = None
         self.counters = dict.fromkeys(_OWN, 0)
         self.rejections = Rejections(("pv_sample", "setpoint"), codec.CATEGORIES)

@@ -26,12 +26,10 @@ from pathlib import Path
 # numpy, mcap (through schemas.mcaplog) and the metrics load on first read, so that
 # `ddc log --help` and listing commands start without them.
 
-__all__ = ["read_summary", "file_time", "file_state", "STALE_S", "MODEL_KEYS"]
+__all__ = ["read_summary", "file_time", "file_state", "STALE_S"]
 
 #: A file without a footer not modified for this long is taken as left by a crash, s.
 STALE_S = 10.0
-#: The model parameters of a ``fit_result`` (and of a model).
-MODEL_KEYS = ("Kp", "T", "b", "d", "a")
 
 
 def file_time(path: Path) -> str:
@@ -165,6 +163,8 @@ def _update(updates: list, fit: dict | None) -> dict | None:
 
 def _fit_model(fit: dict | None) -> dict | None:
     """An adopted fit's own model parameters (a file without its model_update)."""
+    from .models import PARAMS
+
     if fit and fit.get("adopted") and fit.get("Kp") is not None:
-        return {k: fit[k] for k in MODEL_KEYS if fit.get(k) is not None}
+        return {k: fit[k] for k in PARAMS if fit.get(k) is not None}
     return None

@@ -7,12 +7,12 @@ import math
 import numpy as np
 
 from controller import identify
+from controller.models import PARAMS
 from controller.refit import refit
 from controller.switching import switching_times
 
 from .common import CliError, finite, fmt, open_input, print_json
 
-PARAMS = ("Kp", "T", "b", "d", "a")
 
 
 def add_parser(sub) -> None:

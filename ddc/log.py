@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from controller.transient_file import MODEL_KEYS, STALE_S, file_time, read_summary
+from controller.transient_file import STALE_S, file_time, read_summary
 
 from .common import CliError, Parser, fmt, positive, print_json
 
@@ -186,7 +186,8 @@ def _change(info: dict) -> str:
 def _model_text(m: dict | None) -> str:
     if not m:
         return "-"
-    return "  ".join(f"{k} {fmt(m.get(k))}{' s' if k == 'T' else ''}" for k in MODEL_KEYS if k in m)
+    from controller.models import PARAMS
+    return "  ".join(f"{k} {fmt(m.get(k))}{' s' if k == 'T' else ''}" for k in PARAMS if k in m)
 
 
 def _secs(v) -> str:

@@ -41,40 +41,6 @@ class Usage(CliError):
         super().__init__(message, 2)
 
 
-def parse_number(text: str, what: str = "value", check=None, rule: str = "") -> float:
-    """``text`` as a finite float passing ``check`` (``rule`` says it, e.g. ``" > 0"``);
-    ValueError naming ``what`` otherwise.  The one number parser of every command line
-    and option string."""
-    try:
-        v = float(text)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what}: not a number: {text!r}") from None
-    if not (math.isfinite(v) and (check is None or check(v))):
-        raise ValueError(f"{what}: must be a finite number{rule}: {text!r}")
-    return v
-
-
-def number(check=None, what: str = "", finite: bool = True):
-    """An argparse type: a finite float passing ``check`` (``what`` names the rule,
-    e.g. ``" > 0"``).  ``finite=False`` passes NaN and inf on, for a library that says
-    itself why they are invalid."""
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-        if finite and not (math.isfinite(v) and (check is None or check(v))):
-            raise argparse.ArgumentTypeError(f"must be a finite number{what}: {text!r}")
-        return v
-    return parse
-
-
-#: The argparse number types every command line uses.
-finite = number()
-positive = number(lambda v: v > 0, " > 0")
-nonnegative = number(lambda v: v >= 0, " >= 0")
-
-
 def arg_type(parse):
     """An argparse type from a parser that raises ValueError (its message is shown)."""
     def typed(text: str):
@@ -86,17 +52,48 @@ def arg_type(parse):
     return typed
 
 
+def parse_number(text, what: str = "", check=None, rule: str = "") -> float:
+    """``text`` as a finite float passing ``check`` (``rule`` says it, e.g. ``" > 0"``);
+    otherwise ValueError, its message starting with ``what`` when given.  The one
+    number parser of every command line and option string."""
+    pre = f"{what}: " if what else ""
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"{pre}not a number: {text!r}") from None
+    if not (math.isfinite(v) and (check is None or check(v))):
+        raise ValueError(f"{pre}must be a finite number{rule}: {text!r}")
+    return v
+
+
+def number(check=None, what: str = "", finite: bool = True):
+    """An argparse type: :func:`parse_number` with ``check`` (``what`` names the rule,
+    e.g. ``" > 0"``).  ``finite=False`` passes NaN and inf on, for a library that says
+    itself why they are invalid."""
+    if not finite:
+        return arg_type(_float)
+    return arg_type(lambda text: parse_number(text, check=check, rule=what))
+
+
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"not a number: {text!r}") from None
+
+
+#: The argparse number types every command line uses.
+finite = number()
+positive = number(lambda v: v > 0, " > 0")
+nonnegative = number(lambda v: v >= 0, " >= 0")
+
+
 def parse_range(text: str, what: str = "PV range") -> tuple[float, float]:
     """``"LO:HI"`` -> ``(lo, hi)``, finite with ``lo < hi`` (ValueError naming ``what``)."""
     parts = str(text).split(":")
     if len(parts) != 2:
         raise ValueError(f"{what}: expected LO:HI, got {text!r}")
-    try:
-        lo, hi = (float(p) for p in parts)
-    except ValueError:
-        raise ValueError(f"{what}: not a number in {text!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise ValueError(f"{what}: must be finite: {text!r}")
+    lo, hi = (parse_number(p, f"{what} in {text!r}") for p in parts)
     if not lo < hi:
         raise ValueError(f"{what}: need LO < HI (got {text!r})")
     return lo, hi

@@ -26,6 +26,7 @@ import sys
 import threading
 
 from runtime import session
+from runtime.reporting import logger
 from runtime.cli import (CliError, add_site_arguments, arg_type, close_hosted, nonnegative,
                          parse_range, Parser, positive, run_main, site_loops,
                          site_settings, Usage)
@@ -144,8 +145,7 @@ def _start(zs, services, cfgs, site, stop) -> tuple[int | None, list]:
     by_loop = {s.loop: s for s in services}
     return None, start_when_described(
         zs, list(by_loop), cfgs[0][1], stop, lambda loop, desc: by_loop[loop].start(desc),
-        lambda loop, text: print(f"supervisor: loop {loop}: {text}", file=sys.stderr,
-                                 flush=True))
+        lambda loop, text: logger("supervisor")(f"loop {loop}: {text}"))
 
 
 def run(argv: list[str] | None = None) -> int:
