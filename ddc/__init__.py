@@ -14,6 +14,8 @@ import sys
 
 from runtime.cli import Parser, run_main
 
+from .plant import FOREGROUND        # light: argparse only
+
 #: Sub-command -> (module under ddc, the one line ``ddc --help`` shows).  The line is the
 #: module's own ``help=`` (tests/test_cli.py keeps the two equal), written here too so
 #: listing the commands imports none of them.
@@ -30,13 +32,9 @@ COMMANDS = {
     "setpoint": ("setpoint", "request a new set point through the supervisor"),
     "watch": ("watch", "live view: PV, SP, MV, mode, countdown, trend"),
     "down": ("down", "stop every service of the site"),
-    "plant": ("plant", "run the plant simulator service (python -m plant_sim)"),
-    "router": ("plant", "run a Zenoh router (python -m runtime.router; zenohd in production)"),
+    **{name: ("plant", text) for name, (text, _) in FOREGROUND.items()},
     "log": ("log", "transient MCAP files: list, show, plot, follow, recover"),
 }
-
-#: Commands whose every option belongs to a service run in the foreground.
-FOREGROUND = ("plant", "router")
 
 
 def build_parser(chosen: str | None = None) -> Parser:

@@ -6,7 +6,7 @@ import json
 import math
 import sys
 
-from runtime.cli import CliError, Parser, finite, positive  # noqa: F401  (ddc's parsers)
+from runtime.cli import CliError, Parser, arg_type, finite, positive  # noqa: F401  (ddc's parsers)
 from runtime.cli import number as _number
 from schemas.plain import plain
 
@@ -15,14 +15,13 @@ from schemas.plain import plain
 number = _number(finite=False)
 
 
-def model_arg(text: str):
-    """An argparse type: ``KP,T,B,D[,A]`` as a valid SOPDT model (controller loaded only
-    when a model is given)."""
-    from controller.models import SOPDT
-    try:
-        return SOPDT.parse(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
+def _model(text: str):
+    from controller.models import SOPDT      # numpy only when a model is given
+    return SOPDT.parse(text)
+
+
+#: An argparse type: ``KP,T,B,D[,A]`` as a valid SOPDT model.
+model_arg = arg_type(_model)
 
 
 def values(text: str) -> list[float]:

@@ -31,8 +31,6 @@ class Commands:
         taken after the next sample had been published.
     rejections : runtime.reporting.Rejections
         The invalid ones by category.
-    last_reject : str or None
-        The reason the last one was rejected, as given to :meth:`reject`.
     latency : Delays
         Realtime: wall time from publishing a sample to taking its answer, for the
         answers in time, s.
@@ -41,7 +39,6 @@ class Commands:
     def __init__(self, rejections) -> None:
         self.received = self.accepted = self.stale = self.late = 0
         self.rejections = rejections
-        self.last_reject: str | None = None
         self.latency = Delays()
         self._taken = -1             # realtime: seq of the latest command taken
 
@@ -49,7 +46,6 @@ class Commands:
         """An invalid payload arrived at ``now`` (monotonic wall s)."""
         self.received += 1
         self.rejections.count(_KIND, category, reason, now)
-        self.last_reject = reason
 
     def ignore(self) -> None:
         """A valid command arrived after the plant stopped taking any."""

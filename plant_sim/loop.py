@@ -239,7 +239,7 @@ class PlantLoop:
                else max(0.0, now - w.last_valid),
                "wall_time": max(0.0, now - self.start_wall),
                "counters": self.counters(), "rejected": c.rejections.by_category(),
-               "last_reject": c.last_reject}
+               "last_reject": c.rejections.last_reason}
         if not cfg.lockstep:
             msg.update(self._realtime_status())
         return msg

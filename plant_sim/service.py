@@ -35,7 +35,7 @@ import heapq
 import threading
 import time
 
-from runtime.reporting import REASON_CHARS, Rejections, StatusPacer, logger
+from runtime.reporting import Rejections, StatusPacer, logger
 from runtime.session import undeclare
 from schemas import codec, keys
 from schemas.codec import WireError
@@ -140,9 +140,8 @@ class PlantService:
             try:
                 msg = codec.decode("mv_command", data, self.cfg.loop)
             except WireError as e:
-                with self._lock:     # the status's last_reject: the bare reason
-                    self._loop.reject(e.category, e.reason[:REASON_CHARS],
-                                      time.monotonic())
+                with self._lock:
+                    self._loop.reject(e.category, e.reason, time.monotonic())
                 return
             with self._lock:
                 self._put_pv(self._loop.take(msg, time.monotonic()))

@@ -55,8 +55,9 @@ class Rejections:
         self._categories = tuple(categories)
         self.by_kind: dict[str, dict[str, int]] = {
             k: dict.fromkeys(self._categories, 0) for k in kinds}
-        self.last: str | None = None            #: the last reason, for the status
-        self.total = 0                          #: every rejection since start
+        #: The last rejection's reason alone (at most :data:`REASON_CHARS`), or None.
+        self.last_reason: str | None = None
+        self._last_kind = ""
         self.log_period = float(log_period)
         self._logged: dict[tuple[str, str], float] = {}
 
@@ -66,13 +67,20 @@ class Rejections:
         (``now``: monotonic wall s)."""
         by = self.by_kind.setdefault(kind, dict.fromkeys(self._categories, 0))
         n = by[category] = by.get(category, 0) + 1
-        self.total += 1
-        self.last = f"{kind}: {reason}"[:REASON_CHARS]
+        self._last_kind, self.last_reason = kind, reason[:REASON_CHARS]
         last = self._logged.get((kind, category))
         if last is not None and now - last < self.log_period:
             return None
         self._logged[(kind, category)] = now
         return f"rejected {kind} message ({category}, {n} so far): {reason[:REASON_CHARS]}"
+
+    @property
+    def last(self) -> str | None:
+        """``"kind: reason"`` of the last rejection (at most :data:`REASON_CHARS`), for a
+        status, or None."""
+        if self.last_reason is None:
+            return None
+        return f"{self._last_kind}: {self.last_reason}"[:REASON_CHARS]
 
     def snapshot(self) -> dict[str, dict[str, int]]:
         """A copy of the counters by kind, for a status message."""

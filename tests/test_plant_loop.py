@@ -72,7 +72,7 @@ def test_commands_rejections_by_category_with_the_bare_last_reason():
     c.reject("not_json", "not UTF-8", 1.1)
     assert c.rejections.by_category() == {**dict.fromkeys(CATS, 0), "schema": 1,
                                           "not_json": 1}
-    assert c.last_reject == "not UTF-8" and c.received == 2 and c.accepted == 0
+    assert c.rejections.last_reason == "not UTF-8" and c.received == 2 and c.accepted == 0
 
 
 def test_delays_histogram_max_and_percentile():

@@ -15,7 +15,7 @@ def test_rejections_count_by_kind_and_rate_limit_the_log_line():
     line = r.count("pv_sample", "invalid", "third", now=1.01)
     assert "3 so far" in line
     assert r.snapshot() == {"pv_sample": {"malformed": 1, "invalid": 3, "out_of_range": 0}}
-    assert r.total == 4 and r.last == "pv_sample: third"
+    assert r.last == "pv_sample: third" and r.last_reason == "third"
     r.count("setpoint", "out_of_range", "r 1e9", now=2.0)               # a kind not listed
     assert r.by_category() == {"malformed": 1, "invalid": 3, "out_of_range": 1}
 
