@@ -35,7 +35,10 @@ STALE_S = 10.0
 def file_time(path: Path) -> str:
     """``YYYY-mm-dd HH:MM:SS`` from the file name, else its modification time."""
     from .transient_log import parse_name
-    name = parse_name(path.name)
+    return _time(path, parse_name(path.name))
+
+
+def _time(path: Path, name) -> str:
     if name:
         ts = name[1]
         return f"{ts[:4]}-{ts[4:6]}-{ts[6:8]} {ts[9:11]}:{ts[11:13]}:{ts[13:15]}"
@@ -46,7 +49,11 @@ def file_state(path: Path) -> str:
     """``complete``, ``writing`` (no footer yet) or ``crashed`` (no footer, and
     unchanged for :data:`STALE_S`)."""
     from schemas.mcaplog import is_complete
-    if is_complete(path):
+    return _state(path, is_complete(path))
+
+
+def _state(path: Path, complete: bool) -> str:
+    if complete:
         return "complete"
     return "writing" if time.time() - path.stat().st_mtime < STALE_S else "crashed"
 
@@ -67,11 +74,12 @@ def read_summary(path) -> tuple[dict, dict]:
     r0, r, t_start = _change(started, plan, rec, msgs.get("setpoint", []), step)
     fit, adopted, adopted_direction = _learnt(msgs)
     name = parse_name(path.name)
+    complete = is_complete(path)
     t = rec["t"]
     info = {
         "file": str(path), "kind": "step test" if step else "transient",
         "loop": started.get("loop") or (name[0] if name else None),
-        "time": file_time(path), "dm": started.get("dm") if step else None,
+        "time": _time(path, name), "dm": started.get("dm") if step else None,
         "r0": _num(r0), "r": _num(r), "direction": started.get("direction"),
         "t_start": float(t_start), "samples": int(t.size),
         "duration": float(t[-1] - t_start) if t.size else 0.0,
@@ -82,7 +90,7 @@ def read_summary(path) -> tuple[dict, dict]:
         "started": bool(started), "finished": done is not None,
         "aborted": next((e.get("reason", "") for e in events
                          if e["kind"] == "transient_aborted"), None),
-        "complete": is_complete(path), "state": file_state(path),
+        "complete": complete, "state": _state(path, complete),
     }
     return info, rec
 
