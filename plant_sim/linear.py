@@ -27,8 +27,8 @@ from .zoh import ZOHCache
 __all__ = ["LinearPlant", "lag_cascade", "second_order", "sopdt"]
 
 #: Up to this many states the state is a list of Python floats propagated by unrolled
-#: arithmetic: numpy's fixed cost per call (about 1 us, several times that with cold
-#: caches between the Zenoh messages of a service) exceeds a small product's work.
+#: arithmetic: numpy's fixed cost per call (worse with cold caches between the Zenoh
+#: messages of a service) exceeds a small product's work (bench.sim_bench).
 _UNROLL_MAX = 4
 
 

@@ -32,12 +32,11 @@ option, so a site file is validated by exactly the rules of the command line
 ``shared`` (default)
     one process per service kind hosts every loop of a ``group`` (loop key, default
     ``main``): ``python -m controller --site FILE --group main`` runs the controllers
-    of all those loops on one Zenoh session.  A loop at 10 Hz costs its controller
-    well under 1 % of a core, so 50 loops fit in one process per kind (measured by
-    ``python -m bench.loops_bench``; README "Many loops").
+    of all those loops on one Zenoh session, which is what lets dozens of loops share
+    a machine (the figures: ``python -m bench.loops_bench``, README "Many loops").
 ``per-loop``
     one process per service and loop (``--site FILE --loops NAME``): isolation at
-    about 60 MB of memory and one Python interpreter per process.
+    the cost of one Python interpreter (and its memory) per process.
 
 Pure parsing: no I/O beyond reading the file, no Zenoh.
 """

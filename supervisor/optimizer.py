@@ -379,7 +379,7 @@ def optimize_reactor(reactor, econ: ReactorEconomics | None = None, *,
     econ : ReactorEconomics, optional
         Prices and limits (default: :class:`ReactorEconomics()`).
     branch_end : BranchEnd, optional
-        Precomputed :func:`stable_branch_end` of this reactor (saves ~30 ms).
+        Precomputed :func:`stable_branch_end` of this reactor (saves its search).
 
     Returns
     -------
