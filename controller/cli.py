@@ -26,8 +26,9 @@ from pathlib import Path
 
 from runtime import session
 from schemas import keys
+from runtime.reporting import logger
 from runtime.cli import (CliError, add_site_arguments, arg_type, close_hosted, finite,
-                         loop_name, number, parse_number, parse_range, Parser, positive, read_json,
+                         loop_name, number, parse_range, Parser, positive, read_json,
                          run_main, site_loops, site_settings, Usage)
 
 from .models import PARAMS, SOPDT
@@ -41,8 +42,7 @@ _mv_limits = arg_type(lambda text: parse_range(text, "MV limits"))
 
 def log(loop: str, text: str) -> None:
     """One line on stderr in the name of loop ``loop``'s controller."""
-    from .service import loop_logger
-    loop_logger(loop)(text)
+    logger("controller", loop)(text)
 
 
 def _tuning(text: str):
@@ -50,10 +50,13 @@ def _tuning(text: str):
     if text in (ROBUST, TIGHT):
         return text
     try:
-        return parse_number(text, check=lambda v: v >= 0)
+        v = float(text)
     except ValueError:
-        raise ValueError(f"expected {ROBUST}, {TIGHT} or a closed-loop time constant in s "
-                         f"(finite, >= 0), got {text!r}") from None
+        raise ValueError(f"expected {ROBUST}, {TIGHT} or a closed-loop time constant in s, "
+                         f"got {text!r}") from None
+    if not (v >= 0 and v < float("inf")):
+        raise ValueError(f"a closed-loop time constant must be finite and >= 0: {text!r}")
+    return v
 
 
 def _model_of(d, where: str) -> SOPDT:

@@ -81,11 +81,6 @@ _OWN = ("pv_received", "resent_answered", "stale_samples", "mv_sent", "setpoints
         "setpoints_stale", "watchdog_trips", "plant_restarts", "publish_errors")
 
 
-def loop_logger(loop: str):
-    """The stderr log line of loop ``loop``'s controller (``controller[L]: text``)."""
-    return logger(f"controller[{loop}]")
-
-
 @dataclass
 class ServiceConfig:
     """How the controller runs (wall times in s).
@@ -139,7 +134,7 @@ class ControllerService:
         self._plant_mv = plant["mv"]
         self._desc_mv, self._desc_wall = None, 0.0   # a re-description (plant restart)
         self._lock = threading.RLock()
-        self._log = loop_logger(self.loop)
+        self._log = logger("controller", self.loop)
         self.ctl: TimeOptimalController | None = None
         self.counters = dict.fromkeys(_OWN, 0)
         self.rejections = Rejections(("pv_sample", "setpoint"), codec.CATEGORIES)
@@ -444,7 +439,9 @@ class ControllerService:
             self.pacer.soon()
         self.recorder.flush_idle()
         # Early statuses are not held back (min_gap 0): a trip is published at once.
-        if self.pacer.due(now):
+        # ("early or": `now` was read before the lock, so a status sent meanwhile by a
+        # sample callback can make the gap negative.)
+        if self.pacer.early or self.pacer.due(now):
             self._publish_status()
 
     def watch(self, now: float) -> None:

@@ -26,7 +26,7 @@ from pathlib import Path
 # numpy, mcap (through schemas.mcaplog) and the metrics load on first read, so that
 # `ddc log --help` and listing commands start without them.
 
-__all__ = ["read_summary", "file_time", "file_state", "STALE_S"]
+__all__ = ["read_summary", "file_time", "STALE_S"]
 
 #: A file without a footer not modified for this long is taken as left by a crash, s.
 STALE_S = 10.0
@@ -45,14 +45,9 @@ def _time(path: Path, name) -> str:
     return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(path.stat().st_mtime))
 
 
-def file_state(path: Path) -> str:
+def _state(path: Path, complete: bool) -> str:
     """``complete``, ``writing`` (no footer yet) or ``crashed`` (no footer, and
     unchanged for :data:`STALE_S`)."""
-    from schemas.mcaplog import is_complete
-    return _state(path, is_complete(path))
-
-
-def _state(path: Path, complete: bool) -> str:
     if complete:
         return "complete"
     return "writing" if time.time() - path.stat().st_mtime < STALE_S else "crashed"

@@ -153,10 +153,11 @@ def _transients(model, state: Path, loop: str, folder: Path, optimizer: bool,
     q, subs = _listen(session, loop)
     try:
         failures, seen = _table_start(model, folder, loop, true, row)
-        # A given model means no step test to wait for: the first request must still wait
-        # until the supervisor knows where the process rests (it refuses before).
-        _wait(q, lambda k, m: k == "supervisor_status" and m["condition"] == "ready", 60.0,
-              "the supervisor to be ready for set points")
+        if model is not None:
+            # No step test to wait for: the first request must still wait until the
+            # supervisor knows where the process rests (it refuses before).
+            _wait(q, lambda k, m: k == "supervisor_status" and m["condition"] == "ready",
+                  60.0, "the supervisor to be ready for set points")
         if optimizer:
             failures += _optimizer_changes(q, seen, row)
         failures += _operator_changes(session, q, loop, changes, row)

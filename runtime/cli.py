@@ -93,7 +93,12 @@ def parse_range(text: str, what: str = "PV range") -> tuple[float, float]:
     parts = str(text).split(":")
     if len(parts) != 2:
         raise ValueError(f"{what}: expected LO:HI, got {text!r}")
-    lo, hi = (parse_number(p, f"{what} in {text!r}") for p in parts)
+    try:
+        lo, hi = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"{what}: not a number in {text!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"{what}: must be finite: {text!r}")
     if not lo < hi:
         raise ValueError(f"{what}: need LO < HI (got {text!r})")
     return lo, hi

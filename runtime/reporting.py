@@ -25,10 +25,13 @@ __all__ = ["Rejections", "StatusPacer", "logger"]
 REASON_CHARS = 300
 
 
-def logger(name: str) -> Callable[[str], None]:
-    """A ``say(text)`` writing ``"NAME: text"`` to stderr, flushed (one line per event)."""
+def logger(name: str, loop: str | None = None) -> Callable[[str], None]:
+    """A ``say(text)`` writing ``"NAME: text"`` (``"NAME[LOOP]: text"`` for one loop's
+    log) to stderr, flushed (one line per event)."""
+    head = name if loop is None else f"{name}[{loop}]"
+
     def say(text: str) -> None:
-        print(f"{name}: {text}", file=sys.stderr, flush=True)
+        print(f"{head}: {text}", file=sys.stderr, flush=True)
     return say
 
 
@@ -55,9 +58,11 @@ class Rejections:
         self._categories = tuple(categories)
         self.by_kind: dict[str, dict[str, int]] = {
             k: dict.fromkeys(self._categories, 0) for k in kinds}
+        #: ``"kind: reason"`` of the last rejection, for a status (a service may also
+        #: note a reason of its own here); at most :data:`REASON_CHARS`, or None.
+        self.last: str | None = None
         #: The last rejection's reason alone (at most :data:`REASON_CHARS`), or None.
         self.last_reason: str | None = None
-        self._last_kind = ""
         self.log_period = float(log_period)
         self._logged: dict[tuple[str, str], float] = {}
 
@@ -67,20 +72,13 @@ class Rejections:
         (``now``: monotonic wall s)."""
         by = self.by_kind.setdefault(kind, dict.fromkeys(self._categories, 0))
         n = by[category] = by.get(category, 0) + 1
-        self._last_kind, self.last_reason = kind, reason[:REASON_CHARS]
+        self.last_reason = reason[:REASON_CHARS]
+        self.last = f"{kind}: {reason}"[:REASON_CHARS]
         last = self._logged.get((kind, category))
         if last is not None and now - last < self.log_period:
             return None
         self._logged[(kind, category)] = now
         return f"rejected {kind} message ({category}, {n} so far): {reason[:REASON_CHARS]}"
-
-    @property
-    def last(self) -> str | None:
-        """``"kind: reason"`` of the last rejection (at most :data:`REASON_CHARS`), for a
-        status, or None."""
-        if self.last_reason is None:
-            return None
-        return f"{self._last_kind}: {self.last_reason}"[:REASON_CHARS]
 
     def snapshot(self) -> dict[str, dict[str, int]]:
         """A copy of the counters by kind, for a status message."""

@@ -208,7 +208,10 @@ def test_every_command_is_listed_with_its_own_help_line():
     assert own == {name: text for name, (_, text) in COMMANDS.items()}
 
 
-_HEAVY = ("numpy", "scipy", "zenoh", "mcap", "zstandard", "matplotlib", "plant_sim.linear")
+_HEAVY = ("numpy", "scipy", "zenoh", "mcap", "zstandard", "matplotlib", "plant_sim.linear",
+          "controller")
+#: Light controller modules a command may name at start-up (ddc log: the file reader).
+_LIGHT = ("controller", "controller.transient_file")
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["status"], ["setpoint", "--help"],
@@ -218,8 +221,8 @@ def test_a_command_loads_only_what_it_needs(argv, tmp_path):
     listing or refusing imports none of the heavy modules (what makes start-up slow)."""
     code = ("import sys, ddc\n"
             f"rc = ddc.main({argv!r})\n"
-            f"print(sorted(m for m in sys.modules if m.split('.')[0] in {_HEAVY!r} "
-            f"or m in {_HEAVY!r}))")
+            f"print(sorted(m for m in sys.modules if (m.split('.')[0] in {_HEAVY!r} "
+            f"or m in {_HEAVY!r}) and m not in {_LIGHT!r}))")
     env = {"DDC_STATE": str(tmp_path), "PATH": "/usr/bin:/bin"}
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        timeout=60, env=env)

@@ -178,8 +178,10 @@ def test_three_changes_from_a_wrong_model_reach_the_optimum_and_files_refit_alik
     # A stale set point (seq not above the last) is ignored.
     bus.setpoint(0.6, seq=1)
     bus.wait_status(lambda s: s["counters"]["setpoints_stale"] == 1)
+    bus.wait_status(lambda s: "not above" in (s["last_reject"] or ""))   # and said why
     assert len(bus.events("transient_started")) == 3
     assert services.stop(ctl) == 0
+    assert "internal error" not in services.log(ctl)
     assert not bus.errors
 
 
