@@ -191,7 +191,7 @@ def test_a_site_of_ten_loops_comes_up_every_loop_makes_a_transient_and_all_stops
     assert set(seen["pids"]) == {"router"} | {f"{s}-{g}" for s in sitefile.SERVICES
                                               for g in ("east", "west")}
     refitted = {r["loop"] for r in seen["listed"] if r.get("fit") == "accepted"}
-    assert refitted == set(names), seen["listed"]
+    assert refitted == set(names), [r for r in seen["listed"] if r["loop"] not in refitted]
     per_loop = {n: [r for r in seen["listed"] if r["loop"] == n] for n in names}
     assert all(len(v) == 1 and v[0]["state"] == "complete" for v in per_loop.values()), per_loop
     for n in names:                                          # the table shows every loop
