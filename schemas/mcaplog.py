@@ -353,19 +353,24 @@ def recover(src, dst) -> int:
 
 
 def read_record(path, loop: str | None = None) -> dict:
-    """The sampled loop record of a log: ``t``, ``mv``, ``pv`` arrays (the MV answering
-    each PV sample, held until the next) plus the other messages by kind.
+    """The sampled loop record of a log: ``t``, ``mv``, ``pv`` arrays (the MV held from
+    each PV sample until the next) plus the other messages by kind.
 
     PV samples and MV commands are joined on ``seq``; a sample whose MV is missing (the
     last one of a crashed file, say) is dropped.  Samples are returned in ``seq`` order
-    with duplicates (re-sent samples) removed.
+    with duplicates (re-sent samples) removed.  The MV of a period is what the plant
+    says it held (the next sample's ``mv_applied``) where it says so, else the command:
+    on a real-time clock a late answer is applied late, or a clipped one clipped, and a
+    refit must see the input the process got, not the one that was asked for.
     """
-    pv, mv, other = {}, {}, {}
+    pv, mv, held, other = {}, {}, {}, {}
     for m in read_messages(path):
         if loop is not None and m.msg.get("loop") not in (None, loop):
             continue
         if m.kind == "pv_sample":
             pv.setdefault(m.msg["seq"], (m.msg["t"], m.msg["pv"]))
+            if "mv_applied" in m.msg:
+                held.setdefault(m.msg["seq"] - 1, m.msg["mv_applied"])
         elif m.kind == "mv_command":
             mv[m.msg["seq"]] = m.msg["mv"]
         else:
@@ -375,5 +380,5 @@ def read_record(path, loop: str | None = None) -> dict:
     return {"seq": np.array(seqs, dtype=int),
             "t": np.array([pv[s][0] for s in seqs], dtype=float),
             "pv": np.array([pv[s][1] for s in seqs], dtype=float),
-            "mv": np.array([mv[s] for s in seqs], dtype=float),
+            "mv": np.array([held.get(s, mv[s]) for s in seqs], dtype=float),
             "messages": other}

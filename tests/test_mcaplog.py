@@ -139,3 +139,22 @@ def test_tail_refuses_a_file_that_is_not_mcap(tmp_path):
     p.write_bytes(b"not an mcap file")
     with pytest.raises(ValueError, match="not an MCAP file"):
         Tail(p).poll()
+
+
+def test_record_mv_is_what_the_plant_held_when_it_says_so(tmp_path):
+    """On a real-time clock an answer can arrive after the next sample: the plant holds
+    the old MV a period longer and says so (mv_applied).  The record a refit reads must
+    carry the MV the process got; without mv_applied, the command."""
+    p = tmp_path / "late.mcap"
+    cmds = [0.0, 0.0, 1.0, 1.0, 1.0, 0.5]
+    held = {1: 0.0, 2: 0.0, 3: 0.0, 4: 1.0}            # seq 2's answer applied one late
+    with McapLog(p) as log:
+        for k, m in enumerate(cmds):
+            pv = {"loop": "L1", "seq": k, "t": float(k), "pv": 0.1 * k}
+            if k in held:
+                pv["mv_applied"] = held[k]
+            log.write("ddc/L1/pv", "pv_sample", pv)
+            log.write("ddc/L1/mv", "mv_command", {"loop": "L1", "seq": k, "t": float(k), "mv": m})
+    rec = read_record(p)
+    # period k's MV: the next sample's mv_applied, else (no such field) the command.
+    assert rec["mv"].tolist() == [0.0, 0.0, 0.0, 1.0, 1.0, 0.5]
