@@ -6,6 +6,7 @@ import math
 import sys
 
 import orjson
+from json.encoder import encode_basestring_ascii as _quote
 
 from controller.models import SOPDT
 from controller.switching import SwitchingResult, switching_times, switching_times_batch
@@ -97,6 +98,26 @@ def _parse_line(line: bytes) -> tuple[dict | None, str]:
     return out, ""
 
 
+_FLOATS = ("t2", "t4", "t5", "first_bound", "second_bound", "m0", "mf")
+
+
+def _line(res: SwitchingResult) -> str:
+    """``json.dumps(res.to_dict())``, byte for byte, written field by field: the batch's
+    one call per request, where the generic encoder costs more than the solve."""
+    parts = [f'{{"status": {_quote(str(res.status))}']
+    for k in _FLOATS:
+        v = getattr(res, k)
+        if v is None:
+            parts.append(f'"{k}": null')
+        elif type(v) is float and v - v == 0.0:          # finite: what json writes
+            parts.append(f'"{k}": {float.__repr__(v)}')
+        else:                                             # NaN, inf, numpy, int
+            parts.append(f'"{k}": {json.dumps(v)}')
+    parts.append(f'"reason": {_quote(res.reason)}')
+    parts.append(f'"warnings": [{", ".join(_quote(w) for w in res.warnings)}]}}')
+    return ", ".join(parts)
+
+
 def run_batch(path: str) -> int:
     """Solve every JSON Lines request of ``path`` (``-``: stdin) in one vectorised call
     and write one result line per request, in order; exit 1 if any is not usable."""
@@ -119,7 +140,7 @@ def run_batch(path: str) -> int:
         res = SwitchingResult("invalid", reason=why) if why else next(solved)
         if not res.usable:
             worst = 1
-        out.append(json.dumps(res.to_dict()))
+        out.append(_line(res))
     if out:
         sys.stdout.write("\n".join(out) + "\n")
     return worst

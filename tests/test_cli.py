@@ -236,3 +236,19 @@ def test_batch_reads_nan_and_overflow_like_json_and_the_solver_says_why():
     reasons = [json.loads(line)["reason"] for line in out.splitlines()]
     assert code == 1 and reasons[0] == "T must be a finite number (got nan)"
     assert reasons[1] == "T must be a finite number (got inf)" and reasons[2].startswith("not JSON")
+
+
+def test_batch_lines_are_json_dumps_of_the_result_byte_for_byte():
+    from controller.switching import SwitchingResult, switching_times_batch
+    from ddc.times import _line
+    rng = np.random.default_rng(3)
+    n = 400
+    res = switching_times_batch(rng.choice([-2, 1], n) * rng.uniform(0.1, 3, n),
+                                rng.uniform(0.5, 50, n), rng.uniform(-0.2, 1.2, n),
+                                rng.uniform(-0.5, 1.5, n), rng.uniform(-0.5, 1.5, n), 1.0, 0.0,
+                                m0=np.where(rng.random(n) < 0.3, rng.uniform(-1, 2, n), np.nan))
+    res += [SwitchingResult("invalid", reason='not JSON: "quoted" \u00e9'),
+            SwitchingResult("ok", t2=float("nan"), t4=float("inf"), warnings=["a", "b"])]
+    assert len({r.status for r in res}) >= 3
+    for r in res:
+        assert _line(r) == json.dumps(r.to_dict())
