@@ -59,6 +59,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .estimator import DisturbanceEstimator, plan_with_disturbance
 from .models import SOPDT, ModelState, propagate
 from .pid import PID
 from .plan import plan_from_state
@@ -102,7 +103,18 @@ SWITCH_TIMINGS = tuple(timing.value for timing in SwitchTiming)
 DEFAULT_SWITCH_TIMING = SwitchTiming.AVERAGE.value
 REST_MAX_SAMPLES = 5000     # cap on the rest-point history (samples)
 SPACINGS = 5                # sample spacings the held period is estimated from
+#: Corrective moves at most per transient (the fast finish, module docstring): one is the
+#: rule; a second only when the first was planned on a disturbance estimate that moved.
+MAX_CORRECTIONS = 2
+#: A correction is planned when the estimator's predicted rest PV misses ``r`` by more
+#: than this fraction of the settling band (and by more than CORRECTION_SIGMAS of its
+#: own uncertainty): inside half the band the PID's finish is already within the band.
+CORRECTION_BAND = 0.5
+CORRECTION_SIGMAS = 3.0
+#: Weight of the newest innovation in the running noise estimate (noise_sd is None).
+NOISE_WEIGHT = 1.0 / 64.0
 UP, DOWN = "up", "down"
+REST, MOVING = "rest", "moving"       # how a transient started (Transient.start)
 
 
 def _finite_number(x) -> bool:
@@ -119,6 +131,7 @@ class _Plan(NamedTuple):
     c_ref: float
     m_ref: float
     model: SOPDT
+    est: DisturbanceEstimator | None = None   # planned from (on the plan's model)
 
 
 @dataclass
@@ -144,6 +157,8 @@ class Transient:
     mf: float
     state: ModelState
     replans: int = 0
+    start: str = REST          # "rest", or "moving": planned from a process not at rest
+    corrections: int = 0       # fast-finish corrective moves so far
     t: list = field(default_factory=list)
     mv: list = field(default_factory=list)
     pv: list = field(default_factory=list)
@@ -214,6 +229,15 @@ class TimeOptimalController:
         ``"average"`` (default) the planned MV's time-average over the period, which
         needs ``dt``; ``"sample"`` the old bound until the next sample, as an on/off
         final control element must.
+    estimate : bool
+        Run the Kalman state and disturbance estimator (module docstring, Estimation):
+        plans and re-plans from its state, the PID regulates its filtered PV, and the
+        fast finish corrects a predicted miss at t5.  False: the paper's loop (plans from
+        the rest point, the open-loop model state mid-transient, the PID on the raw PV).
+    noise_sd : float, optional
+        PV measurement noise SD, PV units, for the estimator's uncertainty figures (the
+        filter's gains do not depend on it).  Default: measured from the innovations
+        while regulating.
     """
 
     def __init__(self, model, mv_min: float, mv_max: float, pid: PID | None = None, *,
@@ -221,7 +245,8 @@ class TimeOptimalController:
                  settle_time: float | None = None, max_after_t5: float | None = None,
                  mv0: float | None = None, setpoint: float | None = None,
                  handoff: bool = True, tau_c: float | str | None = DEFAULT_TAU_C,
-                 switch_timing: str = DEFAULT_SWITCH_TIMING) -> None:
+                 switch_timing: str = DEFAULT_SWITCH_TIMING, estimate: bool = True,
+                 noise_sd: float | None = None) -> None:
         models = model if isinstance(model, dict) else {UP: model, DOWN: model}
         for m in models.values():
             why = m.problem()
@@ -263,6 +288,14 @@ class TimeOptimalController:
         self._events: list[dict] = []
         self.counters = {"samples": 0, "rejected_samples": 0, "setpoints_accepted": 0,
                          "setpoints_refused": 0, "replans": 0, "transients": 0}
+        if noise_sd is not None and not (_finite_number(noise_sd) and noise_sd >= 0):
+            raise ValueError(f"noise_sd must be a finite number >= 0 (got {noise_sd!r})")
+        self.estimate = bool(estimate)
+        self.est: DisturbanceEstimator | None = None     # made at the first sample
+        self._noise_given = noise_sd
+        self._innov_var: float | None = None            # running noise estimate, PV^2
+        if self.estimate:
+            self.counters["corrections"] = 0
 
     # ------------------------------------------------------------------ inputs
     def model_for(self, r0: float, r: float) -> SOPDT:
@@ -276,6 +309,8 @@ class TimeOptimalController:
             raise ValueError(f"invalid model: {why}")
         for d in (UP, DOWN) if direction is None else (direction,):
             self.models[d] = model.normalized()
+        if self.est is not None and not self._on_plan():
+            self._est_model(self.tuning_model())
 
     def tuning_model(self) -> SOPDT:
         """The model the PID is tuned from by default: the ``up`` model, or, when the two
@@ -362,7 +397,7 @@ class TimeOptimalController:
         if self.t is None:
             raise RuntimeError("set_auto needs a PV sample first")
         self.setpoint = self.pv if r is None else float(r)
-        self.pid.set_auto(self.t, self.pv, self.setpoint, self.mv)
+        self.pid.set_auto(self.t, self._pid_pv(self.pv), self.setpoint, self.mv)
         self.mode = REGULATING
 
     # ------------------------------------------------------------------ the sample
@@ -380,10 +415,13 @@ class TimeOptimalController:
         self.counters["samples"] += 1
         if self.t is None:
             self._first_sample(t, pv)
-        elif self._on_plan():
-            # The model runs beside the plant under the MV held since the last sample.
-            tr = self.transient
-            tr.state = propagate(tr.model, tr.state, self.mv, t - self.t)
+        else:
+            if self._on_plan():
+                # The model runs beside the plant under the MV held since the last sample.
+                tr = self.transient
+                tr.state = propagate(tr.model, tr.state, self.mv, t - self.t)
+            if self.est is not None:
+                self._estimate(t, pv)
         self.t, self.pv = t, pv
         if self._pending is not None:
             r, self._pending = self._pending, None
@@ -401,8 +439,56 @@ class TimeOptimalController:
         self.mv = self.pid.output if self.mv is None else self.mv
         self.setpoint = pv if self.setpoint is None else self.setpoint
         self.t, self.pv = t, pv
+        if self.estimate:
+            self.est = DisturbanceEstimator(self.tuning_model(), pv, self.mv,
+                                            noise_sd=self._noise_scale(pv))
+            self.est.update(t, pv, self.mv)
         if self.mode == REGULATING:
-            self.pid.set_auto(t, pv, self.setpoint, self.mv)
+            self.pid.set_auto(t, self._pid_pv(pv), self.setpoint, self.mv)
+
+    # ------------------------------------------------------------------ estimation
+    def _noise_scale(self, pv: float) -> float:
+        """The noise SD (PV units, > 0) the estimator's uncertainties are scaled by:
+        given, else measured (:meth:`noise_sd`), else a tiny placeholder (only the
+        filter's uncertainty figures depend on it, not its gains)."""
+        sd = self.noise_sd()
+        return sd if sd and sd > 0 else 1e-6 * max(1.0, abs(pv))
+
+    def noise_sd(self) -> float | None:
+        """PV measurement noise SD, PV units: as given, else the RMS innovation while
+        regulating (None before any)."""
+        if self._noise_given is not None:
+            return float(self._noise_given)
+        return None if self._innov_var is None else math.sqrt(self._innov_var)
+
+    def _estimate(self, t: float, pv: float) -> None:
+        """Update the estimator with the sample, under the MV held since the last one."""
+        self.est.update(t, pv, self.mv)
+        if self.mode == REGULATING and self.transient is None:
+            # At rest the innovation is the noise (the filter's own PV error is ~5 % of
+            # it at the default tuning), so its RMS measures the noise.
+            v = self.est.innovation ** 2
+            iv = self._innov_var
+            self._innov_var = v if iv is None else iv + NOISE_WEIGHT * (v - iv)
+
+    def _est_model(self, model: SOPDT) -> None:
+        """Run the estimator on ``model`` from now (a model adopted at rest)."""
+        if self.est.model != model.normalized():
+            self.est = self._fresh_estimator(model)
+
+    def _fresh_estimator(self, model: SOPDT) -> DisturbanceEstimator:
+        """An estimator on ``model`` brought up on the samples of the current rest
+        stretch (the rest point's window, :meth:`_rest_window`): the old model's
+        estimate is not carried over, since a model worth replacing gave a poor one."""
+        rows = self._rest_window() or list(self._recent)
+        t, mv, pv = (np.array(x) for x in zip(*rows))
+        return DisturbanceEstimator.from_record(model, t, pv, mv,
+                                                noise_sd=self._noise_scale(float(pv[-1])))
+
+    def _pid_pv(self, pv: float) -> float:
+        """What the PID measures: the estimator's filtered PV (the noise would otherwise
+        reach the MV through the PID's gain and derivative), or the raw PV."""
+        return self.est.pv_hat if self.est is not None else pv
 
     def _on_plan(self) -> bool:
         """A transient's plan drives the MV now (BANG1, BANG2 or HOLD)."""
@@ -435,15 +521,21 @@ class TimeOptimalController:
         reaches back past the start of the current REGULATING (or MANUAL) stretch, so
         a change asked for soon after the last one's hand-off is planned from the few
         samples since, not from an average that includes that transient."""
-        if not self._rest:
+        rows = self._rest_window()
+        if not rows:
             return self.pv, self.mv
+        _, mv, pv = zip(*rows)
+        return float(np.mean(pv)), float(np.mean(mv))
+
+    def _rest_window(self) -> list:
+        """The samples ``(t, mv, pv)`` of the current REGULATING or MANUAL stretch in the
+        last ``T`` s (at least ``preroll`` of them when there are): the rest point's."""
+        if not self._rest:
+            return []
         window = max(m.T for m in self.models.values())
         stretch = list(self._rest)
         rows = [x for x in stretch if x[0] >= stretch[-1][0] - window]
-        if len(rows) < self.preroll:
-            rows = stretch[-self.preroll:]
-        _, mv, pv = zip(*rows)
-        return float(np.mean(pv)), float(np.mean(mv))
+        return rows if len(rows) >= self.preroll else stretch[-self.preroll:]
 
     def _plan(self, r: float) -> _Plan:
         """The plan set point ``r`` gets now (:meth:`preview` and :meth:`_start` both use
@@ -452,13 +544,24 @@ class TimeOptimalController:
         of the change's direction."""
         if self._on_plan():
             tr = self.transient
-            mf = tr.m_ref + (r - tr.c_ref) / tr.model.Kp
-            res = plan_from_state(tr.model, tr.state, mf, self.mv_max, self.mv_min)
-            return _Plan(res, True, tr.c_ref, tr.m_ref, tr.model)
+            if self.est is not None:
+                res = plan_with_disturbance(self.est, r, self.mv_max, self.mv_min)
+            else:
+                mf = tr.m_ref + (r - tr.c_ref) / tr.model.Kp
+                res = plan_from_state(tr.model, tr.state, mf, self.mv_max, self.mv_min)
+            return _Plan(res, True, tr.c_ref, tr.m_ref, tr.model, self.est)
         c_ref, m_ref = self._rest_point()
         model = self.model_for(c_ref, r)
         res = switching_times(model, c_ref, r, self.mv_max, self.mv_min, m0=m_ref)
-        return _Plan(res, False, c_ref, m_ref, model)
+        est = None
+        if self.est is not None and res.status not in (DEGENERATE, INVALID):
+            # From where the process is (moving or not, under whatever load), not from
+            # the rest point: the estimator on the direction's model.
+            est = self.est
+            if est.model != model.normalized():
+                est = self._fresh_estimator(model)
+            res = plan_with_disturbance(est, r, self.mv_max, self.mv_min)
+        return _Plan(res, False, c_ref, m_ref, model, est)
 
     def _start(self, t: float, r: float) -> None:
         """Act on the pending set point ``r`` at sample time ``t`` (s), the new time
@@ -501,9 +604,14 @@ class TimeOptimalController:
         """A new transient from rest at ``t`` (s) to ``r`` on ``plan``, its record opened
         with the pre-roll."""
         res, c_ref, m_ref, model = plan.result, plan.c_ref, plan.m_ref, plan.model
+        start = REST
+        if plan.est is not None:
+            self.est = plan.est
+            if self._moving(plan.est, r, c_ref):
+                start = MOVING
         tr = Transient(t, c_ref, r, c_ref, m_ref, model, UP if r >= c_ref else DOWN,
                        t + res.t2, t + res.t4, t + res.t5, res.first_bound,
-                       res.second_bound, res.mf, ModelState.at_rest(m_ref))
+                       res.second_bound, res.mf, ModelState.at_rest(m_ref), start=start)
         for s in self._recent:                # the pre-roll opens the record
             tr.t.append(s[0]), tr.mv.append(s[1]), tr.pv.append(s[2])
         self.transient = tr
@@ -512,35 +620,87 @@ class TimeOptimalController:
         self.counters["setpoints_accepted"] += 1
         self.counters["transients"] += 1
         self._emit("transient_started", r0=c_ref, r=r, m0=m_ref, model=model.to_dict(),
-                   plan=tr.plan_dict(), warnings=res.warnings)
+                   plan=tr.plan_dict(), warnings=res.warnings, start=start)
+
+    def _moving(self, est: DisturbanceEstimator, r: float, c_ref: float) -> bool:
+        """Whether the process was not at rest when a change to ``r`` started: the
+        estimator's predicted rest PV (the MV held) is away from its PV estimate by more
+        than half the settling band of the change, and by more than three of the
+        estimate's SDs (the noise scaled)."""
+        off = abs(est.rest_pv() - est.pv_hat)
+        return off > max(CORRECTION_BAND * self.settle_band * abs(r - c_ref),
+                         CORRECTION_SIGMAS * self._rest_pv_sd(est))
+
+    def _rest_pv_sd(self, est: DisturbanceEstimator) -> float:
+        """SD (PV units) of the estimator's rest PV: ``|Kp|`` times ``d``'s SD, in the
+        units of the measured noise."""
+        scale = (self.noise_sd() or 0.0) / est.noise_sd
+        return abs(est.model.Kp) * est.disturbance_sd * scale
 
     def _advance(self, t: float, pv: float) -> float:
         """Take the switches due at ``t`` (s) and return the MV for this sample."""
         tr = self.transient
+        y = self._pid_pv(pv)     # what the PID sees
         # A tiny tolerance so a switch planned exactly on a sample is taken at it.
         eps = 1e-9 * max(1.0, abs(t))
         if tr is None and self.mode == HOLD:  # without hand-off the record may be closed
-            return self.pid.track(t, pv, self.mv)
+            return self.pid.track(t, y, self.mv)
         if self.mode == BANG1 and t >= tr.t2 - eps:
             self.mode = BANG2
             self._emit("switched", to=BANG2.value, planned=tr.t2)
         if self.mode == BANG2 and t >= tr.t4 - eps:
             self.mode = HOLD
             self._emit("switched", to=HOLD.value, planned=tr.t4)
-        if self.mode == HOLD and self.handoff and t >= tr.t5 - eps:
+        if (self.mode == HOLD and self.handoff and t >= tr.t5 - eps
+                and not self._correct(t, tr)):
             self.mode = REGULATING
-            self.pid.set_auto(t, pv, tr.r, tr.mf)
+            self.pid.set_auto(t, y, tr.r, tr.mf)
             self._emit("handoff", planned=tr.t5, pv=pv)
             return self.pid.output
         if self.mode in (BANG1, BANG2):
-            return self.pid.track(t, pv, self._bang_mv(tr, t, eps))
+            return self.pid.track(t, y, self._bang_mv(tr, t, eps))
         if self.mode == HOLD:
-            return self.pid.track(t, pv, tr.mf)
+            return self.pid.track(t, y, tr.mf)
         if self.mode == MANUAL:
-            return self.pid.track(t, pv, self.mv)
+            return self.pid.track(t, y, self.mv)
         if self.mode == STEP_TEST:
-            return self.pid.track(t, pv, self._step_test(t, pv))
-        return self.pid.update(t, pv)
+            return self.pid.track(t, y, self._step_test(t, pv))
+        return self.pid.update(t, y)
+
+    def _correct(self, t: float, tr: Transient) -> bool:
+        """The fast finish (module docstring): at t5, when the estimator predicts that
+        holding ``mf`` leaves the PV off ``r`` by more than :data:`CORRECTION_BAND` of
+        the settling band (and by more than :data:`CORRECTION_SIGMAS` of the
+        prediction's SD), plan a corrective minimum-time move from the estimated state
+        and follow it (BANG1 again); True when one was planned."""
+        est = self.est
+        if est is None or tr.corrections >= MAX_CORRECTIONS:
+            return False
+        miss = est.rest_pv(tr.mf) - tr.r
+        tol = max(CORRECTION_BAND * self.settle_band * abs(tr.r - tr.r0),
+                  CORRECTION_SIGMAS * self._rest_pv_sd(est))
+        if not abs(miss) > tol:
+            return False
+        p = plan_with_disturbance(est, tr.r, self.mv_max, self.mv_min)
+        if not p.ok:
+            return False
+        tr.corrections += 1
+        tr.t2, tr.t4, tr.t5 = t + p.t2, t + p.t4, t + p.t5
+        tr.first_bound, tr.second_bound, tr.mf = p.first_bound, p.second_bound, p.mf
+        self.mode = BANG1
+        self.counters["corrections"] += 1
+        self._emit("corrected", miss=miss, plan=tr.plan_dict())
+        self._advance_switches(t, tr)
+        return True
+
+    def _advance_switches(self, t: float, tr: Transient) -> None:
+        """Take the plan's switches already due at ``t`` (a correction with a zero-length
+        segment)."""
+        eps = 1e-9 * max(1.0, abs(t))
+        if self.mode == BANG1 and t >= tr.t2 - eps:
+            self.mode = BANG2
+        if self.mode == BANG2 and t >= tr.t4 - eps:
+            self.mode = HOLD
 
     def _bang_mv(self, tr: Transient, t: float, eps: float) -> float:
         """The MV (MV units) over the period from ``t`` in BANG1 or BANG2: the segment's
@@ -612,7 +772,8 @@ class TimeOptimalController:
         out = {"mode": str(self.mode), "t": self.t, "pv": self.pv, "sp": self.setpoint,
                "mv": self.mv, "pid_mode": str(self.pid.mode), "pid": self.pid.terms._asdict(),
                "models": {d: m.to_dict() for d, m in self.models.items()},
-               "counters": dict(self.counters), "plan": None}
+               "counters": dict(self.counters), "plan": None,
+               "estimate": None if self.est is None else self.est.snapshot()}
         if tr is not None:
             out["plan"] = tr.plan_dict()
             if self.mode in ON_PLAN and self.t is not None:
