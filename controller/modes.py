@@ -60,7 +60,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .estimator import DisturbanceEstimator, plan_with_disturbance
-from .models import SOPDT, ModelState, propagate
+from .models import SOPDT, ModelState, propagate, response_from_state
 from .pid import PID
 from .plan import plan_from_state
 from .switching import DEGENERATE, INVALID, SwitchingResult, switching_times
@@ -111,6 +111,12 @@ MAX_CORRECTIONS = 2
 #: own uncertainty): inside half the band the PID's finish is already within the band.
 CORRECTION_BAND = 0.5
 CORRECTION_SIGMAS = 3.0
+#: The plan is abandoned for the PID when the filtered PV runs ahead of the plan's own
+#: prediction, in the direction of the change, by more than this fraction of the change
+#: (and CORRECTION_SIGMAS of the noise): the model is far off (a gain half the plant's,
+#: a dead time three times too long), and finishing its bang-bang would overshoot by
+#: about the model's error.  A model within a few tens of percent stays below it.
+GUARD_FRACTION = 0.25
 #: Weight of the newest innovation in the running noise estimate (noise_sd is None).
 NOISE_WEIGHT = 1.0 / 64.0
 UP, DOWN = "up", "down"
@@ -657,6 +663,14 @@ class TimeOptimalController:
             self.pid.set_auto(t, y, tr.r, tr.mf)
             self._emit("handoff", planned=tr.t5, pv=pv)
             return self.pid.output
+        if self.mode in (BANG1, BANG2) and self._off_plan(t, tr):
+            self.mode = REGULATING
+            tr.t5 = t                         # the record settles from the hand-off
+            self.pid.set_auto(t, y, tr.r, self.mv)
+            self._emit("abandoned", pv=pv, reason="the PV ran ahead of the plan's "
+                       f"prediction by more than {GUARD_FRACTION:.0%} of the change: "
+                       "model far off; the PID finishes")
+            return self.pid.update(t, y)
         if self.mode in (BANG1, BANG2):
             return self.pid.track(t, y, self._bang_mv(tr, t, eps))
         if self.mode == HOLD:
@@ -666,6 +680,25 @@ class TimeOptimalController:
         if self.mode == STEP_TEST:
             return self.pid.track(t, y, self._step_test(t, pv))
         return self.pid.update(t, y)
+
+    def _off_plan(self, t: float, tr: Transient) -> bool:
+        """The model-mismatch guard (:data:`GUARD_FRACTION`): on the first plan of a
+        change from rest, whether the filtered PV is ahead of the plan's predicted PV
+        (the model's response to the planned MV from the rest point)."""
+        if self.est is None or tr.replans or tr.corrections or tr.start != REST:
+            return False
+        m = tr.model
+        tau = t - tr.t_start - m.dead_time
+        if tau <= 0:
+            predicted = tr.c_ref
+        else:
+            y = response_from_state(m, ModelState.at_rest(tr.m_ref), [tau],
+                                    [0.0, tr.t2 - tr.t_start, tr.t4 - tr.t_start],
+                                    [tr.first_bound, tr.second_bound, tr.mf])[0]
+            predicted = tr.c_ref + m.Kp * (y - tr.m_ref)
+        ahead = (self.est.pv_hat - predicted) * math.copysign(1.0, tr.r - tr.r0)
+        return ahead > max(GUARD_FRACTION * abs(tr.r - tr.r0),
+                           CORRECTION_SIGMAS * (self.noise_sd() or 0.0))
 
     def _correct(self, t: float, tr: Transient) -> bool:
         """The fast finish (module docstring): at t5, when the estimator predicts that
