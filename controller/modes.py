@@ -111,13 +111,20 @@ MAX_CORRECTIONS = 2
 #: own uncertainty): inside half the band the PID's finish is already within the band.
 CORRECTION_BAND = 0.5
 CORRECTION_SIGMAS = 3.0
-#: The plan is abandoned for the PID when the filtered PV runs ahead of the plan's own
+#: ... the fast finish corrects when the PV predicted with mf held leaves this fraction
+#: of the settling band within FINISH_HORIZON major time constants of t5.
+FINISH_BAND = 1.0
+FINISH_HORIZON = 3.0
+#: The plan is abandoned for the PID when the PV runs ahead of the plan's own
 #: prediction, in the direction of the change, by more than this fraction of the change
 #: (and CORRECTION_SIGMAS of the noise): the model is far off (a gain half the plant's,
 #: a dead time three times too long), and finishing its bang-bang would overshoot by
 #: about the model's error.  A model within a few tens of percent stays below it.
 GUARD_FRACTION = 0.25
-#: Weight of the newest innovation in the running noise estimate (noise_sd is None).
+#: The PID measures the filtered PV when the raw PV's noise would move the MV by more
+#: than this fraction of its span (one SD; :meth:`TimeOptimalController.filtering`).
+FILTER_MV_FRACTION = 0.01
+#: Weight of the newest sample in the running noise estimate (noise_sd is None).
 NOISE_WEIGHT = 1.0 / 64.0
 UP, DOWN = "up", "down"
 REST, MOVING = "rest", "moving"       # how a transient started (Transient.start)
@@ -138,6 +145,7 @@ class _Plan(NamedTuple):
     m_ref: float
     model: SOPDT
     est: DisturbanceEstimator | None = None   # planned from (on the plan's model)
+    start: str = "rest"                       # "rest" or "moving" (Transient.start)
 
 
 @dataclass
@@ -299,7 +307,7 @@ class TimeOptimalController:
         self.estimate = bool(estimate)
         self.est: DisturbanceEstimator | None = None     # made at the first sample
         self._noise_given = noise_sd
-        self._innov_var: float | None = None            # running noise estimate, PV^2
+        self._d2_var: float | None = None     # running mean square of the PV's 2nd difference
         if self.estimate:
             self.counters["corrections"] = 0
 
@@ -461,26 +469,33 @@ class TimeOptimalController:
         return sd if sd and sd > 0 else 1e-6 * max(1.0, abs(pv))
 
     def noise_sd(self) -> float | None:
-        """PV measurement noise SD, PV units: as given, else the RMS innovation while
-        regulating (None before any)."""
+        """PV measurement noise SD, PV units: as given, else measured while regulating
+        after the last transient closed (None before any): from the PV's second
+        differences, which for white noise have variance ``6 sigma^2`` and hardly see a
+        smooth motion of the process (the innovations would: a model's error, on a
+        nonlinear plant, is not noise)."""
         if self._noise_given is not None:
             return float(self._noise_given)
-        return None if self._innov_var is None else math.sqrt(self._innov_var)
+        return None if self._d2_var is None else math.sqrt(self._d2_var / 6.0)
 
     def _estimate(self, t: float, pv: float) -> None:
-        """Update the estimator with the sample, under the MV held since the last one."""
+        """Update the estimator with the sample, under the MV held since the last one,
+        and the noise estimate (:meth:`noise_sd`)."""
         self.est.update(t, pv, self.mv)
-        if self.mode == REGULATING and self.transient is None:
-            # At rest the innovation is the noise (the filter's own PV error is ~5 % of
-            # it at the default tuning), so its RMS measures the noise.
-            v = self.est.innovation ** 2
-            iv = self._innov_var
-            self._innov_var = v if iv is None else iv + NOISE_WEIGHT * (v - iv)
+        if self.mode == REGULATING and self.transient is None and len(self._recent) >= 2:
+            d2 = pv - 2.0 * self._recent[-1][2] + self._recent[-2][2]
+            v = d2 * d2
+            dv = self._d2_var
+            self._d2_var = v if dv is None else dv + NOISE_WEIGHT * (v - dv)
 
     def _est_model(self, model: SOPDT) -> None:
         """Run the estimator on ``model`` from now (a model adopted at rest)."""
         if self.est.model != model.normalized():
-            self.est = self._fresh_estimator(model)
+            self._use_estimator(self._fresh_estimator(model))
+
+    def _use_estimator(self, est: DisturbanceEstimator) -> None:
+        """Run ``est`` from now."""
+        self.est = est
 
     def _fresh_estimator(self, model: SOPDT) -> DisturbanceEstimator:
         """An estimator on ``model`` brought up on the samples of the current rest
@@ -492,9 +507,26 @@ class TimeOptimalController:
                                                 noise_sd=self._noise_scale(float(pv[-1])))
 
     def _pid_pv(self, pv: float) -> float:
-        """What the PID measures: the estimator's filtered PV (the noise would otherwise
-        reach the MV through the PID's gain and derivative), or the raw PV."""
-        return self.est.pv_hat if self.est is not None else pv
+        """What the PID measures: the estimator's filtered PV when the measurement noise
+        matters (:meth:`filtering`), else the raw PV (PV units)."""
+        est = self.est
+        if est is None or not self.filtering():
+            return pv
+        return est.pv_hat
+
+    def filtering(self) -> bool:
+        """Whether the PID measures the filtered PV: when the noise it would pass to the
+        MV from the raw PV, its high-frequency gain ``|Kc| (1 + N)`` (``|Kc|`` for a PI)
+        times the measured noise SD, exceeds :data:`FILTER_MV_FRACTION` of the MV span.
+        Below that the raw PV: the filter is model-based, and in the loop it adds the
+        model's error (on the reactor, a nonlinear plant, 5-14 % overshoot after the
+        hand-off) to remove noise that hardly moves the MV."""
+        sd = self.noise_sd()
+        if not sd:
+            return False
+        p = self.pid
+        gain = abs(p.Kc) * ((1.0 + p.N) if p.Td > 0 else 1.0)
+        return gain * sd > FILTER_MV_FRACTION * (self.mv_max - self.mv_min)
 
     def _on_plan(self) -> bool:
         """A transient's plan drives the MV now (BANG1, BANG2 or HOLD)."""
@@ -559,15 +591,40 @@ class TimeOptimalController:
         c_ref, m_ref = self._rest_point()
         model = self.model_for(c_ref, r)
         res = switching_times(model, c_ref, r, self.mv_max, self.mv_min, m0=m_ref)
-        est = None
+        est, start = None, REST
         if self.est is not None and res.status not in (DEGENERATE, INVALID):
-            # From where the process is (moving or not, under whatever load), not from
-            # the rest point: the estimator on the direction's model.
-            est = self.est
-            if est.model != model.normalized():
+            if self._at_rest(r, c_ref):
+                # Anchored at the rest point: a linear model is planned with about where
+                # the process is now (a nonlinear plant's next rest point is nearer this
+                # one than the last anchor), and the running estimate's disturbance,
+                # still converging after the last transient, does not enter the plan.
                 est = self._fresh_estimator(model)
+            else:
+                # Moving: from where the process is, under whatever load.
+                est, start = self.est, MOVING
+                if est.model != model.normalized():
+                    est = self._fresh_estimator(model)
             res = plan_with_disturbance(est, r, self.mv_max, self.mv_min)
-        return _Plan(res, False, c_ref, m_ref, model, est)
+        return _Plan(res, False, c_ref, m_ref, model, est, start)
+
+    def _at_rest(self, r: float, c_ref: float) -> bool:
+        """Whether the process is at rest for a change to ``r``: the current REGULATING
+        or MANUAL stretch has lasted a major time constant ``T`` and the PV's linear
+        trend over it moved by less than half the settling band of the change (or three
+        SDs of that trend's own noise, if more).  Model-free, so a model that is off
+        (a nonlinear plant's) does not make a resting process look as if it moved."""
+        rows = self._rest_window()
+        if len(rows) < max(3, self.preroll):
+            return False
+        t, _, pv = (np.array(x) for x in zip(*rows))
+        span = t[-1] - t[0]
+        if span < max(m.T for m in self.models.values()) - 2.0 * self._period(t[-1]):
+            return False
+        slope, icpt = np.polyfit(t - t[0], pv, 1)
+        sigma = float(np.std(pv - (icpt + slope * (t - t[0]))))
+        drift = abs(slope) * span
+        return drift <= max(CORRECTION_BAND * self.settle_band * abs(r - c_ref),
+                            CORRECTION_SIGMAS * sigma * math.sqrt(12.0 / t.size))
 
     def _start(self, t: float, r: float) -> None:
         """Act on the pending set point ``r`` at sample time ``t`` (s), the new time
@@ -610,11 +667,9 @@ class TimeOptimalController:
         """A new transient from rest at ``t`` (s) to ``r`` on ``plan``, its record opened
         with the pre-roll."""
         res, c_ref, m_ref, model = plan.result, plan.c_ref, plan.m_ref, plan.model
-        start = REST
-        if plan.est is not None:
-            self.est = plan.est
-            if self._moving(plan.est, r, c_ref):
-                start = MOVING
+        start = plan.start
+        if plan.est is not None and plan.est is not self.est:
+            self._use_estimator(plan.est)
         tr = Transient(t, c_ref, r, c_ref, m_ref, model, UP if r >= c_ref else DOWN,
                        t + res.t2, t + res.t4, t + res.t5, res.first_bound,
                        res.second_bound, res.mf, ModelState.at_rest(m_ref), start=start)
@@ -628,15 +683,6 @@ class TimeOptimalController:
         self._emit("transient_started", r0=c_ref, r=r, m0=m_ref, model=model.to_dict(),
                    plan=tr.plan_dict(), warnings=res.warnings, start=start)
 
-    def _moving(self, est: DisturbanceEstimator, r: float, c_ref: float) -> bool:
-        """Whether the process was not at rest when a change to ``r`` started: the
-        estimator's predicted rest PV (the MV held) is away from its PV estimate by more
-        than half the settling band of the change, and by more than three of the
-        estimate's SDs (the noise scaled)."""
-        off = abs(est.rest_pv() - est.pv_hat)
-        return off > max(CORRECTION_BAND * self.settle_band * abs(r - c_ref),
-                         CORRECTION_SIGMAS * self._rest_pv_sd(est))
-
     def _rest_pv_sd(self, est: DisturbanceEstimator) -> float:
         """SD (PV units) of the estimator's rest PV: ``|Kp|`` times ``d``'s SD, in the
         units of the measured noise."""
@@ -646,17 +692,12 @@ class TimeOptimalController:
     def _advance(self, t: float, pv: float) -> float:
         """Take the switches due at ``t`` (s) and return the MV for this sample."""
         tr = self.transient
-        y = self._pid_pv(pv)     # what the PID sees
+        y = self._pid_pv(pv)     # what the PID measures
         # A tiny tolerance so a switch planned exactly on a sample is taken at it.
         eps = 1e-9 * max(1.0, abs(t))
         if tr is None and self.mode == HOLD:  # without hand-off the record may be closed
             return self.pid.track(t, y, self.mv)
-        if self.mode == BANG1 and t >= tr.t2 - eps:
-            self.mode = BANG2
-            self._emit("switched", to=BANG2.value, planned=tr.t2)
-        if self.mode == BANG2 and t >= tr.t4 - eps:
-            self.mode = HOLD
-            self._emit("switched", to=HOLD.value, planned=tr.t4)
+        self._take_switches(t, tr, eps)
         if (self.mode == HOLD and self.handoff and t >= tr.t5 - eps
                 and not self._correct(t, tr)):
             self.mode = REGULATING
@@ -664,13 +705,21 @@ class TimeOptimalController:
             self._emit("handoff", planned=tr.t5, pv=pv)
             return self.pid.output
         if self.mode in (BANG1, BANG2) and self._off_plan(t, tr):
-            self.mode = REGULATING
-            tr.t5 = t                         # the record settles from the hand-off
-            self.pid.set_auto(t, y, tr.r, self.mv)
-            self._emit("abandoned", pv=pv, reason="the PV ran ahead of the plan's "
-                       f"prediction by more than {GUARD_FRACTION:.0%} of the change: "
-                       "model far off; the PID finishes")
-            return self.pid.update(t, y)
+            return self._abandon(t, tr, pv, y)
+        return self._mode_mv(t, pv, y, tr, eps)
+
+    def _take_switches(self, t: float, tr: Transient, eps: float) -> None:
+        """BANG1 -> BANG2 at t2 and BANG2 -> HOLD at t4, when due at ``t`` (s)."""
+        if self.mode == BANG1 and t >= tr.t2 - eps:
+            self.mode = BANG2
+            self._emit("switched", to=BANG2.value, planned=tr.t2)
+        if self.mode == BANG2 and t >= tr.t4 - eps:
+            self.mode = HOLD
+            self._emit("switched", to=HOLD.value, planned=tr.t4)
+
+    def _mode_mv(self, t: float, pv: float, y: float, tr: Transient, eps: float) -> float:
+        """The MV of the mode now (no switch due): the plan's, the operator's, the step
+        test's or the PID's (``y``: what the PID measures; ``pv``: the raw sample)."""
         if self.mode in (BANG1, BANG2):
             return self.pid.track(t, y, self._bang_mv(tr, t, eps))
         if self.mode == HOLD:
@@ -681,9 +730,20 @@ class TimeOptimalController:
             return self.pid.track(t, y, self._step_test(t, pv))
         return self.pid.update(t, y)
 
+    def _abandon(self, t: float, tr: Transient, pv: float, y: float) -> float:
+        """Hand the transient to the PID now (bumpless, set point ``r``): the guard
+        found the model far off.  Returns the PID's MV."""
+        self.mode = REGULATING
+        tr.t5 = t                             # the record settles from the hand-off
+        self.pid.set_auto(t, y, tr.r, self.mv)
+        self._emit("abandoned", pv=pv, reason="the PV ran ahead of the plan's "
+                   f"prediction by more than {GUARD_FRACTION:.0%} of the change: "
+                   "model far off; the PID finishes")
+        return self.pid.update(t, y)
+
     def _off_plan(self, t: float, tr: Transient) -> bool:
         """The model-mismatch guard (:data:`GUARD_FRACTION`): on the first plan of a
-        change from rest, whether the filtered PV is ahead of the plan's predicted PV
+        change from rest, whether the PV is ahead of the plan's predicted PV
         (the model's response to the planned MV from the rest point)."""
         if self.est is None or tr.replans or tr.corrections or tr.start != REST:
             return False
@@ -696,9 +756,24 @@ class TimeOptimalController:
                                     [0.0, tr.t2 - tr.t_start, tr.t4 - tr.t_start],
                                     [tr.first_bound, tr.second_bound, tr.mf])[0]
             predicted = tr.c_ref + m.Kp * (y - tr.m_ref)
-        ahead = (self.est.pv_hat - predicted) * math.copysign(1.0, tr.r - tr.r0)
+        # The raw PV, not the filtered one: with a model this far off the filter's PV
+        # lags the plant's (the noise is allowed for below).
+        ahead = (self.pv - predicted) * math.copysign(1.0, tr.r - tr.r0)
         return ahead > max(GUARD_FRACTION * abs(tr.r - tr.r0),
                            CORRECTION_SIGMAS * (self.noise_sd() or 0.0))
+
+    def _predicted_miss(self, est: DisturbanceEstimator, tr: Transient) -> float:
+        """The estimator's largest predicted ``PV - r`` (PV units, signed) with ``mf``
+        held from now, over the next :data:`FINISH_HORIZON` major time constants: the
+        motion still in the estimated state and the rest point's offset both count."""
+        T = tr.model.T
+        n = 24
+        worst = est.rest_pv(tr.mf) - tr.r
+        for i in range(n + 1):
+            e = est.predicted_pv(FINISH_HORIZON * T * i / n, tr.mf) - tr.r
+            if abs(e) > abs(worst):
+                worst = e
+        return worst
 
     def _correct(self, t: float, tr: Transient) -> bool:
         """The fast finish (module docstring): at t5, when the estimator predicts that
@@ -709,8 +784,8 @@ class TimeOptimalController:
         est = self.est
         if est is None or tr.corrections >= MAX_CORRECTIONS:
             return False
-        miss = est.rest_pv(tr.mf) - tr.r
-        tol = max(CORRECTION_BAND * self.settle_band * abs(tr.r - tr.r0),
+        miss = self._predicted_miss(est, tr)
+        tol = max(FINISH_BAND * self.settle_band * abs(tr.r - tr.r0),
                   CORRECTION_SIGMAS * self._rest_pv_sd(est))
         if not abs(miss) > tol:
             return False
@@ -723,17 +798,8 @@ class TimeOptimalController:
         self.mode = BANG1
         self.counters["corrections"] += 1
         self._emit("corrected", miss=miss, plan=tr.plan_dict())
-        self._advance_switches(t, tr)
+        self._take_switches(t, tr, 1e-9 * max(1.0, abs(t)))   # a zero-length segment
         return True
-
-    def _advance_switches(self, t: float, tr: Transient) -> None:
-        """Take the plan's switches already due at ``t`` (a correction with a zero-length
-        segment)."""
-        eps = 1e-9 * max(1.0, abs(t))
-        if self.mode == BANG1 and t >= tr.t2 - eps:
-            self.mode = BANG2
-        if self.mode == BANG2 and t >= tr.t4 - eps:
-            self.mode = HOLD
 
     def _bang_mv(self, tr: Transient, t: float, eps: float) -> float:
         """The MV (MV units) over the period from ``t`` in BANG1 or BANG2: the segment's
