@@ -35,6 +35,13 @@ from plant_sim.noise import Disturbed
 NOISE = 0.0632          # 2 % of the water tank's 3.16 degF change, degF
 
 
+def _adopted(row) -> SOPDT | None:
+    """The model a campaign row adopted (a bounded step may stop short of the fit's)."""
+    if not row.adopted:
+        return None
+    return SOPDT.from_dict(row.fit.get("adopted_model") or row.fit)
+
+
 def _true(row) -> dict:
     """Figures of a campaign row on its noise-free PV (from the change)."""
     t = row.record[0]
@@ -84,10 +91,10 @@ def tank_campaign(seed: int = 1, loads=(), n: int = 6) -> dict:
         used = row.model_used
         out.append({"r0": row.r0, "r": row.r, "true": fig, "optimum_2": o,
                     "ratio": fig["settling_2"] / o, "adopted": row.adopted,
-                    "model": SOPDT.from_dict(row.fit) if row.adopted else None,
+                    "model": _adopted(row),
                     "used_err": (used.Kp / true.Kp - 1, used.T / true.T - 1)})
     final = rows[-1]
-    last = SOPDT.from_dict(final.fit) if final.adopted else final.model_used
+    last = _adopted(final) or final.model_used
     return {"rows": out, "final_err": (last.Kp / true.Kp - 1, last.T / true.T - 1)}
 
 

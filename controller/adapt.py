@@ -22,8 +22,14 @@ A refitted model replaces the model used for the transient only when all of thes
    tens of percent; a jump by more than 3x in one transient is far likelier a disturbed
    record (a load change, a sticking valve) than a plant that changed that much, and one
    wild model costs a badly wrong transient.
+4. **Evidence** (:class:`controller.evidence.Learner`, the decision the in-process
+   campaign makes too): the candidate predicts the previous record of its direction
+   (or the step test's) no worse than the model in use, and moves ``Kp`` and ``T`` by
+   at most a bounded step that tightens as records agree; beyond it the step is
+   clipped, or refused when the record itself is suspicious.
 
-With ``--per-direction`` the model is adopted for the direction of the transient only.
+With ``--per-direction`` the model is adopted for the direction of the transient only,
+and the evidence is kept per direction.
 
 Identification (``--identify``)
 -------------------------------
@@ -42,16 +48,15 @@ import threading
 
 from schemas.mcaplog import read_record
 
+from . import evidence
+from .evidence import PLAUSIBILITY     # the adoption checks' bound, defined with them
 from .identify import step_estimate
 from .models import SOPDT
 from .refit import refit
 from .switching import switching_times
 
-__all__ = ["PLAUSIBILITY", "refit_file", "adoption", "refit_adoption", "identify_file",
-           "Worker"]
-
-#: Largest factor by which Kp or T may move in one adopted refit.
-PLAUSIBILITY = 3.0
+__all__ = ["PLAUSIBILITY", "refit_file", "adoption", "refit_adoption", "refit_decision",
+           "identify_file", "Worker"]
 
 
 def refit_file(path, model0: SOPDT, m0: float, loop: str | None = None,
@@ -67,36 +72,29 @@ def _limit(rel_rms_limit):
     return {} if rel_rms_limit is None else {"rel_rms_limit": rel_rms_limit}
 
 
-def _plan(model: SOPDT, r0, r, m0, K, k):
-    res = switching_times(model, r0, r, K, k, m0=m0)
-    times = {"t2": res.t2, "t4": res.t4, "t5": res.t5} if res.ok else None
-    return res, times
-
-
 def adoption(fit, old: SOPDT, r0: float, r: float, m0: float, K: float, k: float):
-    """The adoption checks (module docstring) of refit ``fit`` of a transient made with
-    model ``old``.  Returns ``(adopt, reason, revised)``: ``revised`` holds the revised
-    switching times (s after the change) or None."""
-    fails, revised = [], None
-    if not fit.accepted:
-        fails.append(f"fit rejected: {fit.reason}")
+    """The adoption checks 1-3 (module docstring) of refit ``fit`` of a transient made
+    with model ``old``, without the evidence.  Returns ``(adopt, reason, revised)``:
+    ``revised`` holds the revised switching times (s after the change) or None."""
+    fails = evidence.adoption_checks(fit, old)
+    revised = None
     new = fit.model
     if new is not None and new.problem() is None:
-        res, revised = _plan(new, r0, r, m0, K, k)
-        if revised is None:
-            fails.append(f"no revised plan for {r0:.6g} -> {r:.6g}: {res.reason}")
-        if new.Kp * old.Kp <= 0:
-            fails.append(f"gain changed sign ({old.Kp:.4g} -> {new.Kp:.4g})")
-        for name in ("Kp", "T"):
-            ratio = abs(getattr(new, name) / getattr(old, name))
-            if not 1.0 / PLAUSIBILITY <= ratio <= PLAUSIBILITY:
-                fails.append(f"implausible jump: {name} {getattr(old, name):.4g} -> "
-                             f"{getattr(new, name):.4g} (more than x{PLAUSIBILITY:g})")
-    elif new is not None:
-        fails.append(f"invalid model: {new.problem()}")
+        bad, revised = evidence.plan_check(new, r0, r, m0, K, k)
+        if bad:
+            fails.insert(1 if not fit.accepted else 0, bad)
     if fails:
         return False, "; ".join(fails), revised
     return True, f"adopted: {new}", revised
+
+
+def _file_problem(rec: dict, tr, file_error: str | None) -> str | None:
+    """Why the transient file cannot be trusted (None when it can): it failed
+    (``file_error``) or holds fewer samples than the transient recorded."""
+    if rec["t"].size != len(tr.t) or file_error:
+        return (f"transient file incomplete ({rec['t'].size} of {len(tr.t)} samples"
+                f"{'; ' + file_error if file_error else ''})")
+    return None
 
 
 def refit_adoption(fit, tr, rec: dict, K: float, k: float, file_error: str | None = None):
@@ -105,11 +103,26 @@ def refit_adoption(fit, tr, rec: dict, K: float, k: float, file_error: str | Non
     never adopted from a file that failed (``file_error``) or holds fewer samples than
     the transient recorded.  Returns ``(adopt, reason, revised)``."""
     adopt, why, revised = adoption(fit, tr.model, tr.r0, tr.r, tr.m_ref, K, k)
-    if rec["t"].size != len(tr.t) or file_error:
-        adopt = False
-        why = (f"transient file incomplete ({rec['t'].size} of {len(tr.t)} samples"
-               f"{'; ' + file_error if file_error else ''}); " + why)
+    bad = _file_problem(rec, tr, file_error)
+    if bad:
+        adopt, why = False, f"{bad}; " + why
     return adopt, why, revised
+
+
+def refit_decision(learner: evidence.Learner, fit, tr, rec: dict, K: float, k: float,
+                   file_error: str | None = None):
+    """The whole decision on refit ``fit`` of transient ``tr`` read back as record
+    ``rec``: the learner's (checks 1-4, module docstring), never adopting from a file
+    that failed or is incomplete, and the learner told the outcome.  Returns
+    ``(adopt, reason, revised, decision)``; the model to adopt is ``decision.model``."""
+    d = learner.decide(fit, (rec["t"], rec["mv"], rec["pv"]), tr.model, r0=tr.r0, r=tr.r,
+                       m0=tr.m_ref, K=K, k=k, direction=tr.direction)
+    adopt, why = d.adopt, d.reason
+    bad = _file_problem(rec, tr, file_error)
+    if bad:
+        adopt, why = False, f"{bad}; " + why
+    learner.learn(d, adopt)
+    return adopt, why, d.revised, d
 
 
 def identify_file(path, c_back: float, K: float, k: float, loop: str | None = None,

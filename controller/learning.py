@@ -10,7 +10,7 @@ test's own decisions are :class:`controller.identification.Identification`'s.
 """
 from __future__ import annotations
 
-from . import adapt, wire
+from . import adapt, evidence, wire
 from .identification import Phase
 
 __all__ = ["Learning"]
@@ -51,6 +51,9 @@ class Learning:
         self._say, self._deliver = say, deliver
         self.mv_min, self.mv_max = mv_min, mv_max
         self.per_direction, self.rel_rms_limit = per_direction, rel_rms_limit
+        #: The evidence the refits are judged against (held-out records, step caps),
+        #: per direction with ``per_direction``.
+        self.learner = evidence.Learner(per_direction, rel_rms_limit)
         self.worker = worker if worker is not None else adapt.Worker(say)
         #: Set (under the service's lock) when the service stops: a fit finishing then
         #: starts nothing new.
@@ -92,20 +95,20 @@ class Learning:
         fit, rec = result
         self.counters["refits"] += 1
         self.counters["refits_accepted"] += fit.accepted
-        adopt, why, revised = adapt.refit_adoption(fit, tr, rec, self.mv_max, self.mv_min,
-                                                   lg.error)
+        adopt, why, revised, decision = adapt.refit_decision(
+            self.learner, fit, tr, rec, self.mv_max, self.mv_min, lg.error)
         direction = tr.direction if self.per_direction else None
         if adopt:
-            ctl.set_model(fit.model, direction)
+            ctl.set_model(decision.model, direction)
             ctl.retune_pid()
         self._publish_fit(ctl.t, fit.to_dict(), lg, "refit", adopt, why, event_seq,
-                          fit.model, direction or "both", direction=tr.direction,
+                          decision.model, direction or "both", direction=tr.direction,
                           r0=tr.r0, r=tr.r, m0=tr.m_ref, model0=tr.model, revised=revised)
         return []
 
     def _identified(self, ctl, ev: dict, event_seq: int, lg, ticket, result) -> list[dict]:
         """A step test identified from its file; then back to the pre-test PV."""
-        model, fit, why, _ = result
+        model, fit, why, rec = result
         self.counters["identifications"] += 1
         if not self.ident.current(ticket):       # started over meanwhile
             lg.close()
@@ -113,15 +116,32 @@ class Learning:
         where = {"m0": ev["m0"], "r0": ev["c0"]}
         if ticket.phase is Phase.FITTING_BACK:
             adopt, why, applies_to = self.ident.stepped_back(ctl, ev, model, why)
+            if adopt:
+                self._hold_out_step_test(fit, rec, ev["m0"], applies_to)
             self._publish_fit(ctl.t, fit, lg, "identify", adopt, why, event_seq, model,
                               applies_to, **where)
             return self.ident.regulate(ctl, "identified")
         adopt, why = self.ident.identified(ctl, ev, model, why)
+        if adopt:
+            self._hold_out_step_test(fit, rec, ev["m0"], None)
         self._publish_fit(ctl.t, fit, lg, "identify", adopt, why, event_seq, model, "both",
                           **where)
         if not adopt or self.closing:
             return []
         return self.ident.go_back(ctl, ev)
+
+    def _hold_out_step_test(self, fit: dict, rec: dict, m0: float,
+                            direction: str | None) -> None:
+        """A model adopted from a step test (record ``rec`` from rest at MV ``m0``, its
+        fit ``fit``): the step test's record becomes the held-out record of
+        ``direction`` (the step back's), or, for the first step (None), of every
+        direction with what was learned from transients forgotten
+        (:class:`controller.evidence.Learner`)."""
+        c = rec["pv"]
+        noise, exc = fit.get("noise"), fit.get("excursion")
+        held = evidence.Record(rec["t"], rec["mv"], c, float(m0), float(noise or 0.0),
+                               float(exc) if exc else float(c.max() - c.min()))
+        self.learner.hold_out(held, direction)
 
     def _publish_fit(self, t, fit: dict, lg, source: str, adopt: bool, why: str,
                      event_seq: int, model, applies_to: str, **kw) -> None:

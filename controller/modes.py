@@ -120,7 +120,7 @@ FINISH_HORIZON = 3.0
 #: (and CORRECTION_SIGMAS of the noise): the model is far off (a gain half the plant's,
 #: a dead time three times too long), and finishing its bang-bang would overshoot by
 #: about the model's error.  A model within a few tens of percent stays below it.
-GUARD_FRACTION = 0.25
+GUARD_FRACTION = 0.5
 #: The PID measures the filtered PV when the raw PV's noise would move the MV by more
 #: than this fraction of its span (one SD; :meth:`TimeOptimalController.filtering`).
 FILTER_MV_FRACTION = 0.01
@@ -128,6 +128,25 @@ FILTER_MV_FRACTION = 0.01
 NOISE_WEIGHT = 1.0 / 64.0
 UP, DOWN = "up", "down"
 REST, MOVING = "rest", "moving"       # how a transient started (Transient.start)
+
+
+def _drift(t: np.ndarray, x: np.ndarray) -> float:
+    """How far the least-squares line through ``(t, x)`` moves over the span of ``t``."""
+    if t[-1] <= t[0]:
+        return 0.0
+    slope = np.polyfit(t - t[0], x, 1)[0]
+    return float(abs(slope) * (t[-1] - t[0]))
+
+
+def _drift_noise(t: np.ndarray, x: np.ndarray) -> float:
+    """Three SDs of :func:`_drift` from white scatter alone (``sigma sqrt(12/n)``, the
+    scatter measured about the line)."""
+    if t[-1] <= t[0]:
+        return 0.0
+    tt = t - t[0]
+    slope, icpt = np.polyfit(tt, x, 1)
+    sigma = float(np.std(x - (icpt + slope * tt)))
+    return CORRECTION_SIGMAS * sigma * math.sqrt(12.0 / t.size)
 
 
 def _finite_number(x) -> bool:
@@ -503,8 +522,12 @@ class TimeOptimalController:
         estimate is not carried over, since a model worth replacing gave a poor one."""
         rows = self._rest_window() or list(self._recent)
         t, mv, pv = (np.array(x) for x in zip(*rows))
-        return DisturbanceEstimator.from_record(model, t, pv, mv,
-                                                noise_sd=self._noise_scale(float(pv[-1])))
+        est = DisturbanceEstimator.from_record(model, t, pv, mv,
+                                               noise_sd=self._noise_scale(float(pv[-1])))
+        if self.t is not None and self.t > est.t:
+            # The current sample is not in the window yet (a change starts on it).
+            est.update(self.t, self.pv, float(mv[-1]))
+        return est
 
     def _pid_pv(self, pv: float) -> float:
         """What the PID measures: the estimator's filtered PV when the measurement noise
@@ -608,23 +631,20 @@ class TimeOptimalController:
         return _Plan(res, False, c_ref, m_ref, model, est, start)
 
     def _at_rest(self, r: float, c_ref: float) -> bool:
-        """Whether the process is at rest for a change to ``r``: the current REGULATING
-        or MANUAL stretch has lasted a major time constant ``T`` and the PV's linear
-        trend over it moved by less than half the settling band of the change (or three
-        SDs of that trend's own noise, if more).  Model-free, so a model that is off
-        (a nonlinear plant's) does not make a resting process look as if it moved."""
+        """Whether the process is at rest for a change to ``r``: over the rest point's
+        window (:meth:`_rest_window`) the PV's linear trend moved by less than half the
+        settling band of the change, and the MV's by less than the MV that would move
+        the PV that much (each, or three SDs of the trend's own noise if more).
+        Model-free, so a model that is off (a nonlinear plant's) does not make a
+        resting process look as if it moved."""
         rows = self._rest_window()
         if len(rows) < max(3, self.preroll):
             return False
-        t, _, pv = (np.array(x) for x in zip(*rows))
-        span = t[-1] - t[0]
-        if span < max(m.T for m in self.models.values()) - 2.0 * self._period(t[-1]):
-            return False
-        slope, icpt = np.polyfit(t - t[0], pv, 1)
-        sigma = float(np.std(pv - (icpt + slope * (t - t[0]))))
-        drift = abs(slope) * span
-        return drift <= max(CORRECTION_BAND * self.settle_band * abs(r - c_ref),
-                            CORRECTION_SIGMAS * sigma * math.sqrt(12.0 / t.size))
+        t, mv, pv = (np.array(x) for x in zip(*rows))
+        tol = CORRECTION_BAND * self.settle_band * abs(r - c_ref)
+        gain = abs(self.model_for(c_ref, r).Kp)
+        return (_drift(t, pv) <= max(tol, _drift_noise(t, pv))
+                and _drift(t, mv) <= max(tol / gain, _drift_noise(t, mv)))
 
     def _start(self, t: float, r: float) -> None:
         """Act on the pending set point ``r`` at sample time ``t`` (s), the new time

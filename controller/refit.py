@@ -27,7 +27,13 @@ Stages of :func:`refit`, each a function of its own:
 2. the least-squares fit, with one restart where ``b = 0`` hides a minor lag
    (:func:`_start_point`, :func:`_fit`);
 3. the quality figures: residual, condition number, standard errors (:func:`_quality`);
-4. the verdict: :func:`judge`, a pure function of those figures (:class:`FitFigures`) and
+4. an unmeasured step load (:func:`_with_load`, :mod:`controller.loads`): the load time
+   scanned with the dynamics held (those of the fit and those of the starting model),
+   the fit repeated with the load's size and time as two more parameters from the
+   scans' best times, and the load kept only when it earns its keep (an F test on the
+   residual with its autocorrelation counted, :func:`controller.loads.load_test`).  A
+   clean record keeps the fit of stage 2 exactly;
+5. the verdict: :func:`judge`, a pure function of those figures (:class:`FitFigures`) and
    the limits (:class:`FitLimits`; the ``MAX_*``/``MIN_*`` constants below, each with its
    reason).
 """
@@ -35,13 +41,13 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import OptimizeResult, least_squares
 
-from . import identify
-from .models import PARAMS, SOPDT, response
+from . import identify, loads
+from .models import PARAMS, SOPDT, response, step_response
 
 __all__ = ["FitResult", "FitFigures", "FitLimits", "Verdict", "judge", "refit", "ACCEPTED",
            "REJECTED", "MIN_SAMPLES", "MAX_NFEV", "MAX_COND", "B_HOLD", "MAX_REL_STDERR",
@@ -136,6 +142,10 @@ _EDGE = 1e-6
 # The restart from b = 0 (see refit) replaces the first fit only when it lowers the sum of
 # squares by more than this fraction: equal fits keep the first, whatever round-off says.
 _RESTART_GAIN = 1e-3
+# Most starts of the load fit (the scans' best local minima; see _load_candidate): the
+# scan with the fit's own dynamics has the load time as its best or second-best minimum
+# in every loaded record tried, the one with the starting model's as its best.
+_LOAD_STARTS = 3
 
 
 
@@ -180,7 +190,17 @@ class FitResult:
         covariance), ``cond_all`` (condition number with every column),
         ``active_bounds`` (internal parameters on a bound), ``restart`` (None, or the
         costs of the first fit and of the restart from ``b = 0``, the restart's ``nfev``
-        and whether it was ``taken``; see :func:`refit`).
+        and whether it was ``taken``; see :func:`refit`), ``residual_rho`` (lag-1
+        autocorrelation of the residual, :func:`controller.loads.effective_samples`).
+    disturbance : dict
+        What was done about an unmeasured load: ``kind`` ``"none"`` or ``"step"``; for a
+        step its time ``t`` (s, the record's clock), ``size`` (MV units, input-referred:
+        the load passes through the model's lags and dead time), ``pv_size`` (its PV
+        effect at rest, ``Kp * size``, PV units) and their standard errors
+        ``stderr_t``, ``stderr_size``; ``scan_F`` (the load scan's best F) and ``test``
+        (:meth:`controller.loads.LoadTest.to_dict`).  A load fit tried but not kept is
+        the ``candidate`` of kind ``"none"``.  With a load the model and every figure
+        are those of the fit with it, and ``reason`` says so.
     """
 
     model: SOPDT | None
@@ -197,6 +217,7 @@ class FitResult:
     excursion: float = math.nan
     message: str = ""
     extras: dict = field(default_factory=dict)
+    disturbance: dict = field(default_factory=lambda: {"kind": "none"})
 
     def __post_init__(self) -> None:
         self.verdict = Verdict(self.verdict)
@@ -217,7 +238,18 @@ class FitResult:
                 "nfev": self.nfev, "converged": self.converged, "cond": f(self.cond),
                 "c0": f(self.c0), "noise": f(self.noise), "excursion": f(self.excursion),
                 "dead_time": f(self.model.dead_time) if self.model else None,
-                "message": self.message}
+                "message": self.message, "disturbance": _plain_load(self.disturbance)}
+
+
+def _plain_load(load: dict) -> dict:
+    """``FitResult.disturbance`` as plain JSON data (non-finite floats to None)."""
+    def plain(v):
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, float):
+            return v if math.isfinite(v) else None
+        return v
+    return plain(dict(load))
 
 
 # ------------------------------------------------------------------ the verdict
@@ -408,21 +440,26 @@ def _b_of_q(q: float) -> float:
 class _Problem:
     """Residual and Jacobian in the internal parameters, sharing the unit response.
 
-    Internal parameters: ``Kp, lnS, q, theta, [lead], [c0]`` with ``S = T (1 + b)`` the sum
-    of the time constants (s), ``q = 4b/(1+b)^2`` (4 x their product over the square of
-    their sum, in [0, 1]), ``theta`` the dead time (s) and ``lead = aT`` (s).  These are
-    the denominator/numerator coefficients up to smooth maps, so the response is smooth in
-    them everywhere; in (T, b) it is not: the process is symmetric in its two lags, so at
-    b = 1 the b and T columns of the Jacobian are exactly proportional and the fit of any
-    plant whose best model has a repeated lag (the paper's third- and tenth-order plants)
-    would be singular.
+    Internal parameters: ``Kp, lnS, q, theta, [lead], [c0], [load, t_load]`` with
+    ``S = T (1 + b)`` the sum of the time constants (s), ``q = 4b/(1+b)^2`` (4 x their
+    product over the square of their sum, in [0, 1]), ``theta`` the dead time (s) and
+    ``lead = aT`` (s).  These are the denominator/numerator coefficients up to smooth
+    maps, so the response is smooth in them everywhere; in (T, b) it is not: the process
+    is symmetric in its two lags, so at b = 1 the b and T columns of the Jacobian are
+    exactly proportional and the fit of any plant whose best model has a repeated lag
+    (the paper's third- and tenth-order plants) would be singular.
+
+    With ``load`` an unmeasured step load is fitted too: ``load`` MV units added to the
+    process input from ``t_load`` s on (input-referred: it passes through the same lags
+    and dead time as the MV, :mod:`controller.loads`).
     """
 
-    def __init__(self, t, m, c, m0, lead_fixed, fit_a, c0_fixed):
+    def __init__(self, t, m, c, m0, lead_fixed, fit_a, c0_fixed, load: bool = False):
         self.t, self.m, self.c, self.m0 = t, m, c, m0
         self.lead_fixed, self.fit_a, self.c0_fixed = lead_fixed, fit_a, c0_fixed
+        self.load = bool(load)
         self.names = ["Kp", "lnS", "q", "theta"] + (["lead"] if fit_a else []) + (
-            ["c0"] if c0_fixed is None else [])
+            ["c0"] if c0_fixed is None else []) + (["load", "t_load"] if load else [])
         self._key, self._y = None, None
 
     def unpack(self, x):
@@ -434,20 +471,40 @@ class _Problem:
         c0 = x[i] if self.c0_fixed is None else self.c0_fixed
         return kp, lnS, q, theta, lead, c0
 
+    def load_of(self, x) -> tuple[float, float]:
+        """``(size, time)`` of the fitted load: MV units and s (``(0, nan)`` without)."""
+        return (float(x[-2]), float(x[-1])) if self.load else (0.0, math.nan)
+
+    def _args(self, x) -> list:
+        """The arguments of :meth:`unit` at ``x``."""
+        _, lnS, q, theta, lead, _ = self.unpack(x)
+        return [lnS, q, theta, lead, *self.load_of(x)] if self.load else [lnS, q, theta, lead]
+
     @staticmethod
     def model(kp, lnS, q, theta, lead) -> SOPDT:
         b = _b_of_q(q)
         T = math.exp(min(lnS, 700.0)) / (1.0 + b)     # no OverflowError on a wild step
         return SOPDT(float(kp), T, b, float(theta) / T, float(lead) / T)
 
-    def unit(self, lnS, q, theta, lead):
-        return response(self.model(1.0, lnS, q, theta, lead), self.t, self.m, self.m0, 0.0)
+    def unit(self, lnS, q, theta, lead, load=0.0, t_load=0.0):
+        """Unit-gain response to the recorded MV (and the load, with ``load``)."""
+        mdl = self.model(1.0, lnS, q, theta, lead)
+        y = response(mdl, self.t, self.m, self.m0, 0.0)
+        if self.load:
+            y = y + load * step_response(mdl, self.t - t_load)
+        return y
+
+    def load_shape(self, x) -> np.ndarray:
+        """Unit-gain response to a unit load at the fitted load time (zeros without)."""
+        if not self.load:
+            return np.zeros_like(self.t)
+        _, lnS, q, theta, lead, _ = self.unpack(x)
+        return step_response(self.model(1.0, lnS, q, theta, lead), self.t - x[-1])
 
     def _unit_cached(self, x):
         key = x.tobytes()
         if key != self._key:
-            _, lnS, q, theta, lead, _ = self.unpack(x)
-            self._key, self._y = key, self.unit(lnS, q, theta, lead)
+            self._key, self._y = key, self.unit(*self._args(x))
         return self._y
 
     def fun(self, x):
@@ -455,22 +512,31 @@ class _Problem:
         return self.c - (c0 + kp * self._unit_cached(x))
 
     def jac(self, x):
-        kp, lnS, q, theta, lead, c0 = self.unpack(x)
+        kp, lnS, q, *_ = self.unpack(x)
+        args = self._args(x)
         y = self._unit_cached(x)
         cols = [-y]
         S = math.exp(min(lnS, 700.0))
         hq = _FD_STEP if q + _FD_STEP <= 1.0 else -_FD_STEP     # stay inside q <= 1
         hs = _FD_STEP * S                                        # theta + hs >= 0 always
-        steps = [(_FD_STEP, (lnS + _FD_STEP, q, theta, lead)),
-                 (hq, (lnS, q + hq, theta, lead)),
-                 (hs, (lnS, q, theta + hs, lead))]
-        if self.fit_a:
-            steps.append((hs, (lnS, q, theta, lead + hs)))
-        for dx, args in steps:
-            cols.append(-kp * (self.unit(*args) - y) / dx)
+        # (index into args, step): ln S, q, theta, [lead]
+        steps = [(0, _FD_STEP), (1, hq), (2, hs)] + ([(3, hs)] if self.fit_a else [])
+        for i, dx in steps:
+            cols.append(-kp * (self.unit(*_bumped(args, i, dx)) - y) / dx)
         if self.c0_fixed is None:
             cols.append(-np.ones_like(y))
+        if self.load:
+            # The PV is linear in the load's size (an exact column); its time by a
+            # forward difference, like the other nonlinear parameters.
+            cols.append(-kp * self.load_shape(x))
+            cols.append(-kp * (self.unit(*_bumped(args, 5, hs)) - y) / hs)
         return np.column_stack(cols)
+
+
+def _bumped(args: list, i: int, dx: float) -> list:
+    out = list(args)
+    out[i] = out[i] + dx
+    return out
 
 
 def _covariance(J: np.ndarray, s2: float):
@@ -488,6 +554,7 @@ def _covariance(J: np.ndarray, s2: float):
 
 
 _DERIVED = ("Kp", "T", "b", "d", "a", "dead_time", "c0")
+_DERIVED_LOAD = _DERIVED + ("load", "t_load")
 
 
 def _lag_for_delay_start(prob: _Problem, x):
@@ -510,7 +577,9 @@ def _lag_for_delay_start(prob: _Problem, x):
 def _derived(prob: _Problem, x) -> np.ndarray:
     kp, lnS, q, theta, lead, c0 = prob.unpack(x)
     mdl = prob.model(kp, lnS, q, theta, lead)
-    return np.array([mdl.Kp, mdl.T, mdl.b, mdl.d, mdl.a, mdl.dead_time, c0], dtype=float)
+    load = list(prob.load_of(x)) if prob.load else []
+    return np.array([mdl.Kp, mdl.T, mdl.b, mdl.d, mdl.a, mdl.dead_time, c0, *load],
+                    dtype=float)
 
 
 def _derived_stderr(prob: _Problem, x, cov, lb, ub) -> dict:
@@ -524,8 +593,9 @@ def _derived_stderr(prob: _Problem, x, cov, lb, ub) -> dict:
     over the axes.  For a map that is linear over one sigma this *is* the delta method
     (``g^T cov g``); at the cusp it gives the one-sided change that the data allow.
     """
+    names = _DERIVED_LOAD if prob.load else _DERIVED
     if not np.all(np.isfinite(cov)):
-        return dict.fromkeys(_DERIVED, math.inf)
+        return dict.fromkeys(names, math.inf)
     w, V = np.linalg.eigh(cov)
     g0 = _derived(prob, x)
     acc = np.zeros_like(g0)
@@ -536,7 +606,7 @@ def _derived_stderr(prob: _Problem, x, cov, lb, ub) -> dict:
             gm = _derived(prob, np.clip(x - dx, lb, ub))
             acc += np.maximum(np.abs(gp - g0), np.abs(gm - g0)) ** 2
     return {k: float(math.sqrt(v)) if math.isfinite(v) else math.inf
-            for k, v in zip(_DERIVED, acc)}
+            for k, v in zip(names, acc)}
 
 
 @dataclass(frozen=True)
@@ -712,7 +782,7 @@ def _quality(prob: _Problem, opt: _Optimum, start: _Start, rec: _Record) -> _Qua
     """Stage 3: residual, conditioning, standard errors and excursion at the optimum."""
     n = rec.t.size
     ssr = float(opt.r @ opt.r)
-    cov, cond, cond_all, held = _held_covariance(prob, opt, ssr, n, rec.p)
+    cov, cond, cond_all, held = _held_covariance(prob, opt, ssr, n, len(prob.names))
     stderr = _derived_stderr(prob, opt.res.x, cov, np.array(start.lb), np.array(start.ub))
     if held:
         stderr["b"] = math.nan
@@ -720,21 +790,177 @@ def _quality(prob: _Problem, opt: _Optimum, start: _Start, rec: _Record) -> _Qua
         stderr["a"] = 0.0
     if prob.c0_fixed is not None:
         stderr["c0"] = 0.0
-    excursion = float(np.max(np.abs(rec.c - opt.r - opt.c0)))
+    # The excursion is the MV's doing only: a fitted load's own PV effect is not
+    # excitation.
+    fitted = rec.c - opt.r - opt.c0
+    if prob.load:
+        fitted = fitted - opt.model.Kp * prob.load_of(opt.res.x)[0] * prob.load_shape(opt.res.x)
+    excursion = float(np.max(np.abs(fitted)))
     return _Quality(math.sqrt(ssr / n), cond, cond_all, held, stderr, excursion)
 
 
-def _figures(opt: _Optimum, q: _Quality, rest: identify.RestValues) -> FitFigures:
-    """What the verdict is judged on, gathered from the stages."""
+def _figures(opt: _Optimum, q: _Quality, rest: identify.RestValues,
+             drift: float | None = None) -> FitFigures:
+    """What the verdict is judged on, gathered from the stages (``drift``: the rest
+    rows' drift when not the record's own, PV units)."""
     return FitFigures(converged=bool(opt.res.status > 0), message=str(opt.res.message),
                       cond=q.cond, Kp=opt.model.Kp, T=opt.model.T, stderr_Kp=q.stderr["Kp"],
                       stderr_T=q.stderr["T"], rms=q.rms, noise=rest.noise,
-                      excursion=q.excursion, drift=rest.drift, n_rest=rest.n_rest)
+                      excursion=q.excursion, drift=rest.drift if drift is None else drift,
+                      n_rest=rest.n_rest)
+
+
+# ------------------------------------------------------------------ an unmeasured load
+
+@dataclass
+class _Stage:
+    """One finished least-squares fit: its problem, start, optimum and quality."""
+
+    prob: _Problem
+    start: _Start
+    opt: _Optimum
+    q: _Quality
+
+
+def _internal(unit: SOPDT, fit_a: bool) -> list:
+    """A model's dynamics in the internal parameters ``lnS, q, theta, [lead]`` (b and
+    the dead time kept strictly inside their bounds, as in :func:`_start_point`)."""
+    T, b = unit.T, unit.b
+    S = T * (1.0 + b)
+    x = [math.log(S), min(max(4.0 * b / (1.0 + b) ** 2, _EDGE), 1.0 - _EDGE),
+         max(unit.dead_time, _EDGE * S)]
+    return x + ([unit.a * T] if fit_a else [])
+
+
+@dataclass(frozen=True)
+class _LoadStart:
+    """A start of the load fit from one scan (:func:`_scan_starts`): the scan's F,
+    the dynamics held (unit gain), its coefficients (gain, load PV size, rest PV), the
+    load time (s) and the scanned span of load times (s)."""
+
+    F: float
+    unit: SOPDT
+    coef: np.ndarray
+    t_load: float
+    span: tuple
+
+
+def _scan_starts(rec: _Record, base: _Stage) -> list[_LoadStart]:
+    """Starts of the load fit: the lowest local minima of a scan of the load time with
+    the dynamics of the fit without a load, and of one with those of the starting model
+    (the model in use, undistorted by this record's load), each with its F statistic as
+    the scan sees it (:func:`controller.loads.load_test`)."""
+    prob0, x = base.prob, base.opt.res.x
+    fit_unit = prob0.model(1.0, *prob0._args(x))
+    units = [fit_unit]
+    m0 = replace(rec.model0, Kp=1.0)
+    if not _same_dynamics(m0, fit_unit):
+        units.append(m0)
+    p, out = len(prob0.names), []
+    for unit in units:
+        S = unit.T * (1.0 + unit.b)
+        # A load up to two lags and a dead time before the record is still felt in it.
+        taus = loads.candidate_times(rec.t, unit.dead_time + 2.0 * S, unit.dead_time)
+        if taus.size < 2:
+            continue
+        y = response(unit, rec.t, rec.m, rec.rest.m0, 0.0)
+        shapes = loads.LoadShapes(unit, rec.t, taus)
+        for j in loads.local_minima(loads.scan(rec.c, y, shapes, prob0.c0_fixed)):
+            coef, r = loads.fit_at(rec.c, y, shapes.column(j), prob0.c0_fixed)
+            test = loads.load_test(base.opt.r, r, p, coef[1], base.q.excursion)
+            F = test.F if test.fraction >= loads.MIN_LOAD_FRACTION else 0.0
+            out.append(_LoadStart(F, unit, coef, float(taus[j]),
+                                  (float(taus[0]), float(taus[-1]))))
+    return out
+
+
+def _same_dynamics(a: SOPDT, b: SOPDT) -> bool:
+    """T, bT and the dead time within 0.1 % of T of each other: one scan covers both."""
+    return max(abs(a.T - b.T), abs(a.minor_tc - b.minor_tc),
+               abs(a.dead_time - b.dead_time)) <= 1e-3 * max(a.T, b.T)
+
+
+def _load_start(base: _Stage, st: _LoadStart, h: float) -> _Start:
+    """The load fit's start from scan start ``st``: its dynamics, gain and rest PV, the
+    load at its time; the load time bounded to the scanned span (``h``: the sample
+    spacing)."""
+    start, prob = base.start, base.prob
+    kp, load_pv, c0 = st.coef
+    x = [kp, *_internal(st.unit, prob.fit_a)]
+    if prob.c0_fixed is None:
+        x.append(c0)
+    size = load_pv / kp
+    lo, hi = st.span[0] - h, st.span[1] + h
+    return _Start(x + [size, st.t_load], start.lb + [-np.inf, lo], start.ub + [np.inf, hi],
+                  start.scale + [max(abs(size), 1e-6 * abs(kp)), 0.1 * math.exp(x[1])])
+
+
+def _load_fit(rec: _Record, base: _Stage, st: _LoadStart) -> _Stage | None:
+    """The full fit with one step load from scan start ``st``; None when it cannot
+    start."""
+    prob0 = base.prob
+    prob = _Problem(rec.t, rec.m, rec.c, rec.rest.m0, prob0.lead_fixed, prob0.fit_a,
+                    prob0.c0_fixed, load=True)
+    start = _load_start(base, st, float(np.median(np.diff(rec.t))))
+    with np.errstate(all="ignore"):
+        try:
+            res = _solve(prob, start, start.x0)
+        except ValueError:
+            return None
+        kp, lnS, q, theta, lead, c0 = prob.unpack(res.x)
+        opt = _Optimum(res, base.opt.restart, prob.model(kp, lnS, q, theta, lead), c0,
+                       prob.fun(res.x), prob.jac(res.x))
+    return _Stage(prob, start, opt, _quality(prob, opt, start, rec))
+
+
+def _load_candidate(rec: _Record, base: _Stage) -> tuple[_Stage | None, float]:
+    """The best fit with one step load (:mod:`controller.loads`): from each scan start
+    the scan already finds worth it (:data:`controller.loads.SCAN_FRACTION`), at most
+    :data:`_LOAD_STARTS` of them, the lowest sum of squares kept.  Returns it (None when
+    no start qualifies or none could start) and the best scan F."""
+    starts = sorted(_scan_starts(rec, base), key=lambda st: -st.F)
+    best_F = starts[0].F if starts else 0.0
+    fits = [_load_fit(rec, base, st) for st in starts[:_LOAD_STARTS]
+            if st.F > loads.SCAN_FRACTION * loads.LOAD_F]
+    fits = [f for f in fits if f is not None and np.isfinite(f.opt.res.cost)]
+    if not fits:
+        return None, best_F
+    return min(fits, key=lambda f: f.opt.res.cost), best_F
+
+
+def _with_load(rec: _Record, base: _Stage) -> tuple[_Stage, dict]:
+    """The fit to keep, with or without a step load, and what was done
+    (``FitResult.disturbance``): the load is kept only when :func:`controller.loads.
+    load_test` selects it and its fit converged."""
+    cand, scan_F = _load_candidate(rec, base)
+    if cand is None:
+        return base, {"kind": "none", "scan_F": scan_F}
+    size, t_load = cand.prob.load_of(cand.opt.res.x)
+    load_pv = cand.opt.model.Kp * size
+    test = loads.load_test(base.opt.r, cand.opt.r, len(base.prob.names), load_pv,
+                           cand.q.excursion)
+    found = {"t": t_load, "size": size, "pv_size": load_pv,
+             "stderr_t": cand.q.stderr.pop("t_load"),
+             "stderr_size": cand.q.stderr.pop("load"), "test": test.to_dict()}
+    if not (test.selected and cand.opt.res.status > 0):
+        return base, {"kind": "none", "scan_F": scan_F, "candidate": found}
+    return cand, {"kind": "step", "scan_F": scan_F, **found}
+
+
+def _load_drift(stage: _Stage, rest: identify.RestValues, c: np.ndarray) -> float | None:
+    """The rest rows' drift with a fitted load's PV effect taken out (None without a
+    load, or with too few rest rows for a line): a load that struck just before the
+    record moves the "rest" PV, and the fit has explained that move."""
+    prob, x = stage.prob, stage.opt.res.x
+    if not prob.load or rest.n_rest < identify.MIN_REST_ROWS:
+        return None
+    load_pv = stage.opt.model.Kp * prob.load_of(x)[0] * prob.load_shape(x)
+    return identify._rest_line(c - load_pv, rest.n_rest)[1]
 
 
 def refit(t, m, c, model0: SOPDT | None = None, fit_a: bool = False,
           m0: float | None = None, c0: float | None = None, *,
-          rel_rms_limit: float | None = None) -> FitResult:
+          rel_rms_limit: float | None = None, disturbance: str = "step") -> FitResult:
     """Fit the SOPDT model to a record of the actual input and measured output.
 
     Parameters
@@ -760,6 +986,10 @@ def refit(t, m, c, model0: SOPDT | None = None, fit_a: bool = False,
         :data:`REL_RMS_LIMIT`, 2 %).  A nonlinear plant, whose transients no SOPDT follows
         that closely, needs more (:data:`NONLINEAR_REL_RMS_LIMIT`); the noise-based floor
         and all other tests are unchanged.
+    disturbance : {"step", "none"}
+        ``"step"`` (default): also try one unmeasured step load of unknown time and size
+        (stage 4 of the module docstring) and keep it when it earns its keep;
+        ``"none"``: the model alone.
 
     Returns
     -------
@@ -770,7 +1000,8 @@ def refit(t, m, c, model0: SOPDT | None = None, fit_a: bool = False,
     Raises
     ------
     ValueError
-        ``rel_rms_limit`` outside (0, 1) (a caller's error, not the data's).
+        ``rel_rms_limit`` outside (0, 1), or an unknown ``disturbance`` (a caller's
+        error, not the data's).
 
     Notes
     -----
@@ -783,6 +1014,9 @@ def refit(t, m, c, model0: SOPDT | None = None, fit_a: bool = False,
     rel_limit = REL_RMS_LIMIT if rel_rms_limit is None else float(rel_rms_limit)
     if not 0.0 < rel_limit < 1.0:
         raise ValueError(f"rel_rms_limit must be in (0, 1) (got {rel_rms_limit!r})")
+    if disturbance not in loads.LOAD_KINDS:
+        raise ValueError(f"disturbance must be one of {loads.LOAD_KINDS} "
+                         f"(got {disturbance!r})")
     try:
         rec = _prepare(t, m, c, model0, fit_a, m0, c0)
         prob = _Problem(rec.t, rec.m, rec.c, rec.rest.m0, rec.model0.a * rec.model0.T,
@@ -791,14 +1025,28 @@ def refit(t, m, c, model0: SOPDT | None = None, fit_a: bool = False,
         opt = _fit(prob, start, rec.t.size, rec.rest.noise, rec.rest.c0)
     except _Rejected as rejected:
         return rejected.result()
-    q = _quality(prob, opt, start, rec)
-    fig = _figures(opt, q, rec.rest)
-    verdict, reason = judge(fig, FitLimits(rel_rms=rel_limit))
-    res = opt.res
+    stage = _Stage(prob, start, opt, _quality(prob, opt, start, rec))
+    load = {"kind": "none"}
+    if disturbance == "step":
+        stage, load = _with_load(rec, stage)
+    return _result(rec, stage, load, FitLimits(rel_rms=rel_limit))
+
+
+def _result(rec: _Record, stage: _Stage, load: dict, limits: FitLimits) -> FitResult:
+    """Stage 4: the verdict on the fit kept, and the :class:`FitResult`."""
+    prob, opt, q, res = stage.prob, stage.opt, stage.q, stage.opt.res
+    fig = _figures(opt, q, rec.rest, _load_drift(stage, rec.rest, rec.c))
+    verdict, reason = judge(fig, limits)
+    if load["kind"] != "none":
+        reason += (f"; with a step load of {load['size']:.4g} MV units at t = "
+                   f"{load['t']:.6g} s fitted (F {load['test']['F']:.3g} > "
+                   f"{loads.LOAD_F:g})")
     return FitResult(opt.model, q.rms, q.stderr, rec.t.size, int(res.nfev), fig.converged,
                      q.cond, verdict, reason, c0=float(opt.c0), noise=rec.rest.noise,
-                     excursion=q.excursion, message=fig.message,
+                     excursion=q.excursion, message=fig.message, disturbance=load,
                      extras={"njev": int(res.njev or 0), "status": int(res.status),
                              "held": q.held, "cond_all": q.cond_all, "restart": opt.restart,
                              "active_bounds": [prob.names[i] for i in
-                                               np.flatnonzero(res.active_mask)]})
+                                               np.flatnonzero(res.active_mask)],
+                             "residual_rho": loads.effective_samples(
+                                 opt.r, loads.RESIDUAL_FLOOR * q.excursion)[1]})

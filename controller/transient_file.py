@@ -6,12 +6,14 @@ every message of the loop until the record ends, then the fit.  What a transient
 is read from the content, not the name:
 
 * the ``transient_started`` event gives r0, r, the time zero ``t_start``, the plan (t2,
-  t4, t5 relative to ``t_start``; a ``replanned`` event's plan replaces it) and the
+  t4, t5 relative to ``t_start``; a ``replanned`` or ``corrected`` event's plan replaces
+  it) and the
   model used; ``transient_done`` the controller's own figures;
 * a step test file opens with ``step_test_started`` (PV ``c0``, MV step ``dm``) instead,
   and has neither plan nor figures;
 * the figures are :func:`controller.metrics.summary` of the recorded samples from
-  ``t_start``;
+  ``t_start``, under its noise rule (the noise SD measured on the pre-roll before
+  ``t_start``; ``noise_sd`` and the bands used are among the figures);
 * the refit's ``fit_result`` (an identification's only when it is the file's one fit)
   and, when adopted, its ``model_update``.
 
@@ -109,12 +111,13 @@ def _opening(events: list) -> tuple[bool, dict, dict | None]:
 
 
 def _plan(started: dict, events: list) -> tuple[dict, int]:
-    """The plan in force at the end (the last replan's) and how many replans."""
+    """The plan in force at the end (the last replan's or fast-finish correction's) and
+    how many replans."""
     plan = dict(started.get("plan") or {})
-    replans = [e for e in events if e["kind"] == "replanned"]
-    for e in replans:
-        plan = dict(e.get("plan") or plan)
-    return plan, len(replans)
+    for e in events:
+        if e["kind"] in ("replanned", "corrected"):
+            plan = dict(e.get("plan") or plan)
+    return plan, sum(e["kind"] == "replanned" for e in events)
 
 
 def _change(started: dict, plan: dict, rec: dict, setpoints: list, step: bool):

@@ -23,6 +23,14 @@ def _short(text: str, n: int = _REASON_MAX) -> str:
     return text if len(text) <= n else text[:n - 3] + "..."
 
 
+#: The fields of the fast finish's events (controller.modes: ``corrected``, ``abandoned``).
+_FINISH = {
+    "corrected": lambda ev: {"miss": ev["miss"], "plan": plain(ev["plan"])},
+    "abandoned": lambda ev: {"to": "REGULATING", "pv": ev["pv"],
+                             "reason": _short(ev["reason"])},
+}
+
+
 def event_message(ev: dict, file: str | None = None) -> dict:
     """The ``transient_event`` fields of one mode-logic event (``loop``/``seq`` not
     included).  ``file``: the MCAP file recording the transient, when there is one."""
@@ -32,7 +40,10 @@ def event_message(ev: dict, file: str | None = None) -> dict:
         msg.update(r0=ev["r0"], r=ev["r"], m0=ev["m0"], model=ev["model"],
                    plan=plain(ev["plan"]), t_start=ev["t"],
                    direction="up" if ev["r"] >= ev["r0"] else "down",
-                   warnings=[_short(w, 500) for w in ev.get("warnings", [])][:16])
+                   warnings=[_short(w, 500) for w in ev.get("warnings", [])][:16],
+                   start=ev.get("start", "rest"))
+    elif kind in _FINISH:
+        msg.update(_FINISH[kind](ev))
     elif kind == "switched":
         msg.update(to=ev["to"], planned=ev["planned"])
     elif kind == "handoff":
@@ -44,7 +55,7 @@ def event_message(ev: dict, file: str | None = None) -> dict:
     elif kind == "transient_done":
         tr = ev["transient"]
         t, _, pv = tr.record()
-        msg.update(r0=tr.r0, r=tr.r, m0=tr.m_ref, direction=tr.direction,
+        msg.update(r0=tr.r0, r=tr.r, m0=tr.m_ref, direction=tr.direction, start=tr.start,
                    t_start=tr.t_start, samples=len(tr.t), plan=plain(tr.plan_dict()),
                    model=tr.model.to_dict(),
                    metrics=plain(summary(t, pv, tr.r0, tr.r, t_change=tr.t_start)))
@@ -90,8 +101,10 @@ def _detail_parts(msg: dict) -> list[str]:
     parts = []
     fig = msg.get("metrics")
     if fig:
+        shown = ("settling_2", "settling_10", "overshoot_pct") + (
+            ("noise_sd",) if fig.get("noise_sd") else ())    # the noise rule was applied
         parts.append(", ".join(f"{k} {fig[k]:.4g}" if fig.get(k) is not None else f"{k} -"
-                               for k in ("settling_2", "settling_10", "overshoot_pct")))
+                               for k in shown))
     if "dm" in msg:
         parts.append(f"MV step {msg['dm']:+.4g}")
     if "samples" in msg:
@@ -115,6 +128,8 @@ def status_message(st: dict, *, condition: str, identifying: bool, models_known:
            "identifying": identifying}
     if "time_left" in st:
         msg["time_left"] = st["time_left"]
+    if st.get("estimate") is not None:
+        msg["estimate"] = plain(st["estimate"])
     counters = dict(st["counters"])
     counters.update(extra.pop("counters", {}))
     msg["counters"] = counters

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.metrics import summary
 from controller.models import SOPDT
 from plant_sim.catalog import make_plant, plant_names
 from schemas import codec, keys
@@ -20,7 +19,8 @@ from schemas.mcaplog import read_record
 
 from . import down, up
 from .common import CliError
-from .demo_rows import comparisons, header, row_line, true_model
+from .demo_rows import (comparisons, header, noise_note, record_figures, refit_json,
+                        row_line, transient_json, true_model)
 from .setpoint import request
 from .sitecmd import connect
 
@@ -88,7 +88,10 @@ def _first_refitted(folder: Path, timeout: float):
                    f"test in {folder}", code=1)
 
 
-def run(args) -> int:
+def run(args) -> tuple[int, dict]:
+    """The demo over the services; ``(exit code, the JSON report)``.  The figures are
+    read from the transient files the controller wrote; the plant publishes no
+    noise-free PV, so the "true" figures are null."""
     t_start = time.monotonic()
     plant, changes, optimizer = _scenario(args)
     true = true_model(plant)
@@ -99,24 +102,30 @@ def run(args) -> int:
     loop = "demo"
     what = ("set points chosen by the economic optimizer as coolant prices change hourly"
             if optimizer else f"set points {', '.join(f'{c:g}' for c in changes)} {plant.pv_units}")
-    print(f"timeopt-ddc demo: {plant.name} over Zenoh (lockstep, loopback), dt {dt:g} s, {what}")
+    print(f"timeopt-ddc demo: {plant.name} over Zenoh (lockstep, loopback), dt {dt:g} s, {what}"
+          + (", one model per direction" if args.per_direction else ""))
+    report: list[dict] = []
+    noisy = args.noise > 0
 
     def row(i, path: Path, fit: dict) -> list[str]:
-        return _row(i, path, args.plant, dt, true, fit, plant)
+        return _row(i, path, args.plant, dt, true, fit, plant, report, noisy)
 
     try:
         up.run(_up_args(args, state, loop, runs, optimizer))
         failures = _transients(args.model, Path(state), loop, runs / loop, optimizer, changes,
-                               true, row)
+                               true, row, noisy)
     finally:
         down.run(argparse.Namespace(state=state, timeout=10.0))
         if tmp_state:
             shutil.rmtree(state, ignore_errors=True)
     print()
+    if noisy:
+        print(noise_note())
     print(f"MCAP files (open in Foxglove; `ddc log show FILE`) and PNG plots in {runs / loop}/")
     print(f"done in {time.monotonic() - t_start:.1f} s" +
           (f"; FAILED: {'; '.join(failures)}" if failures else ""))
-    return 1 if failures else 0
+    return (1 if failures else 0), {"plant": plant.name, "ok": not failures,
+                                    "transients": report}
 
 
 def _scenario(args):
@@ -138,21 +147,23 @@ def _up_args(args, state: str, loop: str, runs: Path, optimizer: bool) -> argpar
     """``ddc up`` of the demo's one lockstep loop (a step test first without --model)."""
     return argparse.Namespace(
         state=state, config=None, users=None, acl_per_loop=False, plant=args.plant, loop=loop, lockstep=True, speed=None, dt=args.dt,
-        model=args.model, identify=args.model is None, per_direction=optimizer,
-        noise=args.noise, runs=str(runs), port=None, timeout=60.0,
+        model=args.model, identify=args.model is None,
+        per_direction=bool(args.per_direction),
+        noise=args.noise, seed=args.seed, load=list(args.load), runs=str(runs), port=None,
+        timeout=60.0,
         supervisor_args=(f"--optimizer reactor --price-schedule {REACTOR_PRICES}"
                          if optimizer else ""))
 
 
 def _transients(model, state: Path, loop: str, folder: Path, optimizer: bool,
-                changes: list[float], true, row) -> list[str]:
+                changes: list[float], true, row, noisy: bool = False) -> list[str]:
     """Print the table of the demo's transients (the return after the step test, the
     optimizer's set-point changes, then the operator's); the failures."""
     info = {"endpoint": json.loads((state / "site.json").read_text())["endpoint"]}
     session = connect(info)
     q, subs = _listen(session, loop)
     try:
-        failures, seen = _table_start(model, folder, loop, true, row)
+        failures, seen = _table_start(model, folder, loop, true, row, noisy)
         if model is not None:
             # No step test to wait for: the first request must still wait until the
             # supervisor knows where the process rests (it refuses before).
@@ -168,12 +179,13 @@ def _transients(model, state: Path, loop: str, folder: Path, optimizer: bool,
     return failures
 
 
-def _table_start(model, folder: Path, loop: str, true, row) -> tuple[list[str], set[str]]:
+def _table_start(model, folder: Path, loop: str, true, row,
+                 noisy: bool = False) -> tuple[list[str], set[str]]:
     """Print the identified and true models and the table header; with a step test also
     the row of the return after it.  ``(failures, transient files shown)``."""
     if model is not None:
         print()
-        print(header())
+        print(header(noisy))
         return [], set()
     # Lockstep is fast: the step test and the controller's return to the operating point
     # may be over before this client subscribed, so take them from the files the
@@ -186,7 +198,7 @@ def _table_start(model, folder: Path, loop: str, true, row) -> tuple[list[str], 
     if true is not None:
         print(f"true plant:            {true}")
     print()
-    print(header())
+    print(header(noisy))
     return row(0, path, fit), {str(path)}
 
 
@@ -223,7 +235,23 @@ def _operator_changes(session, q, loop: str, changes: list[float], row) -> list[
     return failures
 
 
-def _row(i, path: Path, plant_name: str, dt: float, true, fit: dict, plant) -> list[str]:
+def _verdict(fit: dict, rec: dict) -> tuple[bool, dict, str]:
+    """Whether refit ``fit`` (a ``fit_result``) was adopted, the fit with the model
+    adopted (the file's ``model_update``: a bounded step stops short of the fit), and
+    the table's words for it (a kept fit: the adoption's reason)."""
+    adopted = fit.get("adopted", fit.get("verdict") == "accepted")
+    updates = rec["messages"].get("model_update", [])
+    if adopted and updates and updates[-1].get("model"):
+        fit = {**fit, "adopted_model": updates[-1]["model"]}
+    verdict = (f"adopted {SOPDT.from_dict(fit.get('adopted_model') or fit)}" if adopted
+               else f"kept model ({(fit.get('adoption') or fit.get('reason', ''))[:50]})")
+    return adopted, fit, verdict
+
+
+def _row(i, path: Path, plant_name: str, dt: float, true, fit: dict, plant,
+         report: list | None = None, noisy: bool = False) -> list[str]:
+    """Print the row of transient ``i`` (its file ``path``, its refit ``fit``), plot it
+    and append its JSON to ``report``; the failures."""
     rec = read_record(path)
     events = rec["messages"].get("transient_event", [])
     started = next((e for e in events if e.get("kind") == "transient_started"), None)
@@ -232,11 +260,13 @@ def _row(i, path: Path, plant_name: str, dt: float, true, fit: dict, plant) -> l
     plan = started.get("plan") or {}
     r0, r = plan.get("r0", started.get("r0")), plan.get("r", started.get("r"))
     model = SOPDT.from_dict(started.get("model") or fit)
-    fig = summary(rec["t"], rec["pv"], r0, r, t_change=started["t"])
+    fig, _, start = record_figures(rec["t"], rec["pv"], r0, r, started["t"])
     pid, opt = comparisons(plant_name, r0, r, dt, model, true, plan["t5"])
-    verdict = (f"adopted {SOPDT.from_dict(fit)}" if fit.get("verdict") == "accepted"
-               else f"kept model ({fit.get('reason', '')[:50]})")
-    print(row_line(i, r0, r, plan, fig, pid, opt, verdict))
+    adopted, fit, verdict = _verdict(fit, rec)
+    print(row_line(i, r0, r, plan, fig, pid, opt, verdict, None, noisy))
+    if report is not None:
+        report.append(transient_json(i, r0, r, start, plan, fig, None, pid, opt, model,
+                                     refit_json(fit, adopted)))
     from .plots import transient_figure
     t = rec["t"] - started["t"]
     transient_figure(t, rec["mv"], rec["pv"], np.where(t >= 0, r, r0), str(path.with_suffix(".png")),

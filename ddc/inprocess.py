@@ -4,10 +4,18 @@ Shared by ``ddc sim``, ``ddc demo``, the benchmarks and the tests.  Time runs fr
 short pre-roll at rest; the set point changes at ``t = 0`` and every figure is measured
 from there.  The loop is the same sampled loop the services run: the controller sees the
 PV sampled at ``t_k`` and its MV is held by the plant until ``t_k + dt``.
+
+Unmeasured loads come with the plant: a :class:`~plant_sim.noise.Disturbed` plant's load
+schedule (:mod:`plant_sim.loads`) is told when each transient starts -- the change of
+:func:`run_change` is transient 0 at t = 0, the changes of :func:`run_campaign` are
+transients 1, 2, ... from the moment each set point is requested -- and every run
+records the noise-free PV the controller's samples were taken from (``pv_true``).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -27,7 +35,11 @@ PREROLL = 20   # samples at rest before the change (the record must start at res
 
 @dataclass
 class Run:
-    """A simulated transient: samples from the pre-roll to the end, and its figures."""
+    """A simulated transient: samples from the pre-roll to the end, and its figures.
+
+    ``pv`` is what the controller saw (measurement noise included); ``pv_true`` the
+    plant's noise-free PV at the same instants (equal to ``pv`` without noise), PV units.
+    """
 
     t: np.ndarray
     mv: np.ndarray
@@ -41,6 +53,7 @@ class Run:
     model: SOPDT | None = None
     events: list = field(default_factory=list)
     transients: list = field(default_factory=list)
+    pv_true: np.ndarray | None = None
 
     def metrics(self) -> dict:
         out = summary(self.t, self.pv, self.r0, self.r)
@@ -58,19 +71,41 @@ def rest_mv(plant: Plant, pv: float) -> float:
     return m
 
 
-def _loop(plant: Plant, decide, dt: float, duration: float, r0: float, r: float):
-    """Run ``decide(t, pv) -> mv`` from a pre-roll at rest to ``duration`` s after the
-    change; returns arrays t, mv, pv, sp."""
-    n = PREROLL + int(round(duration / dt)) + 1
-    t = (np.arange(n) - PREROLL) * dt
-    mv, pv = np.empty(n), np.empty(n)
+class _Samples(NamedTuple):
+    """The arrays of a sampled run: time (s, 0 at the change), MV, the PV sampled (noise
+    included), set point, and the noise-free PV at the same instants."""
+
+    t: np.ndarray
+    mv: np.ndarray
+    pv: np.ndarray
+    sp: np.ndarray
+    pv_true: np.ndarray
+
+
+def _loop(plant: Plant, decide, dt: float, duration: float, r0: float, r: float,
+          preroll: int = PREROLL) -> _Samples:
+    """Run ``decide(t, pv) -> mv`` from ``preroll`` samples at rest to ``duration`` s
+    after the change (t = 0)."""
+    n = preroll + int(round(duration / dt)) + 1
+    t = (np.arange(n) - preroll) * dt
+    mv, pv, true = np.empty(n), np.empty(n), np.empty(n)
     y = plant.pv
     for i in range(n):
         pv[i] = y
+        true[i] = plant.pv
         mv[i] = decide(t[i], y)
         y = plant.step(dt, mv[i])
     sp = np.where(t >= 0.0, r, r0)
-    return t, mv, pv, sp
+    return _Samples(t, mv, pv, sp, true)
+
+
+def _preroll(plant: Plant, dt: float, n: int = 0) -> int:
+    """Samples at rest before transient ``n``: :data:`PREROLL`, or more when a load
+    step of ``n`` comes earlier than that, so that the plant still rests a sample before
+    it (the change waits for it)."""
+    schedule = getattr(plant, "schedule", None)
+    lead = schedule.lead(n) if schedule is not None else 0.0
+    return max(PREROLL, math.ceil(lead / dt - 1e-9) + 1)
 
 
 def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
@@ -104,10 +139,20 @@ def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
         ``auto``: the MV over a sample period containing a switch
         (:class:`~controller.modes.TimeOptimalController`).  ``programmed`` always
         switches at the first sample at or after t2 and t4, as by hand.
+
+    Notes
+    -----
+    With a load schedule (a :class:`~plant_sim.noise.Disturbed` plant) the change is
+    transient 0 at t = 0.  The pre-roll (:data:`PREROLL` samples) is lengthened when a
+    step comes before the change by more than that, so the plant rests at ``r0`` for at
+    least one sample before the step.
     """
     m0 = rest_mv(plant, r0)
     plant.reset(m0)
-    change = _Change(plant, r0, r, dt, duration, m0)
+    preroll = _preroll(plant, dt)
+    if getattr(plant, "schedule", None) is not None:
+        plant.change_at(0, plant.t + preroll * dt)
+    change = _Change(plant, r0, r, dt, duration, m0, preroll)
     if policy in ("programmed", "step"):
         return _run_sequence(change, policy, t2, t4, model, handoff, dead_time, tau_c)
     if model is None:
@@ -130,10 +175,12 @@ class _Change:
     dt: float
     duration: float
     m0: float
+    preroll: int = PREROLL
 
-    def loop(self, decide):
-        """The sampled loop under ``decide(t, pv) -> mv``: arrays t, mv, pv, sp."""
-        return _loop(self.plant, decide, self.dt, self.duration, self.r0, self.r)
+    def loop(self, decide) -> _Samples:
+        """The sampled loop under ``decide(t, pv) -> mv``."""
+        return _loop(self.plant, decide, self.dt, self.duration, self.r0, self.r,
+                     self.preroll)
 
     def pid(self, model: SOPDT, tau_c):
         """The SIMC-tuned PID for ``model``, bumpless from rest at ``r0``."""
@@ -161,9 +208,9 @@ def _run_sequence(ch: _Change, policy: str, t2, t4, model, handoff, dead_time,
             raise ValueError("--handoff pid needs a model for the PID tuning")
         pid = ch.pid(model, tau_c)
     decide = _sequence_decide(ch, (u1, u2, mf), (t2, t4, t5), pid)
-    t_, mv, pv, sp = ch.loop(decide)
-    return Run(t_, mv, pv, sp, ch.r0, ch.r, t2 if programmed else None,
-               t4 if programmed else None, t5, model)
+    s = ch.loop(decide)
+    return Run(s.t, s.mv, s.pv, s.sp, ch.r0, ch.r, t2 if programmed else None,
+               t4 if programmed else None, t5, model, pv_true=s.pv_true)
 
 
 def _sequence_decide(ch: _Change, mvs, times, pid):
@@ -209,8 +256,8 @@ def _run_pid(ch: _Change, model: SOPDT, tau_c) -> Run:
             pid.setpoint = r
         return pid.update(t, y)
 
-    t_, mv, pv, sp = ch.loop(decide)
-    return Run(t_, mv, pv, sp, ch.r0, ch.r, model=model)
+    s = ch.loop(decide)
+    return Run(s.t, s.mv, s.pv, s.sp, ch.r0, ch.r, model=model, pv_true=s.pv_true)
 
 
 def _run_auto(ch: _Change, model: SOPDT, handoff: bool, tau_c, switch_timing) -> Run:
@@ -229,15 +276,17 @@ def _run_auto(ch: _Change, model: SOPDT, handoff: bool, tau_c, switch_timing) ->
         events.extend(ctl.pop_events())
         return u
 
-    t_, mv, pv, sp = ch.loop(decide)
+    s = ch.loop(decide)
     events.extend(ctl.pop_events())
     if ctl.transient is not None:                 # still open at the end: close it
         ctl._finish(ctl.transient)
         events.extend(ctl.pop_events())
     started = next((e for e in events if e["kind"] == "transient_started"), None)
     plan = started["plan"] if started else {}
-    return Run(t_, mv, pv, sp, ch.r0, ch.r, plan.get("t2"), plan.get("t4"), plan.get("t5"),
-               model, events, [e["transient"] for e in events if e["kind"] == "transient_done"])
+    return Run(s.t, s.mv, s.pv, s.sp, ch.r0, ch.r, plan.get("t2"), plan.get("t4"),
+               plan.get("t5"), model, events,
+               [e["transient"] for e in events if e["kind"] == "transient_done"],
+               pv_true=s.pv_true)
 
 
 def step_test(plant: Plant, m0: float, dm: float, dt: float, duration: float):
@@ -245,8 +294,8 @@ def step_test(plant: Plant, m0: float, dm: float, dt: float, duration: float):
     record ``(t, m, c)`` including the pre-roll at rest."""
     plant.reset(m0)
     m1 = min(max(m0 + dm, plant.mv_min), plant.mv_max)
-    t, mv, pv, _ = _loop(plant, lambda t, y: m0 if t < 0 else m1, dt, duration, 0.0, 0.0)
-    return t, mv, pv
+    s = _loop(plant, lambda t, y: m0 if t < 0 else m1, dt, duration, 0.0, 0.0)
+    return s.t, s.mv, s.pv
 
 
 #: Default step-test size as a fraction of the MV span: the paper's +-1 cc/s on the
@@ -310,6 +359,9 @@ class CampaignRow:
     fit: dict | None
     adopted: bool
     record: tuple
+    #: The noise-free PV at the record's instants (``record[0]``), PV units; None when
+    #: not known.
+    pv_true: np.ndarray | None = None
 
 
 def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
@@ -334,6 +386,14 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
     default, :data:`controller.refit.NONLINEAR_REL_RMS_LIMIT`); ``tau_c`` is the PID's
     tuning rule (:mod:`controller.tuning`); ``switch_timing`` the MV over a sample period
     that contains a switch (:class:`~controller.modes.TimeOptimalController`).
+
+    With a load schedule (a :class:`~plant_sim.noise.Disturbed` plant) the change to
+    ``setpoints[N - 1]`` is transient N, starting at the sample its set point is
+    requested; the schedule is told that time as soon as it is known: at the start for
+    transient 1 (whose rest is lengthened when a step comes before it by more than the
+    rest), when the previous record closes for the others (``rest`` samples before the
+    request, so a step may come up to that long before; one earlier still is applied at
+    once).  Each row's ``pv_true`` is the noise-free PV of its record.
     """
     m0 = rest_mv(plant, plant.pv)
     plant.reset(m0)
@@ -345,24 +405,62 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
     # Wait at least a major time constant at rest between changes, as a supervisor
     # would: a record that starts mid-settling biases the refit.
     rest = max(rest, int(round(max(m.T for m in ctl.models.values()) / dt)))
-    wait = rest
+    loads = _Loads(plant)
+    # The first request comes at the sample where the count runs out: (wait - 1) dt.
+    wait = max(rest, _preroll(plant, dt, 1) + 1) if todo else rest
+    if todo:
+        loads.tell(1, (wait - 1) * dt)
     t, y = 0.0, plant.pv
     for _ in range(max_samples):
         if not todo and ctl.transient is None and wait <= 0:
             break
+        loads.sample(t, plant.pv)
         wait = _request_next(ctl, todo, wait)
         mv = ctl.on_sample(t, y)
         for tr in _finished_transients(ctl):
             row = _learn(ctl, tr, per_direction, rel_rms_limit, retune)
+            row.pv_true = loads.true_pv(row.record[0])
             rows.append(row)
             if on_row:
                 on_row(row)
             wait = rest
+            if todo:                      # requested when the rest has run out
+                loads.tell(len(rows) + 1, t + rest * dt)
         y = plant.step(dt, mv)
         t += dt
     else:
         raise RuntimeError("campaign did not finish within max_samples")
     return rows
+
+
+class _Loads:
+    """What :func:`run_campaign` does for the loads: tells the plant's schedule (when it
+    has one) each transient's start, and keeps the noise-free PV of recent samples."""
+
+    def __init__(self, plant: Plant) -> None:
+        self.plant = plant
+        self.scheduled = getattr(plant, "schedule", None) is not None
+        self._t: list[float] = []
+        self._pv: list[float] = []
+
+    def tell(self, n: int, t: float) -> None:
+        """Transient ``n`` will start at ``t`` s (plant time)."""
+        if self.scheduled:
+            self.plant.change_at(n, t)
+
+    def sample(self, t: float, pv_true: float) -> None:
+        """The sample at ``t`` s had the noise-free PV ``pv_true``."""
+        self._t.append(t)
+        self._pv.append(pv_true)
+
+    def true_pv(self, times) -> np.ndarray:
+        """The noise-free PV at ``times`` (samples kept, in order), after which only the
+        last :data:`PREROLL` samples are kept: the next record starts no earlier."""
+        ts = np.asarray(self._t)
+        i = np.clip(np.searchsorted(ts, np.asarray(times, dtype=float)), 0, ts.size - 1)
+        out = np.asarray(self._pv)[i]
+        del self._t[:-PREROLL], self._pv[:-PREROLL]
+        return out
 
 
 def _request_next(ctl: TimeOptimalController, todo: list, wait: int) -> int:
@@ -387,16 +485,32 @@ def _finished_transients(ctl: TimeOptimalController):
 
 def _learn(ctl: TimeOptimalController, tr, per_direction: bool,
            rel_rms_limit: float | None, retune: bool) -> CampaignRow:
-    """Refit one finished transient's record from the model it used, adopt an accepted
-    fit (and re-tune the PID), and describe it as a :class:`CampaignRow`."""
+    """Refit one finished transient's record from the model it used, decide on the fit
+    as the controller service does (:class:`controller.evidence.Learner`: the adoption
+    checks, the held-out record, the bounded step), adopt the model decided on (and
+    re-tune the PID), and describe it as a :class:`CampaignRow`.
+
+    The campaign's evidence lives on ``ctl`` (``ctl.learner``), created at its first
+    transient.  The row's ``fit`` is the fit's :meth:`~controller.refit.FitResult.
+    to_dict` plus ``adoption`` (the decision's reason) and ``adopted_model`` (the model
+    adopted, which a bounded step makes differ from the fit's; None when refused)."""
+    # Imported here, not at the top: the campaign's evidence is this function's alone.
+    from controller.evidence import Learner
     rec = tr.record()
     # The rest MV is the pre-roll mean the plan used, not the first (noisy) row.
     fit = refit(*rec, model0=tr.model, m0=tr.m_ref, rel_rms_limit=rel_rms_limit)
-    adopted = fit.accepted
-    if adopted:
-        ctl.set_model(fit.model, tr.direction if per_direction else None)
+    learner = getattr(ctl, "learner", None)
+    if learner is None:
+        learner = ctl.learner = Learner(per_direction, rel_rms_limit)
+    d = learner.decide(fit, rec, tr.model, r0=tr.r0, r=tr.r, m0=tr.m_ref, K=ctl.mv_max,
+                       k=ctl.mv_min, direction=tr.direction)
+    learner.learn(d, d.adopt)
+    if d.adopt:
+        ctl.set_model(d.model, tr.direction if per_direction else None)
         if retune:
             ctl.retune_pid()
+    row_fit = {**fit.to_dict(), "adoption": d.reason,
+               "adopted_model": d.model.to_dict() if d.adopt else None}
     return CampaignRow(tr.r0, tr.r, tr.model, tr.plan_dict(),
                        summary(rec[0], rec[2], tr.r0, tr.r, t_change=tr.t_start),
-                       fit.to_dict(), adopted, rec)
+                       row_fit, d.adopt, rec)

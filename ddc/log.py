@@ -91,6 +91,9 @@ def add_parser(sub) -> None:
     q = s.add_parser("show", help="one transient's summary",
                      description="r0 -> r, the plan used (t2, t4, t5), the model used, 10 %% "
                      "and 2 %% settling, overshoot, IAE, the fit result and the adopted model. "
+                     "With PV noise the figures follow the noise rule of "
+                     "controller/metrics.py (band max(band x |r - r0|, 3 SD), overshoot "
+                     "less 3 SD, the SD measured at rest before the change). "
                      "Reads a crashed file too, saying it is incomplete.")
     q.add_argument("file", metavar="FILE")
     q.add_argument("--json", action="store_true", help="print one JSON object")
@@ -208,6 +211,11 @@ def _show_transient(info: dict) -> None:
         print(f"  settling  10 %: {_secs(m['settling_10'])}   2 %: {_secs(m['settling_2'])}")
         print(f"  overshoot {m['overshoot_pct']:.3g} % of the change   IAE {m['iae']:.4g} "
               f"PV s   final PV {fmt(m['final_pv'])}")
+        if m.get("noise_sd"):
+            # The figures above follow controller.metrics' noise rule: say what it used.
+            print(f"  noise     SD {fmt(m['noise_sd'])} measured at rest before the change; "
+                  f"bands +-{fmt(m['band_10'])} (10 %), +-{fmt(m['band_2'])} (2 %); "
+                  f"overshoot less 3 SD")
     else:
         print("  figures   - (too few samples after the change)")
 

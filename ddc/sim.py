@@ -5,11 +5,19 @@ from dataclasses import dataclass
 
 from controller.modes import DEFAULT_SWITCH_TIMING, SWITCH_TIMINGS
 from plant_sim.catalog import make_plant, plant_names
+from plant_sim.loads import parse_load
 from plant_sim.noise import Disturbed
 from ddc.inprocess import identify_by_step_test, run_change
 
 
-from .common import CliError, finite, fmt, model_arg, positive, print_json
+from .common import CliError, arg_type, finite, fmt, model_arg, positive, print_json
+
+#: An argparse type: one ``--load`` spec (:mod:`plant_sim.loads`).
+load_arg = arg_type(parse_load)
+LOAD_HELP = ("unmeasured load, repeatable: step:N:OFFSET:SIZE (SIZE load units, OFFSET s "
+             "after transient N starts, negative: before) or walk:SD (load units per "
+             "sqrt(s)); the load is the plant's load_name (input offset in MV units, "
+             "water-tank inlet degF, reactor feed K)")
 
 
 def add_parser(sub) -> None:
@@ -38,16 +46,21 @@ def add_parser(sub) -> None:
     p.add_argument("--dt", type=positive, help="sample period, s (plant default)")
     p.add_argument("--duration", type=positive, help="run length after the change, s")
     p.add_argument("--noise", type=finite, default=0.0, help="PV measurement noise SD, PV units")
-    p.add_argument("--seed", type=int, help="seed for the noise")
+    p.add_argument("--seed", type=int, help="seed for the noise and the load walk")
+    p.add_argument("--load", type=load_arg, action="append", default=[], metavar="SPEC",
+                   help=LOAD_HELP + "; the change is transient 0 (t = 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--csv", metavar="FILE", help="write t,mv,pv,sp")
     p.add_argument("--png", metavar="FILE", help="draw m(t) and c(t) with t2, t4, t5 marks")
-    p.set_defaults(run=run)
+    # ddc sim makes one change: a step of another transient would never come.
+    p.set_defaults(run=run, load_transients=(0,))
 
 
 def build_plant(args):
     """The catalogue plant ``args.plant`` (MV limits ``args.K``/``args.k`` where the
-    command has them), wrapped in ``args.noise`` measurement noise when > 0."""
+    command has them), wrapped in ``args.noise`` measurement noise when > 0 and in the
+    load schedule ``args.load`` (specs; ``args.load_transients``, when the command sets
+    it, lists the transients a step may name), seeded by ``args.seed``."""
     over = {k: getattr(args, a) for k, a in (("mv_max", "K"), ("mv_min", "k"))
             if getattr(args, a, None) is not None}
     try:
@@ -60,9 +73,23 @@ def build_plant(args):
         raise CliError(f"need K > k (got K={plant.mv_max:g}, k={plant.mv_min:g})")
     if args.noise < 0:
         raise CliError("--noise must be >= 0")
-    if args.noise > 0:
-        plant = Disturbed(plant, noise_sd=args.noise, seed=args.seed)
+    loads = list(getattr(args, "load", None) or [])
+    _check_loads(loads, getattr(args, "load_transients", None))
+    if args.noise > 0 or loads:
+        try:
+            plant = Disturbed(plant, noise_sd=args.noise, seed=args.seed, loads=loads)
+        except ValueError as e:
+            raise CliError(f"--load: {e}") from None
     return plant
+
+
+def _check_loads(loads, transients) -> None:
+    """Every step names one of ``transients`` (None: any)."""
+    for spec in loads:
+        n = getattr(spec, "transient", None)
+        if transients is not None and n is not None and n not in transients:
+            raise CliError(f"--load {spec}: transient {n} never comes here (the change "
+                           f"is transient {', '.join(map(str, transients))})")
 
 
 @dataclass(frozen=True)
@@ -83,8 +110,9 @@ def run(args) -> int:
     s = _setup(args, plant.scenario)
     model, ident, result = _simulate(args, plant, s)
     figs = result.metrics()
+    true = _true_figures(result)
     out = {"plant": plant.name, "policy": s.policy, "r0": s.r0, "r": s.r, "dt": s.dt,
-           "duration": s.duration, **figs}
+           "duration": s.duration, **figs, "true": true}
     if model is not None:
         out["model"] = model.to_dict()
     if ident is not None:
@@ -94,7 +122,30 @@ def run(args) -> int:
         print_json(out)
     else:
         _print_human(plant, s, model, ident, figs)
+        _print_true(plant, figs, true)
     return 0
+
+
+def _true_figures(result) -> dict:
+    """The figures of the noise-free PV (``Run.pv_true``; the PV itself when the run
+    has none), by the plain definitions (:func:`controller.metrics.summary`, noise 0)."""
+    from controller.metrics import summary
+
+    pv = getattr(result, "pv_true", None)
+    return summary(result.t, result.pv if pv is None else pv, result.r0, result.r,
+                   noise=0.0)
+
+
+def _print_true(plant, figs: dict, true: dict) -> None:
+    """With noise: the noise SD and bands the figures used, and the true figures."""
+    if not figs["noise_sd"]:
+        return
+    u = plant.pv_units
+    print(f"noise SD      {fmt(figs['noise_sd'], u)} measured at rest; bands +-"
+          f"{fmt(figs['band_10'], u)} (10 %), +-{fmt(figs['band_2'], u)} (2 %)")
+    print(f"true (noise-free PV): settling 10 % {fmt(true['settling_10'], 's')}, 2 % "
+          f"{fmt(true['settling_2'], 's')}, overshoot {true['overshoot_pct']:.3g} %, IAE "
+          f"{fmt(true['iae'], (u + ' s').strip())}")
 
 
 def _check_sequence(args) -> None:

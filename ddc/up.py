@@ -22,7 +22,7 @@ from .sitecmd import add_state_arg, alive_by_loop, connect, site_of
 
 #: The single-loop flags (not allowed beside --config, where the site file says it all).
 _LOOP_FLAGS = ("plant", "loop", "lockstep", "speed", "dt", "model", "identify",
-               "per_direction", "noise", "supervisor_args")
+               "per_direction", "noise", "seed", "load", "supervisor_args")
 _MODULES = {"plant": "plant_sim", "controller": "controller", "supervisor": "supervisor",
             "recorder": "recorder"}
 
@@ -52,6 +52,12 @@ def add_parser(sub) -> None:
                    help="identify the initial model by a step test (default without --model)")
     p.add_argument("--per-direction", action="store_true", help="separate models for increases and decreases")
     p.add_argument("--noise", type=float, default=None, help="PV measurement noise SD, PV units")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the plant's noise and load walk (default 1, so a run repeats)")
+    p.add_argument("--load", action="append", default=None, metavar="SPEC",
+                   help="unmeasured load of the plant, repeatable: step:N:OFFSET:SIZE (a "
+                        "step of SIZE load units OFFSET >= 0 s after the N-th set point the "
+                        "plant sees) or walk:SD (load units per sqrt(s))")
     p.add_argument("--runs", metavar="DIR", help="transient MCAP files (default STATE/runs)")
     p.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
     p.add_argument("--timeout", type=positive, default=60.0, help="seconds to wait for the services")
@@ -86,7 +92,11 @@ def _one_loop(args) -> sitefile.SiteSpec:
     if args.per_direction:
         loop["per_direction"] = True
     if args.noise:
-        loop["noise"], loop["seed"] = args.noise, 1
+        loop["noise"] = args.noise
+    if args.load:
+        loop["load"] = [str(spec) for spec in args.load]
+    if args.noise or args.load or args.seed is not None:
+        loop["seed"] = 1 if args.seed is None else args.seed
     site = {"clock": "realtime" if args.speed else "lockstep", "speed": args.speed or 1.0,
             "processes": "per-loop"}
     return sitefile.from_dict({"site": site, "loop": [loop]}, "the command line")

@@ -4,7 +4,11 @@ A plant owns simulated time.  It is advanced by :meth:`Plant.step`, which holds 
 constant for ``dt`` seconds (zero-order hold, as a DCS output card does) and returns the
 PV at the end of the step.  An MV outside the limits saturates at the limit, as a real
 valve or heater would; :attr:`Plant.saturated` says whether the last step was clipped.
-Plants are pure computation: no I/O, no wall clock.
+
+Every plant also takes one unmeasured *load*: an input of the process that the
+controller does not see, entering the plant's own dynamics (:attr:`Plant.load`,
+:meth:`Plant.set_load`; which input it is and its units are :attr:`Plant.load_name` and
+:attr:`Plant.load_units`).  Plants are pure computation: no I/O, no wall clock.
 """
 from __future__ import annotations
 
@@ -48,6 +52,9 @@ class Plant(ABC):
         Simulated time, s.
     saturated : bool
         True when the last :meth:`step` clipped the MV to a limit.
+    load_name, load_units : str
+        Which input the load is and its units (``load_units`` of a linear plant: its MV
+        units).
     """
 
     name: str = "plant"
@@ -57,6 +64,8 @@ class Plant(ABC):
     mv_units: str = ""
     mv_min: float = 0.0
     mv_max: float = 1.0
+    load_name: str = "load"
+    load_units: str = ""
     scenario: Scenario = Scenario(0.5, 0.65, 0.01, 5.0)
     #: ``{"Kp", "T", "b", "d", "a"}`` when the plant *is* exactly an SOPDT model (the
     #: controller's model structure), so the exact time-optimum can be computed for
@@ -66,6 +75,7 @@ class Plant(ABC):
     def __init__(self) -> None:
         self.t = 0.0
         self.saturated = False
+        self._load = 0.0
 
     def clip(self, mv: float) -> float:
         """Saturate ``mv`` at the limits and set :attr:`saturated`."""
@@ -131,8 +141,34 @@ class Plant(ABC):
     def step(self, dt: float, mv: float) -> float:
         """Hold ``mv`` (clipped to the limits) for ``dt`` s; return the PV at the end."""
 
+    @property
+    def load(self) -> float:
+        """The unmeasured load now: its offset from the nominal value the plant was built
+        with, :attr:`load_units` (0 at construction)."""
+        return self._load
+
+    def set_load(self, value: float) -> None:
+        """Make the load ``value`` (offset from nominal, :attr:`load_units`) from now on.
+
+        It enters the process like any input, so the PV answers it through the plant's
+        dynamics (dead time included where the load enters upstream of it); the steady
+        relations (:meth:`steady_pv`, :meth:`steady_mv`) and :meth:`reset` use the load
+        as it is now.  ValueError when ``value`` is not finite.
+        """
+        v = float(value)
+        if not math.isfinite(v):
+            raise ValueError(f"load must be finite (got {value!r})")
+        self._apply_load(v)
+        self._load = v
+
+    def _apply_load(self, value: float) -> None:
+        """Make ``value`` the plant's load input from now (each plant says how)."""
+        raise NotImplementedError(f"{self.name} takes no load")
+
     def describe(self) -> dict:
         """Plain-data description (for the plant's queryable and for logs)."""
         return {"name": self.name, "pv_name": self.pv_name, "pv_units": self.pv_units,
                 "mv_name": self.mv_name, "mv_units": self.mv_units,
-                "mv_min": self.mv_min, "mv_max": self.mv_max, "t": self.t}
+                "mv_min": self.mv_min, "mv_max": self.mv_max, "t": self.t,
+                "load_name": self.load_name, "load_units": self.load_units,
+                "load": self.load}

@@ -1,16 +1,23 @@
 """``python -m plant_sim``: run one simulated plant as a Zenoh service.
 
     python -m plant_sim --plant NAME --loop NAME [--mode lockstep|realtime] [--speed N]
-        [--dt S] [--mv-timeout S] [--failsafe MV] [--noise SD --seed N] [--r0 PV]
+        [--dt S] [--mv-timeout S] [--failsafe MV] [--noise SD] [--load SPEC ...]
+        [--seed N] [--r0 PV]
         [--duration S] [--status-period S] [--listen ENDPOINTS] [--connect ENDPOINTS]
         [--zmode peer|client] [--config FILE]
     python -m plant_sim --site FILE [--group NAME | --loops A,B] [zenoh options]
+
+``--load`` (repeatable) gives the plant unmeasured loads (:mod:`plant_sim.loads`):
+``step:N:OFFSET:SIZE`` steps the load ``OFFSET`` s after the N-th set point the plant
+sees on the loop's set-point key (N >= 1; ``OFFSET >= 0``: a service cannot know a set
+point before it comes), ``walk:SD`` is a random walk seeded by ``--seed``.
 
 ``--site`` serves several loops of a site file (:mod:`runtime.sitefile`) in this one
 process on one Zenoh session, their realtime ticks phased evenly over the period.
 
 ``--config FILE`` is a JSON object whose keys are the long options (``"mode"``,
-``"mv_timeout"``, ``"listen"``: a list or a comma-separated string, ...) plus
+``"mv_timeout"``, ``"listen"``: a list or a comma-separated string, ``"load"``: a list,
+one option each, ...) plus
 ``"overrides"`` (keyword overrides for the plant, e.g. ``{"T": 2.0}``) and ``"zenoh"``
 (further Zenoh configuration, ``{"path/in/config": value}``); options given on the
 command line win.  Exit codes: 0 stopped (SIGTERM, SIGINT or end of ``--duration``),
@@ -44,6 +51,24 @@ def _seed(text: str) -> int:
     return v
 
 
+def _load(text: str):
+    """One ``--load`` spec a service can apply: a step on a set point to come (N >= 1,
+    OFFSET >= 0) or a walk."""
+    from plant_sim.loads import LoadStep, parse_load     # light: no numpy
+
+    try:
+        spec = parse_load(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    if isinstance(spec, LoadStep) and spec.offset < 0:
+        raise argparse.ArgumentTypeError(
+            f"load {text!r}: OFFSET must be >= 0 in a plant service (it cannot know a "
+            "set point before it arrives)")
+    if isinstance(spec, LoadStep) and spec.transient < 1:
+        raise argparse.ArgumentTypeError(
+            f"load {text!r}: N must be >= 1 in a plant service (the N-th set point it "
+            "sees; there is no transient 0)")
+    return spec
 
 
 def build_parser() -> Parser:
@@ -66,7 +91,12 @@ def build_parser() -> Parser:
                    help="MV to go to on an MV timeout (default: hold the last MV)")
     p.add_argument("--noise", type=nonnegative, default=0.0, metavar="SD",
                    help="measurement noise standard deviation, PV units")
-    p.add_argument("--seed", type=_seed, help="seed for the noise (default: fresh)")
+    p.add_argument("--seed", type=_seed,
+                   help="seed for the noise and the load walk (default: fresh)")
+    p.add_argument("--load", type=_load, action="append", default=[], metavar="SPEC",
+                   help="unmeasured load in the plant's load units, repeatable: "
+                        "step:N:OFFSET:SIZE (SIZE, OFFSET >= 0 s after the N-th set point "
+                        "seen) or walk:SD (per sqrt(s)); see the module doc")
     p.add_argument("--r0", type=finite, metavar="PV",
                    help="start at rest at this PV (default: the plant's scenario r0)")
     p.add_argument("--duration", type=positive, metavar="S",
@@ -95,12 +125,21 @@ def _config_argv(path: str, parser: Parser) -> tuple[list[str], dict]:
         act = options.get(str(key).replace("-", "_"))
         if act is None or key in ("config", "list", "help"):
             raise Usage(f"config {path}: unknown key {key!r}")
-        if isinstance(value, list):
-            value = ",".join(str(v) for v in value)
-        if isinstance(value, (dict, bool)) or value is None:
-            raise Usage(f"config {path}: bad value for {key!r}: {value!r}")
-        argv += [act.option_strings[-1], str(value)]
+        argv += _option_words(act, key, value, path)
     return argv, dicts
+
+
+def _option_words(act, key: str, value, path: str) -> list[str]:
+    """The command-line words of config key ``key`` (its option ``act``) = ``value``: a
+    list is one comma-separated value, or for a repeatable option one option each."""
+    option = act.option_strings[-1]
+    if isinstance(value, list) and act.dest == "load":
+        return [f"{option}={v}" for v in value]
+    if isinstance(value, list):
+        value = ",".join(str(v) for v in value)
+    if isinstance(value, (dict, bool)) or value is None:
+        raise Usage(f"config {path}: bad value for {key!r}: {value!r}")
+    return [option, str(value)]
 
 
 def _build_plant(args, overrides: dict):
@@ -123,8 +162,11 @@ def _build_plant(args, overrides: dict):
     if args.failsafe is not None and not plant.mv_min <= args.failsafe <= plant.mv_max:
         raise Usage(f"--failsafe {args.failsafe:g} is outside the MV limits "
                      f"[{plant.mv_min:g}, {plant.mv_max:g}]")
-    if args.noise or args.seed is not None:
-        plant = Disturbed(plant, noise_sd=args.noise, seed=args.seed)
+    if args.noise or args.seed is not None or args.load:
+        try:
+            plant = Disturbed(plant, noise_sd=args.noise, seed=args.seed, loads=args.load)
+        except ValueError as e:
+            raise Usage(f"--load: {e}") from None
     plant.reset(mv0)
     return plant, mv0
 

@@ -1,13 +1,16 @@
 """Linear plants: a continuous state space with an input dead time, simulated exactly.
 
-    x'(t) = A x(t) + B u(t - theta),     c(t) = C x(t) + D u(t - theta) + c_off
+    x'(t) = A x(t) + B w(t - theta),     c(t) = C x(t) + D w(t - theta) + c_off,
+    w(t) = u(t) + L(t)
 
-``u`` is the MV (MV units), ``c`` the PV (PV units), ``theta`` the dead time (s) and
-``c_off`` a constant PV offset.  The MV is held constant over each :meth:`LinearPlant.step`
-(zero-order hold), so the delayed input is piecewise constant and every step is propagated
-exactly with the matrix exponential, split at the instants the delayed input changes.
-The dead time therefore need not be a whole number of samples, and ``step`` may be called
-with any interval.
+``u`` is the MV (MV units), ``L`` the unmeasured input load (:attr:`LinearPlant.load`, MV
+units, added to the clipped MV: a disturbance entering where the MV does, so the plant
+answers it exactly as it answers the same MV change), ``c`` the PV (PV units), ``theta``
+the dead time (s) and ``c_off`` a constant PV offset.  The MV is held constant over each
+:meth:`LinearPlant.step` (zero-order hold), so the delayed input is piecewise constant and
+every step is propagated exactly with the matrix exponential, split at the instants the
+delayed input changes.  The dead time therefore need not be a whole number of samples,
+and ``step`` may be called with any interval.
 
 Build the state space with the constructors here (:func:`lag_cascade`,
 :func:`second_order`, :func:`sopdt`) rather than from transfer-function coefficients: a
@@ -83,8 +86,11 @@ class LinearPlant(Plant):
 
     Notes
     -----
-    The PV is right-continuous: at an instant where the delayed input jumps, :attr:`pv`
-    already uses the new input (this only matters when ``D != 0``).
+    The load (:meth:`~plant_sim.base.Plant.set_load`) is an input offset in MV units,
+    added after the MV is clipped (it is not the valve's: a load can take the plant's
+    input beyond the MV limits).  The PV is right-continuous: at an instant where the
+    delayed input jumps, :attr:`pv` already uses the new input (this only matters when
+    ``D != 0``).
     """
 
     def __init__(self, A, B, C, D: float = 0.0, *, dead_time: float = 0.0,
@@ -109,6 +115,7 @@ class LinearPlant(Plant):
         self.pv_offset = float(pv_offset)
         self.name, self.pv_name, self.pv_units = name, pv_name, pv_units
         self.mv_name, self.mv_units = mv_name, mv_units
+        self.load_name, self.load_units = "input load", mv_units
         self.mv_min, self.mv_max = float(mv_min), float(mv_max)
         if scenario is not None:
             self.scenario = scenario
@@ -197,22 +204,27 @@ class LinearPlant(Plant):
         return self.A.shape[0]
 
     def steady_pv(self, mv: float) -> float:
-        return self.pv_offset + self._dc_gain * mv
+        """PV at rest with the MV at ``mv`` and the load as it is now."""
+        return self.pv_offset + self._dc_gain * (mv + self._load)
 
     def steady_mv(self, pv: float) -> float | None:
+        """MV holding the PV at rest at ``pv`` against the load as it is now (None
+        outside the limits)."""
         if self._dc_gain == 0:
             return None
-        mv = (pv - self.pv_offset) / self._dc_gain
+        mv = (pv - self.pv_offset) / self._dc_gain - self._load
         return self._within_limits(mv)
 
     def reset(self, mv: float) -> None:
-        """Rest with the MV at ``mv`` (clipped) for all past time: the dead-time queue
-        holds ``mv`` too, so nothing from before the reset is still in transit."""
+        """Rest with the MV at ``mv`` (clipped) and the load as it is now for all past
+        time: the dead-time queue holds their sum too, so nothing from before the reset
+        is still in transit."""
         u = self.clip(float(mv))
         self.t = 0.0
-        x = self._x_per_u * u
+        self._mv = u
+        x = self._x_per_u * (u + self._load)
         self._x = [float(v) for v in x] if self._unrolled else x
-        self._queue = DeadTime(self.dead_time, u)
+        self._queue = DeadTime(self.dead_time, u + self._load)
 
     @property
     def state(self) -> np.ndarray:
@@ -221,7 +233,7 @@ class LinearPlant(Plant):
     @property
     def mv(self) -> float:
         """MV applied last (after clipping), MV units."""
-        return self._queue.latest
+        return self._mv
 
     @property
     def pv(self) -> float:
@@ -237,7 +249,8 @@ class LinearPlant(Plant):
         """
         self._check_step(dt, mv)
         t0, t1 = self.t, self.t + dt
-        self._queue.apply(t0, self.clip(float(mv)))
+        self._mv = u = self.clip(float(mv))
+        self._queue.apply(t0, u + self._load)
         self._queue.advance(t0, t1, self._propagate)
         self.t = t1
         return self.pv
@@ -249,6 +262,11 @@ class LinearPlant(Plant):
         return d
 
     # -- internals ----------------------------------------------------------------------
+
+    def _apply_load(self, value: float) -> None:
+        # The input from now on is the MV held plus the new load; it goes through the
+        # dead time like an MV change.
+        self._queue.apply(self.t, self._mv + value)
 
     def _propagate(self, u: float, h: float) -> None:
         """Exact state after holding delayed input ``u`` for ``h`` s."""

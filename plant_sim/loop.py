@@ -9,6 +9,10 @@ MV in force and the timeout policy), :class:`~plant_sim.commands.Commands` (the 
 received) and :class:`~plant_sim.timing.Deadlines` (realtime deadlines); the service
 gives it the shared reporting parts (:class:`runtime.reporting.Rejections` and
 :class:`~runtime.reporting.StatusPacer`).  Every time is passed in (monotonic wall s).
+
+A plant with a load schedule (:class:`~plant_sim.noise.Disturbed` with ``--load``
+steps) is told of each new set point the service sees (:meth:`PlantLoop.setpoint`):
+the N-th starts transient N, at the plant time of the latest sample.
 """
 from __future__ import annotations
 
@@ -135,6 +139,11 @@ class PlantLoop:
         self.done = self.finished = False
         self.start_wall = now
         self.status_seq = 0
+        self.setpoints_seen = 0
+        self._last_setpoint: int | None = None
+        schedule = getattr(plant, "schedule", None)
+        #: Whether the plant's loads wait for set points (the service then listens).
+        self.wants_setpoints = bool(schedule is not None and schedule.steps)
         # Read on every step (the lockstep round trip's own cost): computed once.
         self._lockstep, self._dt, self._t_end = cfg.lockstep, float(cfg.dt), cfg.t_end
 
@@ -187,6 +196,20 @@ class PlantLoop:
             if self.watchdog.valid(mv, now):    # in force from the next tick
                 self.pacer.soon()
         return None
+
+    def setpoint(self, seq: int) -> int | None:
+        """A set point numbered ``seq`` was published on the loop: when it is a new one
+        (numbered above the last seen; the supervisor numbers upwards), it starts the
+        next transient of the plant's load schedule at the plant time of the latest
+        sample (the controller starts it at its next sample, so within a period of that).
+        Returns the transient's number, or None for one already seen."""
+        if self._last_setpoint is not None and seq <= self._last_setpoint:
+            return None
+        self._last_setpoint = seq
+        self.setpoints_seen += 1
+        if self.wants_setpoints and not self.done:
+            self.plant.change_at(self.setpoints_seen, self.plant.t)
+        return self.setpoints_seen
 
     def reject(self, category: str, reason: str, now: float) -> None:
         """A payload that is not a valid ``mv_command`` arrived at ``now``."""
@@ -264,6 +287,8 @@ class PlantLoop:
         """The plant_description message now."""
         p, cfg, s, w = self.plant, self.cfg, self.samples, self.watchdog
         extra = {k: plain(v) for k, v in p.describe().items() if k not in _BASE_FIELDS}
+        if self.wants_setpoints:
+            extra["setpoints_seen"] = self.setpoints_seen
         return {"loop": cfg.loop, "name": p.name, "pv_name": p.pv_name,
                 "pv_units": p.pv_units, "mv_name": p.mv_name, "mv_units": p.mv_units,
                 "mv_min": float(p.mv_min), "mv_max": float(p.mv_max),

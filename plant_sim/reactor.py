@@ -57,11 +57,18 @@ At rest the coil gives ``thetac = theta - (theta - thetac0) exp(-UA/(Fc rhoc cc)
 function split the temperature range into monotone pieces, each holding at most one root.
 The *high branch* is the part of the steady-state curve above the extinction fold (the
 largest coolant flow at which the reaction can stay lit); it is the operating branch.
+
+Load
+----
+The plant's unmeasured load is the feed temperature ``theta0``: ``set_load(v)`` makes it
+the nominal ``params.theta0 + v`` K (:attr:`Reactor.p` is then the parameters in force).
+Steady states, the extinction fold and the stability checks all follow the feed
+temperature now (each cached per feed temperature).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -184,6 +191,7 @@ class Reactor(Plant):
 
     pv_name, pv_units = "reactor temperature", "K"
     mv_name, mv_units = "coolant flow", "cc/s"
+    load_name, load_units = "feed temperature", "K"
 
     def __init__(self, *, r0: float = 460.006, r: float = 466.0, dt: float = 1.0,
                  duration: float = 600.0, mv_min: float = 0.0, mv_max: float = 20.0,
@@ -199,6 +207,7 @@ class Reactor(Plant):
         if not 1e-13 <= rtol <= 1e-2:
             raise ValueError(f"rtol must be in [1e-13, 1e-2] (got {rtol})")
         self.p = p = params or CSTRParams()
+        self._p0 = p                              # nominal: the load is theta0's offset
         if not (p.pade_delay > 0 and p.V > 0 and p.Vc > 0 and p.UA > 0 and p.F > 0):
             raise ValueError("need V, Vc, UA, F and pade_delay > 0")
         self.name = name
@@ -207,9 +216,9 @@ class Reactor(Plant):
         self.rtol = float(rtol)
         self._atol = self.rtol * _ATOL_SCALE
         self._pade = (p.pade_delay / 2.0, p.pade_delay ** 2 / 12.0)
-        self._ss_cache: dict[float, list[tuple[SteadyState, bool]]] = {}
+        self._ss_cache: dict[tuple, list[tuple[SteadyState, bool]]] = {}
+        self._fold_cache: dict[float, tuple[float, float] | None] = {}
         self.n_steps = self.n_rejected = 0       # integrator statistics since reset
-        self.extinction = self._extinction()
         self.reset(self._rest_mv(mv0))
 
     # -- model --------------------------------------------------------------------------
@@ -250,6 +259,20 @@ class Reactor(Plant):
         J[3, 4] = 1.0
         J[4, 1], J[4, 3], J[4, 4] = 1.0 / a2, -1.0 / a2, -a1 / a2
         return J
+
+    @property
+    def extinction(self) -> tuple[float, float] | None:
+        """``(Fc, theta)`` (cc/s, K) of the extinction fold at the feed temperature now,
+        or None when the steady-state curve has no fold."""
+        key = self.p.theta0
+        if key not in self._fold_cache:
+            if len(self._fold_cache) > 16:
+                self._fold_cache.clear()
+            self._fold_cache[key] = self._extinction()
+        return self._fold_cache[key]
+
+    def _apply_load(self, value: float) -> None:
+        self.p = replace(self._p0, theta0=self._p0.theta0 + value)
 
     def _k(self, th):
         return self.p.k0 * np.exp(-self.p.E / (self.p.R * th))
@@ -329,7 +352,7 @@ class Reactor(Plant):
 
     def _branches(self, Fc: float) -> list[tuple[SteadyState, bool]]:
         key = float(Fc)
-        hit = self._ss_cache.get(key)
+        hit = self._ss_cache.get((key, self.p.theta0))
         if hit is not None:
             return hit
         lo, hi = self._range()
@@ -357,7 +380,7 @@ class Reactor(Plant):
             out.append((ss, bool(np.all(self.eigenvalues(ss, key).real < 0))))
         if len(self._ss_cache) > 64:
             self._ss_cache.clear()
-        self._ss_cache[key] = out
+        self._ss_cache[(key, self.p.theta0)] = out
         return out
 
     def _steady(self, th: float, Fc: float) -> SteadyState:
@@ -403,8 +426,8 @@ class Reactor(Plant):
         return clipped
 
     def reset(self, mv: float, branch: str = "high") -> None:
-        """Rest at coolant flow ``mv`` (clipped) on the ``"high"`` (highest stable) or
-        ``"low"`` (lowest stable) steady state; ``t = 0``."""
+        """Rest at coolant flow ``mv`` (clipped) and the feed temperature now on the
+        ``"high"`` (highest stable) or ``"low"`` (lowest stable) steady state; ``t = 0``."""
         if branch not in ("high", "low"):
             raise ValueError(f"branch must be 'high' or 'low' (got {branch!r})")
         Fc = self.clip(float(mv))

@@ -4,7 +4,8 @@ All the process math stays in the plant and every decision in
 :class:`~plant_sim.loop.PlantLoop`; this module decodes MV commands (``schemas.keys``:
 ``ddc/<loop>/mv``), hands them to the loop with the wall-clock time, and encodes and
 publishes what the loop returns: PV samples on ``ddc/<loop>/pv``, statuses, the
-description queryable.
+description queryable.  A plant whose loads wait for set points (``--load step:...``)
+also listens on ``ddc/<loop>/setpoint`` and tells the loop of each one.
 
 Clock modes (one sample period ``dt``, simulated s, per run):
 
@@ -96,6 +97,8 @@ class PlantService:
         self._sub_mv = session.declare_subscriber(keys.mv(loop), self._on_mv)
         self._queryable = session.declare_queryable(self._describe_key, self._on_describe)
         self._token = session.liveliness().declare_token(keys.alive(loop, "plant"))
+        self._sub_sp = (session.declare_subscriber(keys.setpoint(loop), self._on_setpoint)
+                        if self._loop.wants_setpoints else None)
 
     # -- what run_plants reads ------------------------------------------------------------
 
@@ -147,6 +150,17 @@ class PlantService:
                 self._put_pv(self._loop.take(msg, time.monotonic()))
         except Exception as e:          # a bug, or the plant failed: stop, say why
             self.fail(f"MV handling failed: {type(e).__name__}: {e}")
+
+    def _on_setpoint(self, sample) -> None:
+        try:
+            msg = codec.decode("setpoint", sample.payload.to_bytes(), self.cfg.loop)
+        except WireError:
+            return          # not the plant's input: the controller counts and refuses it
+        try:
+            with self._lock:
+                self._loop.setpoint(msg["seq"])
+        except Exception as e:          # a bug, or the plant failed: stop, say why
+            self.fail(f"set-point handling failed: {type(e).__name__}: {e}")
 
     def _on_describe(self, query) -> None:
         try:
@@ -225,7 +239,7 @@ class PlantService:
         except Exception:               # the session may already be closing
             pass
         undeclare(self._token, self._sub_mv, self._queryable, self._pub_pv,
-                  self._pub_status)
+                  self._pub_status, self._sub_sp)
 
 
 def _guarded(s: PlantService, action, *args) -> None:

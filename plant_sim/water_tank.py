@@ -84,7 +84,9 @@ class WaterTank(Plant):
         Transport delay of the pipe, s (>= 0, any real value).
     inlet, ambient : float
         Inlet water and ambient temperatures, degF (change them with
-        :meth:`set_inlet` and :meth:`set_ambient`).
+        :meth:`set_inlet` and :meth:`set_ambient`).  ``inlet`` is also the nominal
+        value of the plant's unmeasured load, the inlet temperature:
+        ``set_load(v)`` makes the inlet ``inlet + v`` degF.
     ua1, ua2 : float
         Heat loss coefficients of vessels 1 and 2 to ambient, W/degF (>= 0).
     mv0 : float, optional
@@ -95,6 +97,7 @@ class WaterTank(Plant):
 
     pv_name, pv_units = "outlet temperature", "degF"
     mv_name, mv_units = "heater power", "kW"
+    load_name, load_units = "inlet temperature", "degF"
 
     def __init__(self, *, r0: float | None = None, r: float | None = None,
                  dt: float = 1.0, duration: float = 1500.0,
@@ -117,6 +120,7 @@ class WaterTank(Plant):
         self._hold = ZOHCache(self._A, self._B)
         self._x_per_v = -np.linalg.solve(self._A, self._B)     # rest state per input
         self._u = (0.0, float(inlet), float(ambient))          # [q, T_in, T_amb] now
+        self._inlet0 = float(inlet)                            # the load's nominal value
         if r0 is None:
             r0 = self.steady_pv(_PAPER_HEATER)
             if mv0 is None and self.mv_min <= _PAPER_HEATER <= self.mv_max:
@@ -209,8 +213,13 @@ class WaterTank(Plant):
         return float(self._x[2])
 
     def set_inlet(self, temperature: float) -> None:
-        """Change the inlet water temperature (degF) from now on (an unmeasured load)."""
+        """Change the inlet water temperature (degF) from now on (the unmeasured load:
+        :attr:`load` becomes ``temperature`` less the nominal inlet)."""
         self._apply((self._u[0], float(temperature), self._u[2]))
+        self._load = self._u[1] - self._inlet0
+
+    def _apply_load(self, value: float) -> None:
+        self.set_inlet(self._inlet0 + value)
 
     def set_ambient(self, temperature: float) -> None:
         """Change the ambient temperature (degF) from now on (matters only with heat loss)."""

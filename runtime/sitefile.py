@@ -24,6 +24,7 @@ Example (deploy/site.example.toml is a complete one)::
     name = "TIC102"
     identify = true
     schedule = [[600, 72.0], [1800, 70.0]]
+    load = ["step:1:120:-2.0", "walk:0.01"]   # unmeasured loads of the simulated plant
 
 Each loop key goes to the service that uses it, as that service's own command-line
 option, so a site file is validated by exactly the rules of the command line
@@ -96,6 +97,16 @@ def _rows(v, width: int, what: str) -> str:
     return ",".join(":".join(_num(x) for x in r) for r in v)
 
 
+def _specs(v, what: str) -> list[str]:
+    """A spec or a list of them, one option each (the plant's ``--load``, repeatable)."""
+    if isinstance(v, str):
+        return [v]
+    if isinstance(v, list) and all(isinstance(x, str) for x in v):
+        return list(v)
+    raise ValueError(f"{what} must be a spec or a list of specs "
+                     "(\"step:N:OFFSET:SIZE\", \"walk:SD\")")
+
+
 def _scalar(v, what: str) -> str:
     if isinstance(v, bool) or not isinstance(v, (int, float, str)):
         raise ValueError(f"{what} must be a number or a string")
@@ -109,13 +120,15 @@ def _flag(v, what: str) -> bool:
 
 
 #: Loop key -> (service, option, converter).  A converter turns the TOML value into the
-#: option's text; a flag (converter None) is given when true.  ``plant`` table keys that
-#: are not options (``overrides``) are handled apart.
+#: option's text (a list of texts: the option repeated); a flag (converter None) is
+#: given when true.  ``plant`` table keys that are not options (``overrides``) are
+#: handled apart.
 LOOP_KEYS = {
     "plant": ("plant", "--plant", _scalar),
     "dt": ("plant", "--dt", _scalar),
     "noise": ("plant", "--noise", _scalar),
     "seed": ("plant", "--seed", _scalar),
+    "load": ("plant", "--load", _specs),
     "r0": ("plant", "--r0", _scalar),
     "mv_timeout": ("plant", "--mv-timeout", _scalar),
     "failsafe": ("plant", "--failsafe", _scalar),
@@ -359,7 +372,9 @@ def _service_args(name: str, values: dict, where: str) -> dict[str, list[str]]:
             if conv is None:
                 words = [option] if _flag(v, key) else []
             else:       # one token: a value may start with '-' (Kp < 0, LO < 0)
-                words = [f"{option}={conv(v, key)}"]
+                text = conv(v, key)
+                words = [f"{option}={x}" for x in (text if isinstance(text, list)
+                                                   else [text])]
         except ValueError as e:
             raise SiteError(f"{where}: {e}") from None
         for s in (service, *_ALSO.get(key, ())):

@@ -252,3 +252,105 @@ def test_batch_lines_are_json_dumps_of_the_result_byte_for_byte():
     assert len({r.status for r in res}) >= 3
     for r in res:
         assert _line(r) == json.dumps(r.to_dict())
+
+
+#: ``ddc demo --json``: every transient's keys and the types they hold (None: null allowed).
+DEMO_KEYS = {"index": int, "r0": float, "r": float, "start": str, "t2": float, "t4": float,
+             "t5": float, "settling_2": float, "settling_10": float, "overshoot_pct": float,
+             "iae": float, "true_settling_2": float, "true_settling_10": float,
+             "true_overshoot_pct": float, "true_iae": float, "pid_settling_2": float,
+             "pid_iae": float, "optimum_settling_2": float, "model": dict, "refit": dict}
+
+
+def check_demo_json(out: str, true_figures: bool, optimum: bool = True) -> dict:
+    """stdout holds exactly one JSON object of the demo's form (``true_*`` null unless
+    ``true_figures``, ``optimum_settling_2`` null unless ``optimum``); returns it."""
+    assert len(out.strip().splitlines()) == 1, out
+    rep = json.loads(out)
+    assert set(rep) == {"plant", "ok", "transients"} and isinstance(rep["ok"], bool)
+    for tr in rep["transients"]:
+        assert set(DEMO_KEYS) <= set(tr), set(DEMO_KEYS) - set(tr)
+        for k, typ in DEMO_KEYS.items():
+            if (k.startswith("true_") and not true_figures) or (
+                    k == "optimum_settling_2" and not optimum):
+                assert tr[k] is None, k
+                continue
+            assert isinstance(tr[k], typ) or (typ is float and isinstance(tr[k], int)), (k, tr[k])
+        assert tr["start"] in ("rest", "moving")
+        assert set(tr["model"]) == {"Kp", "T", "b", "d", "a"}
+        assert set(tr["refit"]) == {"verdict", "adopted", "reason", "model"}
+        assert isinstance(tr["refit"]["adopted"], bool) and isinstance(tr["refit"]["verdict"], str)
+    return rep
+
+
+def test_demo_in_process_json_water_tank_with_noise(tmp_path):
+    """One JSON object on stdout, every key typed; the noise SD it measured is the one
+    the plant was given (0.02 degF, within the scatter of a 20-sample estimate), the
+    band is at least 3 of it, and the true figures (noise-free PV) are there."""
+    code, out, err = ddc("demo", "--in-process", "--plant", "water-tank", "--changes",
+                         "70.139,73.299", "--noise", "0.02", "--json", "--runs", str(tmp_path))
+    assert code == 0, err
+    rep = check_demo_json(out, true_figures=True)
+    assert rep["ok"] is True and rep["plant"] == "water-tank"
+    assert [t["index"] for t in rep["transients"]] == [1, 2]
+    for tr in rep["transients"]:
+        assert 0.01 < tr["noise_sd"] < 0.03
+        assert tr["band_2"] >= 3 * tr["noise_sd"] and tr["start"] == "rest"
+        # the exact optimum of the true (linear) plant is the floor of the true figure
+        assert tr["true_settling_2"] >= 0.99 * tr["optimum_settling_2"]
+    assert "timeopt-ddc demo" in err                  # the table went to stderr
+
+
+def test_demo_per_direction_keeps_a_model_for_each_direction(tmp_path):
+    """With --per-direction the decrease is planned with the initial model although the
+    increase before it adopted a refit; without, with that refit."""
+    given = "1.3,28,0.3,0.2"
+    used = {}
+    for flag in ("--per-direction", "--no-per-direction"):
+        code, out, err = ddc("demo", "--in-process", "--model", given, "--changes",
+                             "0.65,0.5", "--json", flag, "--runs", str(tmp_path / flag))
+        assert code == 0, err
+        rep = check_demo_json(out, true_figures=True)
+        first, second = rep["transients"]
+        assert first["refit"]["adopted"]
+        used[flag] = (second["model"], first["refit"]["model"])
+    initial = dict(zip(("Kp", "T", "b", "d", "a"), (1.3, 28.0, 0.3, 0.2, 0.0)))
+    assert used["--per-direction"][0] == pytest.approx(initial)
+    assert used["--no-per-direction"][0] == pytest.approx(used["--no-per-direction"][1])
+
+
+@pytest.mark.parametrize("args", [["--in-process", "--rel-rms-limit", "1.5"],
+                                  ["--in-process", "--rel-rms-limit", "0"],
+                                  ["--in-process", "--rel-rms-limit", "x"],
+                                  ["--rel-rms-limit", "0.05"]])      # services: not taken
+def test_demo_bad_rel_rms_limit_is_one_line_exit_2(args, tmp_path):
+    code, out, err = ddc("demo", *args, "--runs", str(tmp_path))
+    assert code == 2 and out == "", out
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert "rel-rms-limit" in err
+
+
+def test_demo_reactor_defaults_in_process_are_the_services_ones(tmp_path):
+    """The reactor's demo defaults (ddc.demo.plant_defaults, read by both modes; the
+    controller settings are ddc up's runtime.sitefile.PLANT_DEFAULTS): one model per
+    direction -- the decrease after an adopted increase still uses the given model -- and
+    refits judged at the nonlinear 5 % residual limit, which --rel-rms-limit overrides
+    (0.5 %: the same refit is refused).  The nonlinear plant has no exact optimum: null."""
+    from controller.refit import NONLINEAR_REL_RMS_LIMIT
+    from ddc.demo import plant_defaults
+    from runtime.sitefile import PLANT_DEFAULTS
+
+    d = plant_defaults("reactor")
+    assert d["per_direction"] is True and d["rel_rms_limit"] == NONLINEAR_REL_RMS_LIMIT
+    assert {k: d[k] for k in PLANT_DEFAULTS["reactor"]} == PLANT_DEFAULTS["reactor"]
+    given = "--model=-6.47,73.5,0.098,0.103"          # what its heating step test gives
+    code, out, err = ddc("demo", "--in-process", "--plant", "reactor", given, "--changes",
+                         "466,460.006", "--json", "--runs", str(tmp_path / "a"))
+    assert code == 0, err
+    first, second = check_demo_json(out, True, optimum=False)["transients"]
+    assert first["refit"]["adopted"], first["refit"]
+    assert second["model"] == pytest.approx({"Kp": -6.47, "T": 73.5, "b": 0.098, "d": 0.103, "a": 0.0})
+    code, out, err = ddc("demo", "--in-process", "--plant", "reactor", given, "--changes",
+                         "466", "--json", "--rel-rms-limit", "0.005", "--runs", str(tmp_path / "b"))
+    tight = check_demo_json(out, True, optimum=False)["transients"][0]["refit"]
+    assert code == 0 and not tight["adopted"] and "RMS" in tight["reason"], tight

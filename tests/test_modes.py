@@ -64,7 +64,9 @@ def test_average_switch_timing_keeps_the_planned_mv_integral_and_lands_on_r():
     for dt in (1.0, 0.5, 0.25):                 # coarse: the second bang is ~3 s
         runs = {}
         for timing in ("sample", "average"):
-            plant, ctl = setup(dt=dt, switch_timing=timing)
+            # The switch conventions themselves: without the estimator's fast finish,
+            # which would correct the sampled switches' miss at t5.
+            plant, ctl = setup(dt=dt, switch_timing=timing, estimate=False)
             n0 = int(round(10 / dt))
             t, pv, mv, modes, _ = drive(plant, ctl, dt, n0 + int(round(40 / dt)),
                                         at={n0: 0.65})
@@ -113,7 +115,7 @@ def test_average_switch_timing_needs_the_sample_period():
 def test_error_at_t5_shrinks_with_the_sample_period():
     errs = []
     for dt in (0.4, 0.1, 0.025):
-        plant, ctl = setup(dt=dt, switch_timing="sample")
+        plant, ctl = setup(dt=dt, switch_timing="sample", estimate=False)   # the paper's loop
         n0 = int(round(5 / dt))
         t, pv, _, modes, _ = drive(plant, ctl, dt, n0 + int(round(25 / dt)), at={n0: 0.65})
         i5 = next(i for i in range(n0 + 1, len(modes)) if modes[i] == REGULATING)

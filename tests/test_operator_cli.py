@@ -134,6 +134,29 @@ def test_demo_from_a_given_model_waits_for_the_supervisor_and_exits_0(tmp_path):
     assert len(rows) == 1 and "refused" not in out
 
 
+def test_demo_over_services_json_takes_the_figures_from_the_transient_files(tmp_path):
+    """``ddc demo --json`` over the services: one JSON object on stdout (what ddc up and
+    down say goes to stderr); the figures are those of the transient file ddc log reads,
+    and no noise-free PV is published, so the true figures are null."""
+    from test_cli import check_demo_json
+
+    code, out, err = ddc("demo", "--runs", str(tmp_path), "--model",
+                         "12.09,151.8,0.5336,0.1627", "--changes", "70.5", "--json",
+                         timeout=300)
+    assert code == 0, out + err
+    rep = check_demo_json(out, true_figures=False)
+    assert rep["ok"] is True and [t["index"] for t in rep["transients"]] == [1]
+    assert "up: loop demo" in err
+    tr = rep["transients"][0]
+    code, shown, err = ddc("log", "show", "--json",
+                           str(next((tmp_path / "demo").glob("demo-*-to-70.5.mcap"))))
+    assert code == 0, err
+    fig = json.loads(shown)["metrics"]
+    for k in ("settling_2", "settling_10", "overshoot_pct", "iae", "noise_sd"):
+        assert tr[k] == pytest.approx(fig[k], rel=1e-12, abs=1e-12), k
+    assert tr["settling_2"] <= 1.05 * tr["optimum_settling_2"]
+
+
 def test_reactor_demo_optimizer_drives_both_directions_without_quench(tmp_path):
     """``ddc demo --plant reactor``: the optimizer moves the set point up and down as prices
     change; every transient settles (2 % band) with direction-specific models."""

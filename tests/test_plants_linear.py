@@ -194,7 +194,7 @@ def noisy_run(seed, n=200, **kw):
 
 
 def test_disturbed_is_deterministic_per_seed():
-    kw = dict(noise_sd=0.01, load_walk_sd=0.02)
+    kw = dict(noise_sd=0.01, loads=["walk:0.02"])
     np.testing.assert_array_equal(noisy_run(3, **kw), noisy_run(3, **kw))
     assert np.max(np.abs(noisy_run(3, **kw) - noisy_run(4, **kw))) > 1e-3
     d = Disturbed(make_plant("normalized"), seed=3, **kw)
@@ -214,22 +214,30 @@ def test_noise_sd_and_noise_free_pv():
     assert abs(np.mean(noise)) < 4 * 0.02 / math.sqrt(n)
 
 
-def test_load_step_appears_at_its_time():
-    d = Disturbed(make_plant("second-order"), load_step=(3.0, -0.05), seed=0)
-    pv = run(d, [0.5] * 60, [0.1] * 60)          # at rest, so only the load moves the PV
-    t = 0.1 * np.arange(1, 61)
-    np.testing.assert_allclose(pv, 0.5 + np.where(t >= 3.0 - 1e-9, -0.05, 0.0), atol=1e-13)
-    assert d.steady_mv(0.5) == pytest.approx(0.55)
-    assert d.steady_pv(0.5) == pytest.approx(0.45)
+def test_load_step_enters_at_its_time_through_the_dynamics():
+    # An input load of -0.05 from t = 3 s (transient 0 at t = 0, offset 3 s): at rest
+    # otherwise, so the PV is the plant's own response to an MV step of -0.05 at 3 s.
+    d = Disturbed(make_plant("second-order"), loads=["step:0:3.0:-0.05"], seed=0)
+    d.change_at(0, 0.0)
+    pv = run(d, [0.5] * 600, [0.1] * 600)
+    ref = make_plant("second-order")
+    ref_pv = run(ref, [0.5] * 30 + [0.45] * 570, [0.1] * 600)
+    np.testing.assert_allclose(pv, ref_pv, rtol=0, atol=1e-12)
+    assert d.load == -0.05 and d.plant.load == -0.05
+    # The steady relations of the wrapper are those a run from reset starts under.
+    assert d.steady_mv(0.5) == pytest.approx(0.5) and d.plant.steady_mv(0.5) == \
+        pytest.approx(0.55)
 
 
 def test_load_walk_statistics():
-    # At rest the PV moves only by the walk, whose increments over dt s have sd
-    # load_walk_sd * sqrt(dt), whatever the sample period.
+    # The walk's increments over dt s have sd SD * sqrt(dt), whatever the sample period.
     for dt in (0.005, 0.02):
-        d = Disturbed(make_plant("normalized"), load_walk_sd=0.1, seed=5)
-        pv = run(d, [0.5] * 5000, [dt] * 5000)
-        assert np.std(np.diff(pv)) == pytest.approx(0.1 * math.sqrt(dt), rel=0.05)
+        d = Disturbed(make_plant("normalized"), loads=["walk:0.1"], seed=5)
+        loads = []
+        for _ in range(5000):
+            d.step(dt, 0.5)
+            loads.append(d.load)
+        assert np.std(np.diff(loads)) == pytest.approx(0.1 * math.sqrt(dt), rel=0.05)
 
 
 def test_disturbed_delegates_the_interface():

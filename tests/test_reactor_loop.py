@@ -76,7 +76,13 @@ def test_increase_and_decrease_settle_without_quenching(from_step_test):
 
 def test_direction_models_converge(from_step_test):
     _, _, _, rows, _ = from_step_test
-    assert all(r.adopted for r in rows), [r.fit["reason"] for r in rows if not r.adopted]
+    assert all(r.fit["verdict"] == "accepted" for r in rows)
+    # A refit may be refused only by the held-out check (the first record of a direction,
+    # made with the step test's model, is not what the plant does under a good one),
+    # and the next refit that agrees with it is adopted.
+    refused = [r for r in rows if not r.adopted]
+    assert all(r.fit["adoption"].startswith("held-out check failed") for r in refused)
+    assert len(refused) <= 2
     up, down = by_direction(rows)
     for rs in (up, down):
         # The switching times the direction's model gives settle down: the last two plans
@@ -89,9 +95,10 @@ def test_direction_models_converge(from_step_test):
     m_up, m_down = (SOPDT.from_dict(rs[-1].fit) for rs in (up, down))
     assert m_down.T > 2.0 * m_up.T
     # The controller really uses them: the last change of each direction was planned with
-    # the model fitted to the previous change of that direction.
+    # the model adopted after the previous change of that direction.
     for rs in (up, down):
-        assert rs[-1].model_used == SOPDT.from_dict(rs[-2].fit).normalized()
+        assert rs[-2].adopted
+        assert rs[-1].model_used == SOPDT.from_dict(rs[-2].fit["adopted_model"]).normalized()
 
 
 def test_from_the_service_step_test_model_no_limit_cycle_and_it_learns():
