@@ -11,7 +11,8 @@ import time
 from pathlib import Path
 
 SUITES = ("bench.method_bench", "bench.plant_bench", "bench.sim_bench", "bench.loop_bench",
-          "bench.loops_bench", "bench.codec_bench", "bench.startup_bench")
+          "bench.loops_bench", "bench.codec_bench", "bench.startup_bench",
+          "bench.robust_bench")
 
 
 def _generic(rows: list[dict]) -> list[tuple]:

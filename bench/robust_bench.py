@@ -71,16 +71,17 @@ def _tank(noise: float = NOISE, seed: int = 1, loads=()):
 
 
 def _identified(seed: int):
+    """The step test's model and its description (held out by the campaign)."""
     sc = make_plant("water-tank").scenario
-    model, _ = identify_by_step_test(_tank(seed=seed + 100), sc.r0, sc.r, sc.dt, sc.duration)
-    return model
+    return identify_by_step_test(_tank(seed=seed + 100), sc.r0, sc.r, sc.dt, sc.duration)
 
 
 def tank_campaign(seed: int = 1, loads=(), n: int = 6) -> dict:
     """Six alternating water-tank changes at 2 % noise, with ``loads``."""
     sc = make_plant("water-tank").scenario
     plant = _tank(seed=seed, loads=loads)
-    rows = run_campaign(plant, [sc.r, sc.r0] * (n // 2), _identified(seed), sc.dt)
+    model0, ident = _identified(seed)
+    rows = run_campaign(plant, [sc.r, sc.r0] * (n // 2), model0, sc.dt, step_test=ident)
     opt = {d: _optimum("water-tank", a, b, sc.dt)["settling_2"]
            for d, (a, b) in {"down": (sc.r0, sc.r), "up": (sc.r, sc.r0)}.items()}
     true = true_model(make_plant("water-tank"))
@@ -183,11 +184,11 @@ def reactor(n: int = 6) -> dict:
     """The reactor in process with per-direction models: overshoot of every change."""
     plant = make_plant("reactor")
     sc = plant.scenario
-    model, _ = identify_by_step_test(make_plant("reactor"), sc.r0, sc.r, sc.dt, sc.duration,
-                                     direction=-1 if plant.mv_max > 0 else None,
-                                     rel_rms_limit=NONLINEAR_REL_RMS_LIMIT)
+    model, ident = identify_by_step_test(make_plant("reactor"), sc.r0, sc.r, sc.dt,
+                                         sc.duration, direction=-1,
+                                         rel_rms_limit=NONLINEAR_REL_RMS_LIMIT)
     rows = run_campaign(plant, [sc.r, sc.r0] * (n // 2), model, sc.dt, per_direction=True,
-                        rel_rms_limit=NONLINEAR_REL_RMS_LIMIT)
+                        rel_rms_limit=NONLINEAR_REL_RMS_LIMIT, step_test=ident)
     return {"overshoot_pct": [r.figures["overshoot_pct"] for r in rows],
             "settling_2": [r.figures["settling_2"] for r in rows],
             "quenched": bool(getattr(plant, "quenched", False))}
@@ -204,6 +205,61 @@ def _print_campaign(name: str, res: dict) -> None:
     ratios = [r["ratio"] for r in res["rows"]]
     print(f"  median {statistics.median(ratios):.2f}x, max {max(ratios):.2f}x optimum; "
           f"final model Kp {res['final_err'][0]:+.1%} T {res['final_err'][1]:+.1%}")
+
+
+def run(seed: int = 1) -> list[dict]:
+    """Every scenario's headline figures as benchmark rows (``python -m bench``): each
+    beside the exact time-optimum for the true plant (``baseline``) and the PID alone
+    (``pid``) where there is one."""
+    pid = _pid("water-tank", 73.299, 70.139, 1.0)
+    rows = []
+    for name, loads in (("noise", ()), ("loads", ("step:2:60:1", "step:4:-100:1")),
+                        ("walk", ("walk:0.02",))):
+        res = tank_campaign(seed, loads=loads)
+        after = [r for r in res["rows"][1:]]
+        med = statistics.median(r["true"]["settling_2"] for r in after)
+        opt = statistics.median(r["optimum_2"] for r in after)
+        errs = adopted_errors(res)
+        rows.append({"name": f"water tank {name}: median true 2 % settling, changes 2-6",
+                     "value": med, "unit": "s", "baseline": opt,
+                     "baseline_name": "exact time-optimum (true plant)",
+                     "pid": pid["settling_2"], "target": 1.15 * opt,
+                     "first": res["rows"][0]["ratio"],
+                     "worst_adopted_error": max((max(map(abs, e)) for e in errs),
+                                                default=0.0),
+                     "transients": [_plain_row(r) for r in res["rows"]]})
+    mv = moving_change(seed)
+    rows.append({"name": "water tank: 2 % settling of a change asked for while moving",
+                 "value": mv["settling_2"], "unit": "s", "baseline": mv["optimum_2"],
+                 "baseline_name": "exact time-optimum from that state"})
+    e = eq8(seed)
+    rows.append({"name": "Eq 8 from (0.5, 20, 0.5, 0.3): first transient IAE",
+                 "value": e["iae_1"], "unit": "PV s", "baseline": e["pid_iae"],
+                 "baseline_name": "PID alone (SIMC, true model)"})
+    rows.append({"name": "Eq 8 after one refit: 2 % settling", "value": e["settling_2"][1],
+                 "unit": "s", "baseline": e["optimum_2"][1],
+                 "baseline_name": "exact time-optimum (true plant)"})
+    rx = reactor()
+    rows.append({"name": "reactor per-direction: largest overshoot after the first change",
+                 "value": max(rx["overshoot_pct"][1:]), "unit": "%", "quenched": rx["quenched"],
+                 "overshoot_pct": rx["overshoot_pct"]})
+    return rows
+
+
+def _plain_row(r: dict) -> dict:
+    return {"r0": r["r0"], "r": r["r"], "true_settling_2": r["true"]["settling_2"],
+            "true_overshoot_pct": r["true"]["overshoot_pct"], "optimum_2": r["optimum_2"],
+            "ratio": r["ratio"], "adopted": r["adopted"]}
+
+
+def print_table(rows: list[dict]) -> None:
+    for r in rows:
+        ref = r.get("baseline")
+        extra = f"  ({r['value'] / ref:.2f}x {r['baseline_name']} {ref:.4g})" if ref else ""
+        if "first" in r:
+            extra += (f"; first transient {r['first']:.2f}x; worst adopted model error "
+                      f"{r['worst_adopted_error']:.1%}")
+        print(f"{r['name']}: {r['value']:.4g} {r['unit']}{extra}")
 
 
 def main(argv=None) -> int:

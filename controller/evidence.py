@@ -39,10 +39,14 @@ no load either, two records in a row say the same: the plant has moved
 made with a poor model is not), and the bounded step towards it is adopted.
 
 The step is also bounded by what the record says against the model in use: when the
-model in use already predicts the new record within its acceptance limit, the record is
-no evidence against it and the refit may move it by :data:`STEP_MIN` at most (clipped),
-whatever the cap (so a first record spoiled by a slow load the fit did not catch cannot
-move a model that explains it by more).
+model in use already predicts the new record within its acceptance limit and about as
+well as the fit (:data:`EXPLAINED`), the record is no evidence against it and the refit
+may move it by :data:`STEP_MIN` at most (clipped), whatever the cap (so a first record
+spoiled by a slow load the fit did not catch cannot move a model that explains it by
+more).  The other way, a first record that the model in use misses by more than
+:data:`REFUTED` limits refutes it: the cap is lifted to the plausibility bound and the
+held-out record (which that model was fitted to) is not consulted, unless the record
+is suspicious.
 
 Per-direction models keep their evidence per direction.  Nothing here does I/O or reads
 a clock: the caller passes the fit (:class:`controller.refit.FitResult`) and its record,
@@ -60,7 +64,7 @@ from .models import SOPDT, response
 from .refit import REL_RMS_LIMIT, FitLimits
 from .switching import switching_times
 
-__all__ = ["PLAUSIBILITY", "HELD_OUT_SLACK", "FIRST_STEP", "REFUTED", "STEP_MAX", "STEP_MIN",
+__all__ = ["PLAUSIBILITY", "HELD_OUT_SLACK", "FIRST_STEP", "REFUTED", "EXPLAINED", "STEP_MAX", "STEP_MIN",
            "TIGHTEN_AFTER", "SUSPICIOUS_RMS_RATIO", "SUSPICIOUS_RMS_FRACTION",
            "SUSPICIOUS_RHO", "Record", "Decision", "Learner", "adoption_checks",
            "plan_check", "prediction_rms", "suspicions"]
@@ -91,6 +95,14 @@ HELD_OUT_SLACK = 0.5
 #: refit, and keeps a first record spoiled by a load the fit missed from doing more
 #: than that.
 FIRST_STEP = 0.5
+
+#: The model in use "explains" a record (which then moves it by STEP_MIN at most) when
+#: its prediction is within the record's acceptance limit and within this factor of the
+#: fit's own residual RMS.  The limit alone is 3 noise SDs: at 2 % noise on the water
+#: tank a step-test model 21 % off in T stays within it (0.45 limits) while leaving
+#: about 1.5 times the fit's residual, and one 10 % step left the next transient 2.7x the
+#: optimum.
+EXPLAINED = 1.1
 
 #: A first record that the model in use predicts more than REFUTED acceptance limits
 #: off lifts the first step's cap to the plausibility bound (Learner._refuted).
@@ -209,7 +221,8 @@ def suspicions(fit, before: tuple[float, float] | None = None) -> tuple[list[str
         floor = SUSPICIOUS_RMS_FRACTION * fit.excursion
         if fit.rms > max(SUSPICIOUS_RMS_RATIO * usual, floor):
             why.append(f"the residual is not noise (RMS {fit.rms:.3g}, "
-                       f"{fit.rms / usual:.3g} x the last adopted record's, lag-1 "
+                       f"{fit.rms / usual if usual > 0 else math.inf:.3g} x the last "
+                       "adopted record's, lag-1 "
                        f"autocorrelation {rho:.2f})")
     return why, load
 
@@ -370,7 +383,8 @@ class Learner:
         new, rec = fit.model, Record.of(record, m0, fit)
         cap, ev = self.cap(direction), self.evidence(direction)
         figures = {"cap": cap, **_moves(new, old)}
-        cap = self._refuted(old, rec, cap, figures, first=ev.adopted == 0)
+        cap = self._refuted(old, rec, cap, figures, first=ev.adopted == 0 and self._white(fit),
+                            fit_rms=fit.rms)
         why, load = suspicions(fit, ev.residual)
         # A load (fitted or seen) disqualifies a record from the agreement rule; a
         # residual larger than the last adopted record's does not: a nonlinear plant's
@@ -416,10 +430,11 @@ class Learner:
     # -------------------------------------------------------------- the parts
 
     def _refuted(self, old: SOPDT, rec: Record, cap: float, figures: dict, *,
-                 first: bool = False) -> float:
+                 first: bool = False, fit_rms: float = math.inf) -> float:
         """The cap as the record judges the model in use (its prediction RMS,
         :func:`prediction_rms`, against the record's acceptance limit): at most
-        :data:`STEP_MIN` for a record it already explains (no evidence against it); and
+        :data:`STEP_MIN` for a record it already explains (within the limit and within
+        :data:`EXPLAINED` of the fit's own RMS ``fit_rms``: no evidence against it); and
         before anything has been learned (``first``), lifted to the plausibility bound
         for a record it misses by more than :data:`REFUTED` limits (a first model that
         far off, a guess or a noisy step test's, is refuted by the record, and one
@@ -430,7 +445,7 @@ class Learner:
         rms = prediction_rms(old, rec)
         limit = self.limits.rms_limit(rec.noise, rec.excursion)
         figures.update(in_use_rms=rms, in_use_limit=limit)
-        if rms <= limit and cap > STEP_MIN:
+        if rms <= limit and rms <= EXPLAINED * fit_rms and cap > STEP_MIN:
             figures["cap"] = STEP_MIN
             return STEP_MIN
         if first and rms > REFUTED * limit:
@@ -438,13 +453,25 @@ class Learner:
             return PLAUSIBILITY - 1.0
         return cap
 
+    def _white(self, fit) -> bool:
+        """Whether ``fit``'s residual may refute the model in use (:data:`REFUTED`): its
+        lag-1 autocorrelation at most :data:`SUSPICIOUS_RHO`, or the plant is declared
+        nonlinear (a ``rel_rms_limit`` above the default), whose fits leave structure
+        anyway.  On a plant declared linear a structured residual on a first record is
+        a disturbance's signature: an inlet random walk's first refit, 34 % off in Kp,
+        refuted the step test's model by more than REFUTED limits."""
+        rho = (fit.extras or {}).get("residual_rho", 0.0)
+        return rho <= SUSPICIOUS_RHO or self.limits.rel_rms > REL_RMS_LIMIT
+
     def _held_out_unless_refuted(self, ev: _Evidence, new: SOPDT, old: SOPDT,
                                  figures: dict, why: list) -> tuple[bool, str] | None:
-        """:meth:`_held_out`, except for a first record that refuted the model in use
-        (:meth:`_refuted`) and is not suspicious (``why`` empty): it outweighs a
-        held-out record that model was fitted to (a step test's small step, on a
-        nonlinear plant, is not the large transient)."""
-        if figures.get("refuted") and not why:
+        """:meth:`_held_out`, except, on a plant declared nonlinear (a
+        ``rel_rms_limit`` above the default), for a first record that refuted the model
+        in use (:meth:`_refuted`) and is not suspicious (``why`` empty): there a step
+        test's small step, which that model was fitted to, is not the large transient.
+        On a linear plant the held-out check stays: an inlet random walk's first refit,
+        34 % off in Kp and 111 % in T, also refuted the step test's model."""
+        if figures.get("refuted") and not why and self.limits.rel_rms > REL_RMS_LIMIT:
             return None
         return self._held_out(ev, new, old, figures)
 

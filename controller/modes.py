@@ -6,15 +6,42 @@ Modes::
     (PID AUTO)                (first bound)  (second bound) (mf)       (PID AUTO at r)
 
 * A new set point (:meth:`TimeOptimalController.request_setpoint`) is planned at the
-  next sample, which is the transient's time zero.  From REGULATING the loop is taken to
-  be at rest: the rest point ``(c_ref, m_ref)`` is the mean PV and MV over the last few
-  samples and the plan is :func:`controller.switching.switching_times`.  During a
-  transient the plan is recomputed from the model's current state
-  (:func:`controller.plan.plan_from_state`) with the same rest point.
+  next sample, which is the transient's time zero, from the estimated state (below; with
+  ``estimate=False`` from the rest point ``(c_ref, m_ref)``, the mean PV and MV over the
+  last major time constant, by :func:`controller.switching.switching_times`, and
+  mid-transient from the model run open loop, :func:`controller.plan.plan_from_state`).
 * The PID is in MANUAL tracking the MV throughout the transient (nothing integrates), and
   at t5 switches to AUTO bumplessly with its set point at r.
 * An infeasible or invalid set point is refused with the reason; the loop carries on
   regulating (or with its current transient) at the old set point.
+
+Estimation
+----------
+A Kalman filter (:class:`controller.estimator.DisturbanceEstimator`) runs on the model
+with an unmeasured input-disturbance state, updated at every sample with the MV held
+since the last.  Its estimate is in :meth:`TimeOptimalController.status` (``estimate``).
+
+* **Plans start from where the process is.**  A change from rest (the PV's and the MV's
+  linear trends over the rest window within half the settling band, model-free:
+  ``_at_rest``) is planned from an estimator brought up on that window, anchored at the
+  rest point, so a linear model is used about where the process is now (and at rest the
+  plan equals the closed form's).  A change asked for while the process moves (a load,
+  the PID still settling a previous change, an operator's MANUAL move) is planned from
+  the running estimate and marked ``start="moving"``.  Re-plans mid-transient use the
+  running estimate too (:func:`controller.estimator.plan_with_disturbance`).
+* **Fast finish.**  At t5, before the hand-off, the estimator predicts the PV with ``mf``
+  held for :data:`FINISH_HORIZON` major time constants; if it leaves the settling band
+  (and :data:`CORRECTION_SIGMAS` of the prediction's SD), a corrective minimum-time
+  move is planned from the estimated state and followed (event ``corrected``; at most
+  :data:`MAX_CORRECTIONS`), then the hand-off as usual.  The check is made once more
+  :data:`FINISH_RECHECK` T after the hand-off, against :data:`RECHECK_BAND` of the
+  band (the PID goes to MANUAL for the move and back to AUTO bumplessly at its end).  The PID measures the
+  estimator's filtered PV when the raw PV's noise would move the MV by more than
+  :data:`FILTER_MV_FRACTION` of its span (:meth:`TimeOptimalController.filtering`).
+* **Mismatch guard.**  On the first plan of a change from rest, a PV that runs ahead of
+  the plan's own prediction by more than :data:`GUARD_FRACTION` of the change means the
+  model is far off: the plan is abandoned and the PID finishes, bumplessly (event
+  ``abandoned``); the record is refitted as usual.
 
 Switching convention and its error
 ----------------------------------
@@ -103,23 +130,37 @@ SWITCH_TIMINGS = tuple(timing.value for timing in SwitchTiming)
 DEFAULT_SWITCH_TIMING = SwitchTiming.AVERAGE.value
 REST_MAX_SAMPLES = 5000     # cap on the rest-point history (samples)
 SPACINGS = 5                # sample spacings the held period is estimated from
-#: Corrective moves at most per transient (the fast finish, module docstring): one is the
-#: rule; a second only when the first was planned on a disturbance estimate that moved.
+#: Corrective moves at most per transient (the fast finish, module docstring): a second
+#: when the first was planned on a disturbance estimate that has moved since.
 MAX_CORRECTIONS = 2
-#: A correction is planned when the estimator's predicted rest PV misses ``r`` by more
-#: than this fraction of the settling band (and by more than CORRECTION_SIGMAS of its
-#: own uncertainty): inside half the band the PID's finish is already within the band.
+#: A process is at rest for a change (``_at_rest``) when the PV's trend over the rest
+#: window stays within this fraction of the change's settling band.
 CORRECTION_BAND = 0.5
+#: Estimated figures count only beyond this many of their own SDs (noise).
 CORRECTION_SIGMAS = 3.0
-#: ... the fast finish corrects when the PV predicted with mf held leaves this fraction
-#: of the settling band within FINISH_HORIZON major time constants of t5.
+#: The fast finish corrects when the PV predicted with mf held leaves this fraction of
+#: the settling band within FINISH_HORIZON major time constants of t5.  Measured on ten
+#: seeds of the water tank at 2 % noise: a trigger on the predicted rest PV at half the
+#: band corrected on disturbance estimates still converging and slowed the first
+#: transient (from the step-test model) on four of them.
 FINISH_BAND = 1.0
 FINISH_HORIZON = 3.0
+#: ... and once more FINISH_RECHECK major time constants after the hand-off, against
+#: RECHECK_BAND of the band: by then the disturbance estimate has seen the PV settle
+#: under the PID, and a model a few percent off (a noisy step test's) leaves a miss of
+#: about the band that the robust PID removes only in several T.  Measured on the first
+#: water-tank transient from the step-test model at 2 % noise: 2.8x -> 1.35x and
+#: 2.25x -> 1.12x the optimum on two of six seeds, the others unchanged.
+FINISH_RECHECK = 0.5
+RECHECK_BAND = 0.5
 #: The plan is abandoned for the PID when the PV runs ahead of the plan's own
 #: prediction, in the direction of the change, by more than this fraction of the change
 #: (and CORRECTION_SIGMAS of the noise): the model is far off (a gain half the plant's,
 #: a dead time three times too long), and finishing its bang-bang would overshoot by
-#: about the model's error.  A model within a few tens of percent stays below it.
+#: about the model's error.  Measured (bench/robust_bench.py): at 0.25 the reactor's
+#: first increase from its step-test model was abandoned and the PID overshot 74 %
+#: against the plan's 53 %; at 0.5 the Eq 8 plant from half its gain is still caught
+#: (first IAE 1.04x the PID alone's, 1.73x without the guard).
 GUARD_FRACTION = 0.5
 #: The PID measures the filtered PV when the raw PV's noise would move the MV by more
 #: than this fraction of its span (one SD; :meth:`TimeOptimalController.filtering`).
@@ -192,17 +233,29 @@ class Transient:
     replans: int = 0
     start: str = REST          # "rest", or "moving": planned from a process not at rest
     corrections: int = 0       # fast-finish corrective moves so far
+    plan: dict | None = None   # the change's plan (Transient.plan_dict)
+    recheck: float = math.inf  # plant time (s) the finish is checked again after t5
     t: list = field(default_factory=list)
     mv: list = field(default_factory=list)
     pv: list = field(default_factory=list)
     t_settled: float | None = None
 
     def plan_dict(self) -> dict:
-        """The current plan with times relative to ``t_start``."""
+        """The change's plan (the last set-point plan or re-plan; a fast-finish
+        correction's is :meth:`current_plan`) with times relative to ``t_start``."""
+        return dict(self.plan) if self.plan is not None else self.current_plan()
+
+    def current_plan(self) -> dict:
+        """The plan the MV follows now (a correction's after one), times relative to
+        ``t_start``."""
         z = self.t_start
         return {"t2": self.t2 - z, "t4": self.t4 - z, "t5": self.t5 - z,
                 "first_bound": self.first_bound, "second_bound": self.second_bound,
                 "mf": self.mf, "r0": self.r0, "r": self.r, "replans": self.replans}
+
+    def keep_plan(self) -> None:
+        """Remember the plan now as the change's (:meth:`plan_dict`)."""
+        self.plan = self.current_plan()
 
     def record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return np.array(self.t), np.array(self.mv), np.array(self.pv)
@@ -269,8 +322,9 @@ class TimeOptimalController:
         the rest point, the open-loop model state mid-transient, the PID on the raw PV).
     noise_sd : float, optional
         PV measurement noise SD, PV units, for the estimator's uncertainty figures (the
-        filter's gains do not depend on it).  Default: measured from the innovations
-        while regulating.
+        filter's gains do not depend on it) and the rules that compare with the noise.
+        Default: measured from the PV's second differences while regulating
+        (:meth:`noise_sd`).
     """
 
     def __init__(self, model, mv_min: float, mv_max: float, pid: PID | None = None, *,
@@ -327,6 +381,7 @@ class TimeOptimalController:
         self.est: DisturbanceEstimator | None = None     # made at the first sample
         self._noise_given = noise_sd
         self._d2_var: float | None = None     # running mean square of the PV's 2nd difference
+        self._filtering = False               # the PID measures the filtered PV (filtering)
         if self.estimate:
             self.counters["corrections"] = 0
 
@@ -512,6 +567,22 @@ class TimeOptimalController:
         if self.est.model != model.normalized():
             self._use_estimator(self._fresh_estimator(model))
 
+    def _estimate_snapshot(self) -> dict | None:
+        """The estimator's :meth:`~controller.estimator.DisturbanceEstimator.snapshot`
+        with its SDs in the units of the measured noise (:meth:`noise_sd`; the
+        estimator may have been made before the noise was known), None without one."""
+        if self.est is None:
+            return None
+        snap = self.est.snapshot()
+        if self.noise_sd() is None:
+            return snap                        # the noise not measured yet
+        scale = self.noise_sd() / self.est.noise_sd
+        for key in ("d_sd", "pv_sd"):
+            snap[key] *= scale
+        # The innovation's SD includes the measurement noise itself.
+        snap["innovation_sd"] = math.hypot(snap["pv_sd"], self.noise_sd())
+        return snap
+
     def _use_estimator(self, est: DisturbanceEstimator) -> None:
         """Run ``est`` from now."""
         self.est = est
@@ -549,7 +620,12 @@ class TimeOptimalController:
             return False
         p = self.pid
         gain = abs(p.Kc) * ((1.0 + p.N) if p.Td > 0 else 1.0)
-        return gain * sd > FILTER_MV_FRACTION * (self.mv_max - self.mv_min)
+        # Hysteresis (on above the fraction, off below half of it): a noise estimate
+        # near the threshold must not flip the PID's input, each flip a kick of about
+        # the threshold's MV.
+        limit = FILTER_MV_FRACTION * (self.mv_max - self.mv_min)
+        self._filtering = gain * sd > (0.5 * limit if self._filtering else limit)
+        return self._filtering
 
     def _on_plan(self) -> bool:
         """A transient's plan drives the MV now (BANG1, BANG2 or HOLD)."""
@@ -633,18 +709,16 @@ class TimeOptimalController:
     def _at_rest(self, r: float, c_ref: float) -> bool:
         """Whether the process is at rest for a change to ``r``: over the rest point's
         window (:meth:`_rest_window`) the PV's linear trend moved by less than half the
-        settling band of the change, and the MV's by less than the MV that would move
-        the PV that much (each, or three SDs of the trend's own noise if more).
+        settling band of the change (or three SDs of that trend's own noise, if more).
         Model-free, so a model that is off (a nonlinear plant's) does not make a
-        resting process look as if it moved."""
+        resting process look as if it moved; the PV only, since a PID regulating on a
+        noisy PV walks the MV about (its integral), which is no motion of the process."""
         rows = self._rest_window()
         if len(rows) < max(3, self.preroll):
             return False
-        t, mv, pv = (np.array(x) for x in zip(*rows))
+        t, _, pv = (np.array(x) for x in zip(*rows))
         tol = CORRECTION_BAND * self.settle_band * abs(r - c_ref)
-        gain = abs(self.model_for(c_ref, r).Kp)
-        return (_drift(t, pv) <= max(tol, _drift_noise(t, pv))
-                and _drift(t, mv) <= max(tol / gain, _drift_noise(t, mv)))
+        return _drift(t, pv) <= max(tol, _drift_noise(t, pv))
 
     def _start(self, t: float, r: float) -> None:
         """Act on the pending set point ``r`` at sample time ``t`` (s), the new time
@@ -677,6 +751,7 @@ class TimeOptimalController:
         tr.r, tr.replans = r, tr.replans + 1
         tr.t2, tr.t4, tr.t5 = t + p.t2, t + p.t4, t + p.t5
         tr.first_bound, tr.second_bound, tr.mf = p.first_bound, p.second_bound, p.mf
+        tr.keep_plan()
         self.mode = BANG1
         self.setpoint = r
         self.counters["setpoints_accepted"] += 1
@@ -693,6 +768,7 @@ class TimeOptimalController:
         tr = Transient(t, c_ref, r, c_ref, m_ref, model, UP if r >= c_ref else DOWN,
                        t + res.t2, t + res.t4, t + res.t5, res.first_bound,
                        res.second_bound, res.mf, ModelState.at_rest(m_ref), start=start)
+        tr.keep_plan()
         for s in self._recent:                # the pre-roll opens the record
             tr.t.append(s[0]), tr.mv.append(s[1]), tr.pv.append(s[2])
         self.transient = tr
@@ -723,9 +799,16 @@ class TimeOptimalController:
             self.mode = REGULATING
             self.pid.set_auto(t, y, tr.r, tr.mf)
             self._emit("handoff", planned=tr.t5, pv=pv)
+            tr.recheck = t + FINISH_RECHECK * tr.model.T
             return self.pid.output
         if self.mode in (BANG1, BANG2) and self._off_plan(t, tr):
             return self._abandon(t, tr, pv, y)
+        if (self.mode == REGULATING and tr is not None and t >= tr.recheck - eps
+                and self.handoff):
+            tr.recheck = math.inf                 # once: the finish is checked again
+            e = self._measured_miss(tr, pv)
+            if abs(e) > RECHECK_BAND * self.settle_band * abs(tr.r - tr.r0):
+                self._correct(t, tr, RECHECK_BAND, side=e)
         return self._mode_mv(t, pv, y, tr, eps)
 
     def _take_switches(self, t: float, tr: Transient, eps: float) -> None:
@@ -754,7 +837,9 @@ class TimeOptimalController:
         """Hand the transient to the PID now (bumpless, set point ``r``): the guard
         found the model far off.  Returns the PID's MV."""
         self.mode = REGULATING
-        tr.t5 = t                             # the record settles from the hand-off
+        # The plan ends here (the record settles from the hand-off); the change's own
+        # plan stays in Transient.plan.
+        tr.t2, tr.t4, tr.t5 = min(tr.t2, t), min(tr.t4, t), t
         self.pid.set_auto(t, y, tr.r, self.mv)
         self._emit("abandoned", pv=pv, reason="the PV ran ahead of the plan's "
                    f"prediction by more than {GUARD_FRACTION:.0%} of the change: "
@@ -782,32 +867,46 @@ class TimeOptimalController:
         return ahead > max(GUARD_FRACTION * abs(tr.r - tr.r0),
                            CORRECTION_SIGMAS * (self.noise_sd() or 0.0))
 
-    def _predicted_miss(self, est: DisturbanceEstimator, tr: Transient) -> float:
-        """The estimator's largest predicted ``PV - r`` (PV units, signed) with ``mf``
-        held from now, over the next :data:`FINISH_HORIZON` major time constants: the
-        motion still in the estimated state and the rest point's offset both count."""
+    def _measured_miss(self, tr: Transient, pv: float) -> float:
+        """``PV - r`` (PV units) over the last ``preroll`` samples and this one: the
+        recheck corrects only a miss the measurement shows, on the side it shows it,
+        not one the estimate alone predicts (with a model 15 % off in T it predicts
+        misses of a fifth of the change where the PID is within 0.2 % of r)."""
+        recent = [x[2] for x in list(self._recent)[-self.preroll:]] + [pv]
+        return float(np.mean(recent)) - tr.r
+
+    def _predicted_miss(self, est: DisturbanceEstimator, tr: Transient, mv: float) -> float:
+        """The estimator's largest predicted ``PV - r`` (PV units, signed) with ``mv``
+        (MV units) held from now, over the next :data:`FINISH_HORIZON` major time
+        constants: the motion still in the estimated state and the rest point's offset
+        both count."""
         T = tr.model.T
         n = 24
-        worst = est.rest_pv(tr.mf) - tr.r
+        worst = est.rest_pv(mv) - tr.r
         for i in range(n + 1):
-            e = est.predicted_pv(FINISH_HORIZON * T * i / n, tr.mf) - tr.r
+            e = est.predicted_pv(FINISH_HORIZON * T * i / n, mv) - tr.r
             if abs(e) > abs(worst):
                 worst = e
         return worst
 
-    def _correct(self, t: float, tr: Transient) -> bool:
+    def _correct(self, t: float, tr: Transient, band: float | None = None,
+                 side: float | None = None) -> bool:
         """The fast finish (module docstring): at t5, when the estimator predicts that
-        holding ``mf`` leaves the PV off ``r`` by more than :data:`CORRECTION_BAND` of
-        the settling band (and by more than :data:`CORRECTION_SIGMAS` of the
-        prediction's SD), plan a corrective minimum-time move from the estimated state
-        and follow it (BANG1 again); True when one was planned."""
+        holding ``mf`` takes the PV out of ``band`` (default :data:`FINISH_BAND`) of the
+        settling band
+        (:meth:`_predicted_miss`, and by more than :data:`CORRECTION_SIGMAS` of the
+        rest PV's SD; and, when ``side`` is given, a measured ``PV - r``, on that side),
+        plan a corrective minimum-time move from the estimated state and follow it
+        (BANG1 again); True when one was planned."""
         est = self.est
         if est is None or tr.corrections >= MAX_CORRECTIONS:
             return False
-        miss = self._predicted_miss(est, tr)
-        tol = max(FINISH_BAND * self.settle_band * abs(tr.r - tr.r0),
+        # At t5 the MV to be held is mf; after the hand-off, the one the PID holds now.
+        miss = self._predicted_miss(est, tr, tr.mf if self.mode == HOLD else self.mv)
+        band = FINISH_BAND if band is None else band
+        tol = max(band * self.settle_band * abs(tr.r - tr.r0),
                   CORRECTION_SIGMAS * self._rest_pv_sd(est))
-        if not abs(miss) > tol:
+        if not abs(miss) > tol or (side is not None and miss * side <= 0):
             return False
         p = plan_with_disturbance(est, tr.r, self.mv_max, self.mv_min)
         if not p.ok:
@@ -817,7 +916,7 @@ class TimeOptimalController:
         tr.first_bound, tr.second_bound, tr.mf = p.first_bound, p.second_bound, p.mf
         self.mode = BANG1
         self.counters["corrections"] += 1
-        self._emit("corrected", miss=miss, plan=tr.plan_dict())
+        self._emit("corrected", miss=miss, plan=tr.current_plan())
         self._take_switches(t, tr, 1e-9 * max(1.0, abs(t)))   # a zero-length segment
         return True
 
@@ -892,7 +991,7 @@ class TimeOptimalController:
                "mv": self.mv, "pid_mode": str(self.pid.mode), "pid": self.pid.terms._asdict(),
                "models": {d: m.to_dict() for d, m in self.models.items()},
                "counters": dict(self.counters), "plan": None,
-               "estimate": None if self.est is None else self.est.snapshot()}
+               "estimate": self._estimate_snapshot()}
         if tr is not None:
             out["plan"] = tr.plan_dict()
             if self.mode in ON_PLAN and self.t is not None:

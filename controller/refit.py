@@ -1033,13 +1033,13 @@ def refit(t, m, c, model0: SOPDT | None = None, fit_a: bool = False,
 
 
 def _result(rec: _Record, stage: _Stage, load: dict, limits: FitLimits) -> FitResult:
-    """Stage 4: the verdict on the fit kept, and the :class:`FitResult`."""
+    """Stage 5: the verdict on the fit kept, and the :class:`FitResult`."""
     prob, opt, q, res = stage.prob, stage.opt, stage.q, stage.opt.res
     fig = _figures(opt, q, rec.rest, _load_drift(stage, rec.rest, rec.c))
     verdict, reason = judge(fig, limits)
     if load["kind"] != "none":
         reason += (f"; with a step load of {load['size']:.4g} MV units at t = "
-                   f"{load['t']:.6g} s fitted (F {load['test']['F']:.3g} > "
+                   f"{load['t']:.6g} s fitted (F {load['test']['F'] or math.inf:.3g} > "
                    f"{loads.LOAD_F:g})")
     return FitResult(opt.model, q.rms, q.stderr, rec.t.size, int(res.nfev), fig.converged,
                      q.cond, verdict, reason, c0=float(opt.c0), noise=rec.rest.noise,

@@ -6,8 +6,7 @@ every message of the loop until the record ends, then the fit.  What a transient
 is read from the content, not the name:
 
 * the ``transient_started`` event gives r0, r, the time zero ``t_start``, the plan (t2,
-  t4, t5 relative to ``t_start``; a ``replanned`` or ``corrected`` event's plan replaces
-  it) and the
+  t4, t5 relative to ``t_start``; a ``replanned`` event's plan replaces it) and the
   model used; ``transient_done`` the controller's own figures;
 * a step test file opens with ``step_test_started`` (PV ``c0``, MV step ``dm``) instead,
   and has neither plan nor figures;
@@ -111,13 +110,13 @@ def _opening(events: list) -> tuple[bool, dict, dict | None]:
 
 
 def _plan(started: dict, events: list) -> tuple[dict, int]:
-    """The plan in force at the end (the last replan's or fast-finish correction's) and
-    how many replans."""
+    """The change's plan at the end (the last replan's; a fast-finish correction's
+    ``corrected`` event carries its own) and how many replans."""
     plan = dict(started.get("plan") or {})
-    for e in events:
-        if e["kind"] in ("replanned", "corrected"):
-            plan = dict(e.get("plan") or plan)
-    return plan, sum(e["kind"] == "replanned" for e in events)
+    replans = [e for e in events if e["kind"] == "replanned"]
+    for e in replans:
+        plan = dict(e.get("plan") or plan)
+    return plan, len(replans)
 
 
 def _change(started: dict, plan: dict, rec: dict, setpoints: list, step: bool):

@@ -85,9 +85,15 @@ def _change_parts(msg: dict) -> list[str]:
     elif "r" in msg:
         parts.append(f"r {msg['r']:.6g}")
     if "to" in msg:
-        parts.append(f"to {msg['to']} (planned t {msg['planned']:.6g} s)")
+        planned = msg.get("planned")          # an abandoned plan has no planned time
+        parts.append(f"to {msg['to']}" + ("" if planned is None
+                                          else f" (planned t {planned:.6g} s)"))
+    if msg["kind"] == "transient_started" and msg.get("start") == "moving":
+        parts.append("from a moving process")
+    if "miss" in msg:
+        parts.append(f"predicted miss {msg['miss']:+.4g}")
     plan = msg.get("plan")
-    if plan and msg["kind"] in ("transient_started", "replanned"):
+    if plan and msg["kind"] in ("transient_started", "replanned", "corrected"):
         parts.append(f"t2 {plan['t2']:.4g} t4 {plan['t4']:.4g} t5 {plan['t5']:.4g} s after "
                      f"the change, MV {plan['first_bound']:.4g}/{plan['second_bound']:.4g}"
                      f"/{plan['mf']:.4g}")

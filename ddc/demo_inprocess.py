@@ -50,7 +50,7 @@ def run(args) -> tuple[int, dict]:
     true = true_model(plant)
     print(f"timeopt-ddc demo: {plant.name}, dt {dt:g} s, set points {', '.join(f'{c:g}' for c in changes)}"
           + (", one model per direction" if args.per_direction else ""))
-    model0 = _initial_model(args, plant, dt, defaults, rel)
+    model0, ident = _initial_model(args, plant, dt, defaults, rel)
     if true is not None:
         print(f"true plant:                 {true}")
     print()
@@ -65,7 +65,8 @@ def run(args) -> tuple[int, dict]:
 
     try:
         run_campaign(plant, changes, model0, dt, on_row=on_row,
-                     per_direction=args.per_direction, rel_rms_limit=rel)
+                     per_direction=args.per_direction, rel_rms_limit=rel,
+                     step_test=ident)
     except (ValueError, RuntimeError) as e:
         raise CliError(str(e), code=1) from None
     print()
@@ -78,11 +79,12 @@ def run(args) -> tuple[int, dict]:
                                     "transients": report}
 
 
-def _initial_model(args, plant, dt: float, defaults: dict, rel) -> SOPDT:
-    """``--model``, else the model of a step test on a fresh plant (printed)."""
+def _initial_model(args, plant, dt: float, defaults: dict, rel) -> tuple[SOPDT, dict | None]:
+    """``--model``, else the model of a step test on a fresh plant (printed), and the
+    step test's description (None with ``--model``)."""
     if args.model is not None:
         print(f"initial model (given):      {args.model}")
-        return args.model
+        return args.model, None
     sc = plant.scenario
     try:
         model0, ident = identify_by_step_test(
@@ -93,7 +95,7 @@ def _initial_model(args, plant, dt: float, defaults: dict, rel) -> SOPDT:
         raise CliError(f"step test failed: {e}", code=1) from None
     print(f"step test ({ident['dm']:+.3g} {plant.mv_units}): initial model "
           f"{model0}   [fit {ident['fit']['verdict']}]")
-    return model0
+    return model0, ident
 
 
 def _row(i: int, row, args, plant, dt: float, true, runs: Path) -> tuple[dict, list[str]]:

@@ -326,7 +326,9 @@ def identify_by_step_test(plant: Plant, r0: float, r: float, dt: float,
     rel_rms_limit : float, optional
         Passed to :func:`controller.refit.refit` for the refinement.
 
-    Returns the model and a dict describing the test (``dm``, the fit result)."""
+    Returns the model and a dict describing the test (``dm``, the fit result as a dict
+    and as ``fit_result``, the ``record`` ``(t, m, c)`` and its rest MV ``m0``: what
+    :func:`run_campaign` holds out, as the controller service does)."""
     if not 0.0 < size <= 1.0:
         raise ValueError(f"size must be in (0, 1] (got {size!r})")
     m0 = rest_mv(plant, r0)
@@ -344,7 +346,8 @@ def identify_by_step_test(plant: Plant, r0: float, r: float, dt: float,
     first = step_estimate(t, m, c)
     fit = refit(t, m, c, model0=first, rel_rms_limit=rel_rms_limit)
     model = fit.model if fit.accepted else first
-    return model, {"dm": dm, "step_estimate": first.to_dict(), "fit": fit.to_dict()}
+    return model, {"dm": dm, "step_estimate": first.to_dict(), "fit": fit.to_dict(),
+                   "record": (t, m, c), "m0": m0, "fit_result": fit}
 
 
 @dataclass
@@ -369,7 +372,8 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
                  on_row=None, rel_rms_limit: float | None = None,
                  tau_c: float | str | None = DEFAULT_TAU_C,
                  retune: bool = True,
-                 switch_timing: str = DEFAULT_SWITCH_TIMING) -> list[CampaignRow]:
+                 switch_timing: str = DEFAULT_SWITCH_TIMING,
+                 step_test: dict | None = None) -> list[CampaignRow]:
     """A series of set-point changes on one continuously running plant, refitting the
     model after every transient (the product's adaptive loop, in process).
 
@@ -387,6 +391,10 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
     tuning rule (:mod:`controller.tuning`); ``switch_timing`` the MV over a sample period
     that contains a switch (:class:`~controller.modes.TimeOptimalController`).
 
+    ``step_test``: :func:`identify_by_step_test`'s description of the step test that
+    gave ``model0``; its record is held out for the first refits, as the controller
+    service holds out its step test's (:class:`controller.evidence.Learner`).
+
     With a load schedule (a :class:`~plant_sim.noise.Disturbed` plant) the change to
     ``setpoints[N - 1]`` is transient N, starting at the sample its set point is
     requested; the schedule is told that time as soon as it is known: at the start for
@@ -397,11 +405,33 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
     """
     m0 = rest_mv(plant, plant.pv)
     plant.reset(m0)
+    ctl = _controller(model0, plant, dt, m0, tau_c, switch_timing, per_direction,
+                      rel_rms_limit, step_test)
+    rows: list[CampaignRow] = []
+    todo = list(setpoints)
+    return _campaign(ctl, plant, todo, dt, rest, per_direction, max_samples, on_row,
+                     rel_rms_limit, retune, rows)
+
+
+def _controller(model0, plant, dt, m0, tau_c, switch_timing, per_direction,
+                rel_rms_limit, step_test) -> TimeOptimalController:
+    """The campaign's controller at rest under ``m0``, with its learner
+    (:class:`controller.evidence.Learner`, ``ctl.learner``) holding out the step test's
+    record when ``step_test`` (:func:`identify_by_step_test`'s description) is given."""
+    from controller.evidence import Learner, Record
     ctl = TimeOptimalController(model0, plant.mv_min, plant.mv_max, dt=dt, mv0=m0,
                                 setpoint=plant.pv, preroll=PREROLL, tau_c=tau_c,
                                 switch_timing=switch_timing)
-    rows: list[CampaignRow] = []
-    todo = list(setpoints)
+    ctl.learner = Learner(per_direction, rel_rms_limit)
+    if step_test is not None and step_test.get("fit_result") is not None:
+        ctl.learner.hold_out(Record.of(step_test["record"], step_test["m0"],
+                                       step_test["fit_result"]))
+    return ctl
+
+
+def _campaign(ctl, plant, todo, dt, rest, per_direction, max_samples, on_row,
+              rel_rms_limit, retune, rows) -> list[CampaignRow]:
+    """:func:`run_campaign`'s loop: request, sample, learn, until ``todo`` is done."""
     # Wait at least a major time constant at rest between changes, as a supervisor
     # would: a record that starts mid-settling biases the refit.
     rest = max(rest, int(round(max(m.T for m in ctl.models.values()) / dt)))

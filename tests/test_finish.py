@@ -129,3 +129,30 @@ def test_estimate_off_is_the_papers_loop():
     assert ctl.request_setpoint(0.65).ok
     ctl.on_sample(0.1, 0.5)
     assert ctl.mode == BANG1
+
+
+def test_every_event_of_the_fast_finish_and_the_guard_goes_on_the_wire_and_in_the_log():
+    """The events a service publishes and logs (controller.wire): the guard's
+    ``abandoned``, the fast finish's ``corrected`` and a moving start encode under the
+    schema and make a log line (a KeyError there once stopped the service's sample
+    handling before the sample reached the transient file)."""
+    import json
+    from controller import wire
+    from schemas import codec
+    runs = {
+        "abandoned": run_change(eq8_plant(), 0.5, 0.65, 0.1, 200.0, policy="auto",
+                                model=SOPDT(0.5, 20.0, 0.5, 0.3)).events,
+        "corrected": run_change(eq8_plant(), 0.5, 0.65, 0.1, 200.0, policy="auto",
+                                model=SOPDT(0.95, 17.0, 0.5, 2 / 17)).events,
+    }
+    seen = set()
+    for kind, events in runs.items():
+        assert kind in [e["kind"] for e in events]
+        for seq, ev in enumerate(events):
+            msg = {"loop": "L", "seq": seq, **wire.event_message(ev, "f.mcap")}
+            msg = json.loads(codec.encode("transient_event", msg))
+            line = wire.event_line(msg)
+            assert line.startswith(ev["kind"])
+            seen.add(ev["kind"])
+    assert {"transient_started", "abandoned", "corrected", "handoff", "switched",
+            "transient_done"} <= seen
