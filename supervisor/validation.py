@@ -133,12 +133,19 @@ def rest_from_status(msg: dict) -> RestPoint | None:
 
     During a transient the PV is moving, so the end of the plan in progress (its ``r`` at
     ``mf``) is used: a new change made now is re-planned by the controller from there.
+    Otherwise the PV is the estimator's filtered PV when the status carries the
+    estimate (one sample's measurement noise would otherwise enter the check).
     """
     plan = msg.get("plan")
     if msg.get("mode") in _IN_TRANSIENT and plan:
         return RestPoint(float(plan["r"]), float(plan["mf"]), "end of the transient in progress")
     if msg.get("pv") is None or msg.get("mv") is None:
         return None
+    est = msg.get("estimate") or {}
+    if est.get("pv_hat") is not None:
+        # The estimator's filtered PV, not one noisy sample (controller.estimator).
+        return RestPoint(float(est["pv_hat"]), float(msg["mv"]),
+                         "controller status, estimated PV")
     return RestPoint(float(msg["pv"]), float(msg["mv"]), "controller status")
 
 

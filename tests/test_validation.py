@@ -133,6 +133,11 @@ def test_rest_point_from_status_at_rest_in_transient_and_before_samples():
     rp = rest_from_status({**st, "mode": "BANG1", "plan": plan})
     assert (rp.r0, rp.m0) == (0.65, 0.65) and "transient" in rp.note
     assert rest_from_status({**st, "t": None, "pv": None, "mv": None}) is None
+    # With the controller's estimate: its filtered PV, not the noisy sample.
+    est = {"x1": 0.49, "x2": 0.49, "d": 0.0, "d_sd": 0.0, "innovation": 0.01,
+           "innovation_sd": 0.01, "pv_hat": 0.5, "pv_sd": 0.001}
+    assert rest_from_status({**st, "estimate": est}) == RestPoint(
+        0.5, 0.49, "controller status, estimated PV")
 
 
 def test_controller_busy_from_status():
