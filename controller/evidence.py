@@ -64,7 +64,7 @@ from .models import SOPDT, response
 from .refit import REL_RMS_LIMIT, FitLimits
 from .switching import switching_times
 
-__all__ = ["PLAUSIBILITY", "HELD_OUT_SLACK", "FIRST_STEP", "REFUTED", "EXPLAINED", "STEP_MAX", "STEP_MIN",
+__all__ = ["PLAUSIBILITY", "HELD_OUT_SLACK", "HELD_OUT_SLACK_SUSPICIOUS", "FIRST_STEP", "REFUTED", "EXPLAINED", "STEP_MAX", "STEP_MIN",
            "TIGHTEN_AFTER", "SUSPICIOUS_RMS_RATIO", "SUSPICIOUS_RMS_FRACTION",
            "SUSPICIOUS_RHO", "Record", "Decision", "Learner", "adoption_checks",
            "plan_check", "prediction_rms", "suspicions"]
@@ -86,6 +86,13 @@ PLAUSIBILITY = 3.0
 #: worse on the first record (made with a poor model, a nonlinear plant answers it
 #: differently); the agreement rule (module docstring) lets the third through.
 HELD_OUT_SLACK = 0.5
+
+#: The slack for a suspicious record (a load fitted or seen, a residual that is not
+#: noise): at 2 % noise on the water tank a record with a +1 degF inlet step 60 s in,
+#: its load fitted, gave Kp -8.5 % and predicted the previous record 0.24 limit worse,
+#: within the usual slack; honest refits stay within 0.13 (above).  Such a record is
+#: evidence of a disturbance before it is evidence of the plant.
+HELD_OUT_SLACK_SUSPICIOUS = 0.15
 
 #: Step cap (Kp and T may move by a factor ``1 + cap`` either way) while nothing has
 #: been learned in this direction: the model in use is a configured guess or a step-test
@@ -396,11 +403,11 @@ class Learner:
             return _refuse(fit, key, [held[1]], change, figures, **refuse)
         notes, step = _held_out_note(held, ev.pending)
         model, text = _bounded_move(new, old, cap, [] if agreed else why, figures)
-        if model is None:
-            return _refuse(fit, key, [text], change, figures, **refuse)
+        if model is None:                     # only held-out refusals are remembered
+            return _refuse(fit, key, [text], change, figures, rec=rec, loaded=load)
         if text:
             notes.insert(0, text)
-            step = "agreed" if agreed else "bounded"
+            step = "agreed" if step == "agreed" else "bounded"
         bad, revised = plan_check(model, *change)
         if bad:
             return _refuse(fit, key, [bad], change, figures, rec=rec, loaded=load)
@@ -473,17 +480,19 @@ class Learner:
         34 % off in Kp and 111 % in T, also refuted the step test's model."""
         if figures.get("refuted") and not why and self.limits.rel_rms > REL_RMS_LIMIT:
             return None
-        return self._held_out(ev, new, old, figures)
+        return self._held_out(ev, new, old, figures, suspicious=bool(why))
 
-    def _held_out(self, ev: _Evidence, new: SOPDT, old: SOPDT,
-                  figures: dict) -> tuple[bool, str] | None:
+    def _held_out(self, ev: _Evidence, new: SOPDT, old: SOPDT, figures: dict,
+                  suspicious: bool = False) -> tuple[bool, str] | None:
         """The held-out check (module docstring, 2): ``(passed, text)``, or None when
-        there is no held-out record yet."""
+        there is no held-out record yet; the slack is :data:`HELD_OUT_SLACK_SUSPICIOUS`
+        for a ``suspicious`` record."""
         h = ev.held_out
         if h is None:
             return None
         rms_new, rms_old = prediction_rms(new, h), prediction_rms(old, h)
-        allowed = rms_old + HELD_OUT_SLACK * self.limits.rms_limit(h.noise, h.excursion)
+        slack = HELD_OUT_SLACK_SUSPICIOUS if suspicious else HELD_OUT_SLACK
+        allowed = rms_old + slack * self.limits.rms_limit(h.noise, h.excursion)
         figures.update(held_out_rms=rms_new, held_out_rms_in_use=rms_old,
                        held_out_allowed=allowed)
         text = (f"the held-out record is predicted with RMS {rms_new:.3g} (the model in use "

@@ -175,6 +175,10 @@ class Identification:
             ctl.set_manual(ev["m0"])
             return False, why + f"; holding the pre-test MV {ev['m0']:.6g} in MANUAL"
         ctl.set_model(model)
+        # The step test's record, for the first transient's refit within it
+        # (TimeOptimalController.hold_evidence), as the in-process campaign does.
+        if ev.get("record") is not None and "m0" in ev:
+            ctl.hold_evidence(*ev["record"], ev["m0"])
         ctl.retune_pid()
         self.phase = Phase.KNOWN
         self._first = model

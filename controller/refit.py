@@ -1050,3 +1050,55 @@ def _result(rec: _Record, stage: _Stage, load: dict, limits: FitLimits) -> FitRe
                                                np.flatnonzero(res.active_mask)],
                              "residual_rho": loads.effective_samples(
                                  opt.r, loads.RESIDUAL_FLOOR * q.excursion)[1]})
+
+
+
+def refit_joint(records, model0: SOPDT, *, max_factor: float = 2.0,
+                limits: FitLimits = FitLimits()) -> tuple[SOPDT | None, str]:
+    """One SOPDT (``a`` held at ``model0``'s) fitted to records ``(t, m, c, m0)`` at
+    once, each from its own rest (its rest PV a nuisance parameter).  For a transient
+    cut short beside the step test that gave ``model0``: the short record alone cannot
+    tell Kp from T, the small step hardly tells the dead time from the minor lag.
+    ``(model, reason)``; model None unless converged, Kp and T within MAX_REL_STDERR,
+    each record's residual within FitLimits.rms_limit and Kp, T within ``max_factor``."""
+    m = model0.normalized()
+    recs = [tuple(np.asarray(v, dtype=float) for v in r[:3]) + (float(r[3]),)
+            for r in records]
+    if not recs or any(r[0].size < MIN_SAMPLES for r in recs):
+        return None, "too few samples"
+    lead = m.a * m.T
+
+    def fun(x):
+        md = _Problem.model(1.0, x[1], x[2], x[3], lead)
+        return np.concatenate([c - x[4 + i] - x[0] * response(md, t, mv, m0, 0.0)
+                               for i, (t, mv, c, m0) in enumerate(recs)])
+
+    q0 = min(max(4 * m.b / (1 + m.b) ** 2, _EDGE), 1 - _EDGE)
+    x0 = [m.Kp, math.log(m.T * (1 + m.b)), q0, max(m.dead_time, _EDGE)] + [
+        float(np.mean(r[2][:5])) for r in recs]
+    lb = [-np.inf, -np.inf, 0.0, 0.0] + [-np.inf] * len(recs)
+    ub = [np.inf, np.inf, 1.0, np.inf] + [np.inf] * len(recs)
+    res = least_squares(fun, x0, bounds=(lb, ub), method="trf", x_scale="jac",
+                        max_nfev=MAX_NFEV)
+    if not res.success:
+        return None, f"did not converge ({res.message})"
+    model = _Problem.model(*res.x[:4], lead)
+    s2 = 2.0 * res.cost / max(res.fun.size - res.x.size, 1)
+    try:
+        var = np.diag(np.linalg.inv(res.jac.T @ res.jac)) * s2
+    except np.linalg.LinAlgError:
+        return None, "singular"
+    # ln S's SD is about T's relative one.
+    if (math.sqrt(max(var[0], 0.0)) > limits.max_rel_stderr * abs(model.Kp)
+            or math.sqrt(max(var[1], 0.0)) > limits.max_rel_stderr):
+        return None, "Kp or T poorly determined"
+    i0 = 0
+    for t, _, c, _ in recs:
+        r, i0 = res.fun[i0:i0 + t.size], i0 + t.size
+        noise = float(np.std(np.diff(c, 2))) / math.sqrt(6.0)
+        if math.sqrt(float(np.mean(r * r))) > limits.rms_limit(noise, float(np.ptp(c))):
+            return None, "residual too large"
+    if not (1 / max_factor <= model.Kp / m.Kp <= max_factor
+            and 1 / max_factor <= model.T / m.T <= max_factor):
+        return None, "too far from the model"
+    return model, "accepted"

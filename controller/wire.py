@@ -23,11 +23,14 @@ def _short(text: str, n: int = _REASON_MAX) -> str:
     return text if len(text) <= n else text[:n - 3] + "..."
 
 
-#: The fields of the fast finish's events (controller.modes: ``corrected``, ``abandoned``).
+#: The fields of the fast finish's, the guard's and the adaptation's events
+#: (controller.modes: ``corrected``, ``abandoned``, ``adapted``, ``adapt_refused``).
 _FINISH = {
     "corrected": lambda ev: {"miss": ev["miss"], "plan": plain(ev["plan"])},
     "abandoned": lambda ev: {"to": "REGULATING", "pv": ev["pv"],
                              "reason": _short(ev["reason"])},
+    "adapted": lambda ev: {"model": ev["model"]},
+    "adapt_refused": lambda ev: {"reason": _short(ev["reason"])},
 }
 
 
@@ -97,7 +100,7 @@ def _change_parts(msg: dict) -> list[str]:
         parts.append(f"t2 {plan['t2']:.4g} t4 {plan['t4']:.4g} t5 {plan['t5']:.4g} s after "
                      f"the change, MV {plan['first_bound']:.4g}/{plan['second_bound']:.4g}"
                      f"/{plan['mf']:.4g}")
-    if "model" in msg and msg["kind"] == "transient_started":
+    if "model" in msg and msg["kind"] in ("transient_started", "adapted"):
         parts.append(f"model {SOPDT.from_dict(msg['model'])}")
     return parts
 

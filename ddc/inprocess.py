@@ -426,6 +426,7 @@ def _controller(model0, plant, dt, m0, tau_c, switch_timing, per_direction,
     if step_test is not None and step_test.get("fit_result") is not None:
         ctl.learner.hold_out(Record.of(step_test["record"], step_test["m0"],
                                        step_test["fit_result"]))
+        ctl.hold_evidence(*step_test["record"], step_test["m0"])
     return ctl
 
 

@@ -156,3 +156,26 @@ def test_every_event_of_the_fast_finish_and_the_guard_goes_on_the_wire_and_in_th
             seen.add(ev["kind"])
     assert {"transient_started", "abandoned", "corrected", "handoff", "switched",
             "transient_done"} <= seen
+    for ev in ({"kind": "adapted", "t": 3.0, "model": EQ8.to_dict()},
+               {"kind": "adapt_refused", "t": 3.0, "reason": "Kp or T poorly determined"}):
+        msg = {"loop": "L", "seq": 0, **wire.event_message(ev)}
+        line = wire.event_line(json.loads(codec.encode("transient_event", msg)))
+        assert line.startswith(ev["kind"])
+
+
+def test_a_joint_refit_of_a_step_test_and_a_cut_short_transient_finds_the_plant():
+    """controller.refit.refit_joint on two exact records of the Eq 8 plant (a 10 % MV
+    step, and a bang-bang cut short at t2), from a model 30 % off: the plant's model."""
+    from controller.models import response
+    from controller.refit import refit_joint
+    t1 = np.arange(0.0, 150.0, 0.1)
+    m1 = np.where(t1 < 5.0, 0.5, 0.6)
+    c1 = response(EQ8, t1, m1, 0.5, 0.5)
+    t2 = np.arange(0.0, 20.0, 0.1)
+    m2 = np.where(t2 < 2.0, 0.5, 1.0)                 # the first bang, to t2
+    c2 = response(EQ8, t2, m2, 0.5, 0.5)
+    start = SOPDT(1.3, 26.0, 0.35, 0.13)
+    model, why = refit_joint([(t2, m2, c2, 0.5), (t1, m1, c1, 0.5)], start)
+    assert why == "accepted", why
+    for name in ("Kp", "T", "b", "dead_time"):
+        assert getattr(model, name) == pytest.approx(getattr(EQ8, name), rel=1e-3), name

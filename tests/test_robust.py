@@ -15,12 +15,13 @@ def noise():
 
 
 def test_at_2_percent_noise_the_learned_changes_settle_as_fast_as_the_optimum(noise):
-    """Six alternating water-tank changes at 2 % noise.  Every change after the first is
-    within 1.15x the optimum (the first is planned with the step test's model: see the
-    README's Known limits), and the median of all six too."""
+    """Six alternating water-tank changes at 2 % noise: the median within 1.15x the
+    optimum and none over 1.5x (the first, planned with the step test's model, adapted
+    within the transient), every change after the first within 1.15x."""
     ratios = [r["ratio"] for r in noise["rows"]]
     assert len(ratios) == 6
     assert statistics.median(ratios) <= 1.15, ratios
+    assert max(ratios) <= 1.5, ratios
     assert max(ratios[1:]) <= 1.15, ratios
     assert all(r["true"]["overshoot_pct"] < 2.0 for r in noise["rows"][1:])
     assert max(map(abs, noise["final_err"])) < 0.05
