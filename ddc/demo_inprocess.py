@@ -108,7 +108,8 @@ def _row(i: int, row, args, plant, dt: float, true, runs: Path) -> tuple[dict, l
     pv_true = getattr(row, "pv_true", None)
     if pv_true is None and args.noise == 0:
         pv_true = c                     # no noise: the measured PV is the true one
-    fig, true_fig, start = record_figures(t, c, row.r0, row.r, t0, pv_true)
+    fig, true_fig, _ = record_figures(t, c, row.r0, row.r, t0, pv_true)
+    start = row.start                   # the controller's own: what it planned from
     plan = row.plan
     pid, opt = comparisons(args.plant, row.r0, row.r, dt, row.model_used, true, plan["t5"])
     fit = row.fit or {}

@@ -78,7 +78,9 @@ def transient_json(index: int, r0: float, r: float, start: str, plan: dict, fig:
     """One transient of ``ddc demo --json``.
 
     Keys: ``index``, ``r0``, ``r`` (PV units); ``start`` (``rest``/``moving``,
-    :func:`controller.metrics.start_state`); ``t2``, ``t4``, ``t5`` (s from the change,
+    the controller's own decision, :mod:`controller.modes`; from the record by
+    :func:`controller.metrics.start_state` for a file without it); ``t2``, ``t4``,
+    ``t5`` (s from the change,
     the plan in force); ``settling_2``, ``settling_10`` (s, null: never settled),
     ``overshoot_pct``, ``iae`` as measured under the noise rule, with ``noise_sd``,
     ``band_2``, ``band_10`` (PV units) used; ``true_*`` the same four of the noise-free

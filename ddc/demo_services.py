@@ -261,6 +261,7 @@ def _row(i, path: Path, plant_name: str, dt: float, true, fit: dict, plant,
     r0, r = plan.get("r0", started.get("r0")), plan.get("r", started.get("r"))
     model = SOPDT.from_dict(started.get("model") or fit)
     fig, _, start = record_figures(rec["t"], rec["pv"], r0, r, started["t"])
+    start = started.get("start", start)   # the controller's own decision when it says
     pid, opt = comparisons(plant_name, r0, r, dt, model, true, plan["t5"])
     adopted, fit, verdict = _verdict(fit, rec)
     print(row_line(i, r0, r, plan, fig, pid, opt, verdict, None, noisy))

@@ -365,6 +365,9 @@ class CampaignRow:
     #: The noise-free PV at the record's instants (``record[0]``), PV units; None when
     #: not known.
     pv_true: np.ndarray | None = None
+    #: How the controller planned it: ``"rest"``, or ``"moving"`` (from the estimated
+    #: state of a process not at rest; controller.modes).
+    start: str = "rest"
 
 
 def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
@@ -544,4 +547,4 @@ def _learn(ctl: TimeOptimalController, tr, per_direction: bool,
                "adopted_model": d.model.to_dict() if d.adopt else None}
     return CampaignRow(tr.r0, tr.r, tr.model, tr.plan_dict(),
                        summary(rec[0], rec[2], tr.r0, tr.r, t_change=tr.t_start),
-                       row_fit, d.adopt, rec)
+                       row_fit, d.adopt, rec, start=tr.start)
