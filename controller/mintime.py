@@ -21,12 +21,14 @@ Method
 1. Exact zero-order-hold discretisation at the period ``dt``:
    ``[[Phi, Gamma], [0, 1]] = expm([[A, B], [0, 0]] dt)``.
 2. For a horizon of ``N`` steps, "``z_N`` is the rest state for ``mf`` with
-   ``k <= u_j <= K``" (objective ``rest``), or "the output is inside ``r +- band |r - y0|``
-   at every step from ``N`` to ``N + H`` with ``mf`` held from ``N``" (objective ``band``;
-   ``H`` covers six of the slowest time constants), is a linear feasibility problem,
-   solved by :func:`scipy.optimize.linprog` (HiGHS).  Feasibility is monotone in ``N``
-   (a plan for ``N`` steps followed by one step at ``mf`` is a plan for ``N + 1``), so the
-   smallest feasible ``N`` is found by doubling, then bisection.
+   ``k <= u_j <= K``" (objective ``rest``) is a linear feasibility problem, solved by
+   :func:`scipy.optimize.linprog` (HiGHS).  Feasibility is monotone in ``N`` (a plan for
+   ``N`` steps followed by one step at ``mf`` is a plan for ``N + 1``), so the smallest
+   feasible ``N`` is found by doubling, then bisection.  Objective ``band``: the output
+   inside ``r +- band |r - y0|`` at every step from ``N`` on, and at rest at ``r`` (``mf``
+   held) by ``N + N_rest`` (``N_rest`` the rest objective's horizon, so the search is
+   bracketed by the plan to rest); bisection on ``N``, then one more LP at that ``N``
+   keeps the MV after entry as near ``mf`` as it can (least sum of ``|u - mf|``).
 3. The LP's solution is bang-bang up to a few samples at the switches (a vertex has at
    most ``n`` samples off the bounds).  Its runs give the switch count and order; for the
    rest objective the segment lengths are then solved continuously
@@ -51,8 +53,6 @@ from .models import SOPDT
 __all__ = ["LinearModel", "MinTimeResult", "minimum_time", "undelayed_state", "output_at"]
 
 OBJECTIVES = ("rest", "band")
-#: Horizon of the band objective beyond the entry step, in slowest time constants.
-_BAND_SETTLE = 6.0
 #: Relative terminal residual below which the continuous polish is accepted.
 _POLISH_TOL = 1e-9
 
@@ -166,8 +166,8 @@ class MinTimeResult:
     plan within ``max_steps``) or ``"invalid"`` (bad arguments); ``reason`` says why.
     ``switches`` is a list of ``(t, mv)``: the MV ``mv`` (MV units) applied from ``t`` s
     after now, the last entry being ``mf`` held for good.  ``t_rest`` (s from now) is when
-    the output is at rest at ``r``: last switch plus the dead time (``None`` for the band
-    objective, which reaches rest only asymptotically).  ``t_band`` (s from now) is the
+    the output is at rest at ``r``: last switch plus the dead time (for the band objective,
+    the rest its plan ends in, later than its band entry).  ``t_band`` (s from now) is the
     last exit of the output from ``r +- band |r - y0|``, from the exact response of the
     returned sequence.  ``steps`` is the minimum LP horizon, ``polished`` whether the
     times were solved continuously.
@@ -196,14 +196,21 @@ def _history(model: LinearModel, u_hist) -> list[tuple[float, float]] | str:
         pieces = [(float(t), float(u)) for t, u in u_hist]
     except (TypeError, ValueError):
         return "u_hist must be a number or a sequence of (t, mv) pairs"
+    bad = _history_problem(model, pieces)
+    if bad:
+        return bad
+    kept = [(max(t, -model.dead), u) for i, (t, u) in enumerate(pieces)
+            if i + 1 == len(pieces) or pieces[i + 1][0] > -model.dead]
+    return kept
+
+
+def _history_problem(model: LinearModel, pieces) -> str | None:
     ts = [t for t, _ in pieces]
     if not pieces or not all(math.isfinite(t) and math.isfinite(u) for t, u in pieces):
         return "u_hist must be non-empty and finite"
     if ts != sorted(ts) or ts[-1] > 0 or ts[0] > -model.dead + 1e-12 * max(1.0, model.dead):
         return "u_hist times must increase, end at or before 0 and start at or before -dead"
-    kept = [(max(t, -model.dead), u) for i, (t, u) in enumerate(pieces)
-            if i + 1 == len(pieces) or pieces[i + 1][0] > -model.dead]
-    return kept
+    return None
 
 
 def _advance(model: LinearModel, x: np.ndarray, pieces, s0: float, s1: float,
@@ -272,16 +279,7 @@ class _Grid:
         # The LP's band is a hair narrower: its solution touches the band edge at the
         # samples, and the solver's feasibility tolerance would put it just outside.
         self.tol = None if tol is None else tol * (1.0 - 1e-4)
-        self.band_rows = self._band_rows(model, dt) if tol is not None else None
-
-    def _band_rows(self, model, dt):
-        slowest = 1.0 / np.min(-np.linalg.eigvals(model.A).real)
-        H = int(math.ceil(_BAND_SETTLE * slowest / dt))
-        rows, r = [], model.C.copy()
-        for _ in range(H + 1):
-            rows.append(r)
-            r = r @ self.Phi
-        return np.array(rows)
+        self.lead = 0                    # band objective: steps allowed after entry
 
     def terminal(self, N: int) -> tuple[np.ndarray, np.ndarray]:
         """``(M, e)`` with ``z_N - x_ss = M u + e``."""
@@ -292,26 +290,48 @@ class _Grid:
         M = np.array(self.cols[:N][::-1]).T.reshape(self.model.order, N)
         return M, self.free[N] - self.x_ss
 
-    def solve(self, N: int) -> np.ndarray | None:
-        """A feasible MV sequence of ``N`` steps, or None."""
-        M, e = self.terminal(N)
-        if N == 0:
-            ok = self._done(e)
-            return np.zeros(0) if ok else None
-        kw = dict(bounds=[(self.k, self.K)] * N, method="highs")
-        if self.band_rows is None:
-            res = linprog(np.zeros(N), A_eq=M / self.scale[:, None], b_eq=-e / self.scale, **kw)
-        else:
-            W = self.band_rows @ M
-            w = self.band_rows @ e
-            res = linprog(np.zeros(N), A_ub=np.vstack((W, -W)),
-                          b_ub=np.concatenate((self.tol - w, self.tol + w)), **kw)
-        return res.x if res.status == 0 else None
+    def solve(self, N: int, tail_cost: bool = False) -> np.ndarray | None:
+        """A feasible MV sequence, or None: ``N`` steps to rest (objective rest), or
+        ``N + lead`` steps to rest with the output in the band from step ``N`` (band;
+        ``tail_cost`` then keeps the MV after entry as near ``mf`` as it can)."""
+        P = N + (self.lead if self.tol is not None else 0)
+        M, e = self.terminal(P)
+        if P == 0:
+            return np.zeros(0) if np.all(np.abs(e) <= 1e-12 * self.scale) else None
+        kw = dict(A_eq=M / self.scale[:, None], b_eq=-e / self.scale,
+                  bounds=[(self.k, self.K)] * P, method="highs")
+        c = np.zeros(P)
+        if self.tol is not None:
+            kw["A_ub"], kw["b_ub"], c = self._band(N, P, tail_cost)
+            kw["A_eq"] = np.hstack((kw["A_eq"], np.zeros((M.shape[0], c.size - P))))
+            kw["bounds"] += [(0, None)] * (c.size - P)
+        res = linprog(c, **kw)
+        return res.x[:P] if res.status == 0 else None
 
-    def _done(self, e) -> bool:
-        if self.band_rows is None:
-            return bool(np.all(np.abs(e) <= 1e-12 * self.scale))
-        return bool(np.all(np.abs(self.band_rows @ e) <= self.tol))
+    def _band(self, N: int, P: int, tail_cost: bool):
+        """``|y_j - r| <= tol`` for undelayed steps ``N <= j < P`` (at rest from ``P``), in
+        the MV itself: ``y_j - r = C Phi^j (z0 - x_ss) + sum_i C Phi^(j-1-i) Gamma
+        (u_i - mf) + D (u_j - mf)``; with ``tail_cost`` slacks ``w_i >= |u_i - mf|`` for
+        ``i >= N`` and their sum as the cost."""
+        C, n = self.model.C, P - N
+        self.terminal(P)
+        h = np.array([C @ g for g in self.cols[:P]])
+        j = np.arange(N, P)[:, None]
+        lag = j - 1 - np.arange(P)[None, :]
+        T = np.where(lag >= 0, h[np.clip(lag, 0, None)], 0.0)
+        T[np.arange(n), np.arange(N, P)] += self.model.D
+        # The sum over mf folds into the rest state: Phi^j x_ss + sum Phi^.. Gamma mf = x_ss.
+        f = np.array([C @ self.free[i] for i in range(N, P)]) - C @ self.x_ss
+        f -= self.model.D * self.mf
+        A_ub, b_ub = np.vstack((T, -T)), np.concatenate((self.tol - f, self.tol + f))
+        if not tail_cost:
+            return A_ub, b_ub, np.zeros(P)
+        S = np.zeros((n, P))
+        S[np.arange(n), np.arange(N, P)] = 1.0
+        I = -np.eye(n)
+        A_ub = np.block([[A_ub, np.zeros((2 * n, n))], [S, I], [-S, I]])
+        b_ub = np.concatenate((b_ub, np.full(n, self.mf), np.full(n, -self.mf)))
+        return A_ub, b_ub, np.concatenate((np.zeros(P), np.ones(n)))
 
 
 def _smallest(grid: _Grid, max_steps: int):
@@ -529,13 +549,32 @@ def minimum_time(model: LinearModel, x0, u_hist, r: float, K: float, k: float, d
     z0 = _advance(model, x0, pieces, -model.dead, 0.0)
     y0 = float(output_at(model, x0, pieces, [(0.0, pieces[-1][1])], [0.0])[0])
     tol = band * abs(r - y0)
-    grid = _Grid(model, z0, mf, K, k, dt,
-                 tol if objective == "band" else None)
+    grid = _Grid(model, z0, mf, K, k, dt, None)
     N, u = _smallest(grid, max_steps)
     if N is None:
         return MinTimeResult("infeasible", mf=mf, reason=f"no plan within max_steps="
                              f"{max_steps} steps of {dt:g} s")
+    if objective == "band":
+        N, u = _band_search(grid, N, u, tol)
     return _result(grid, pieces, x0, u, N, r, tol, objective)
+
+
+def _band_search(grid: _Grid, n_rest: int, u_rest: np.ndarray, tol: float):
+    """Smallest band-entry step, allowing ``n_rest`` steps after entry to come to rest
+    (the plan to rest is then one candidate, so the search is bracketed)."""
+    grid.lead = n_rest
+    grid.tol = tol * (1.0 - 1e-4)
+    lo, hi = -1, n_rest
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if grid.solve(mid) is None:
+            lo = mid
+        else:
+            hi = mid
+    u = grid.solve(hi, tail_cost=True)
+    if u is None:                     # round-off at the bracket's end: the rest plan
+        return n_rest, np.concatenate((u_rest, np.full(n_rest, grid.mf)))
+    return hi, u
 
 
 def _result(grid: _Grid, pieces, x0, u, N, r, tol, objective) -> MinTimeResult:
@@ -544,7 +583,6 @@ def _result(grid: _Grid, pieces, x0, u, N, r, tol, objective) -> MinTimeResult:
     segs = _polish(grid, N) if objective == "rest" and N > 0 else None
     switches = _switches_from(segs, mf) if segs else _grid_switches(u, grid.dt, mf)
     t_last = switches[-1][0]
-    t_rest = t_last + model.dead if objective == "rest" else None
-    settle = grid.band_rows.shape[0] * grid.dt if grid.band_rows is not None else 0.0
-    t_band = _t_band(model, x0, pieces, switches, r, tol, t_last + model.dead + settle)
+    t_rest = t_last + model.dead
+    t_band = _t_band(model, x0, pieces, switches, r, tol, t_rest)
     return MinTimeResult("ok", switches, mf, t_rest, t_band, steps=N, polished=bool(segs))
