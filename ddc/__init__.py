@@ -22,6 +22,8 @@ from .plant import FOREGROUND        # light: argparse only
 COMMANDS = {
     "times": ("times", "switching times t2, t4, t5 for a set-point change"),
     "table": ("table", "t2/t4 over a grid of r0 and r for one model"),
+    "plan": ("plan", "numerical minimum-time switching sequence for a set-point change "
+                     "on a linear model"),
     "sim": ("sim", "simulate one set-point change on a named plant"),
     "fit": ("fit", "refit the model to a recorded transient"),
     "demo": ("demo", "the main job end to end: services, identification, time-optimum "
