@@ -275,7 +275,11 @@ class _Grid:
         self.Phi, self.Gam = model.hold(dt)
         self.cols = [self.Gam]           # Phi^i Gamma, grown on demand
         self.free = [z0]                 # Phi^N z0
-        self.scale = np.maximum(np.abs(model.rest_per_mv) * (K - k), 1e-300)
+        # Each terminal condition in units of its state's rest value per MV span; a
+        # state that rests at zero whatever the MV (an underdamped model's rate state)
+        # in the largest state's units, which is its size in a transient.
+        rest = np.abs(model.rest_per_mv)
+        self.scale = np.where(rest > 1e-9 * rest.max(), rest, rest.max()) * (K - k)
         # The LP's band is a hair narrower: its solution touches the band edge at the
         # samples, and the solver's feasibility tolerance would put it just outside.
         self.tol = None if tol is None else tol * (1.0 - 1e-4)

@@ -34,8 +34,7 @@ matrices, dead time and PV offset; for the water tank its linearisation (an SOPD
 scenario's r0 and r, fill in ``--K``, ``--k``, ``--r0``, ``--r`` when they are not given.
 A plant without a linear model of its own (the reactor) is refused: give ``--model``.
 
-The plan is made in a basis where no state is zero at every rest (:func:`planning_basis`;
-the switch times do not depend on the basis).  The LP grid ``--dt`` defaults to the model's time scale / 200, the time scale being the
+The LP grid ``--dt`` defaults to the model's time scale / 200, the time scale being the
 sum of the ``1/|Re lambda|`` of A's eigenvalues plus the dead time.  The rest objective's
 switch times are then solved continuously, so they do not depend on the grid.
 
@@ -259,26 +258,6 @@ def _state(model, text: str):
     return x, s.get("u_hist", 0.0)
 
 
-def planning_basis(model):
-    """``(model in the planning basis, S)``, ``x_plan = S x``: the same model with every
-    state's rest value non-zero.  :func:`controller.mintime.minimum_time` scales each
-    terminal condition by its state's rest value per MV, which breaks on a state that
-    is zero at every rest (an underdamped model's rate state); adding the state of the
-    largest rest value to each such state (``S = I + N``, ``N^2 = 0``) changes no
-    switch time, only the coordinates the LP works in."""
-    import numpy as np
-
-    rest = model.rest_per_mv
-    zero = np.abs(rest) <= 1e-9 * np.max(np.abs(rest))
-    if not zero.any():
-        return model, None
-    N = np.zeros_like(model.A)
-    N[zero, int(np.argmax(np.abs(rest)))] = 1.0
-    S, S_inv = np.eye(model.order) + N, np.eye(model.order) - N
-    return type(model).build(S @ model.A @ S_inv, S @ model.B, model.C @ S_inv, model.D,
-                             dead=model.dead, offset=model.offset), S
-
-
 def _dt(model) -> float:
     """Default LP grid: (sum of 1/|Re lambda| + dead time) * DT_FRACTION, s."""
     import numpy as np
@@ -310,16 +289,11 @@ def _inputs(args):
 
 
 def run(args) -> int:
-    import numpy as np
-
     from controller.mintime import minimum_time, output_at
 
     model, d, r, K, k = _inputs(args)
     model, x0, u_hist = _start(model, args, "offset" in d and args.model is not None)
     dt = _dt(model) if args.dt is None else args.dt
-    model, S = planning_basis(model)
-    if S is not None:
-        x0 = S @ np.asarray(x0, dtype=float)
     res = minimum_time(model, x0, u_hist, r, K, k, dt, objective=args.objective,
                        band=args.band)
     try:                                     # the PV now, with the MV of the last instant
