@@ -76,11 +76,11 @@ Use in the controller
 ---------------------
 At every sample: ``est.update(t, pv, mv_held)`` (the MV the plant held since the last
 sample), then plan a set point ``r`` with ``plan_with_disturbance(est, r, mv_max,
-mv_min)``: one call, times from ``t``, MVs in real units.  After adopting a refit (at
-rest): ``est.rebase(new_model)``.  To start: the constructor at the rest point (mean PV
-and MV), or :meth:`DisturbanceEstimator.from_record` on the samples at rest.  The
-estimator runs on one model; with a model per direction, rebase to the direction's
-model at rest before planning with it.
+mv_min)``: one call, times from ``t``, MVs in real units.  To start, or on another
+model (a refit adopted, the other direction's model): the constructor at the rest point
+(mean PV and MV), or :meth:`DisturbanceEstimator.from_record` on the samples at rest,
+which is what :class:`controller.modes.TimeOptimalController` does; :meth:`rebase`
+instead keeps the old estimate's rest PV (for a model known to be close).
 """
 from __future__ import annotations
 

@@ -102,15 +102,9 @@ class LinearModel:
     def lag_chain(cls, taus, Kp: float = 1.0, dead: float = 0.0) -> LinearModel:
         """``Kp exp(-dead s) / prod(tau_i s + 1)`` as a bidiagonal cascade (taus in s, > 0):
         state ``i`` is the output of lag ``i``, MV units."""
-        taus = [float(t) for t in taus]
-        n = len(taus)
-        A, B, C = np.zeros((n, n)), np.zeros(n), np.zeros(n)
-        for i, tau in enumerate(taus):
-            A[i, i] = -1.0 / tau
-            if i:
-                A[i, i - 1] = 1.0 / tau
-        B[0], C[-1] = 1.0 / taus[0], Kp
-        return cls.build(A, B, C, 0.0, dead=dead)
+        # The simulator's own cascade (plant_sim.linear): one definition of the lags.
+        from plant_sim.linear import lag_chain_matrices
+        return cls.build(*lag_chain_matrices(taus, Kp), dead=dead)
 
     @classmethod
     def build(cls, A, B, C, D=0.0, *, dead=0.0, offset=0.0) -> LinearModel:

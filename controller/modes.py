@@ -144,7 +144,7 @@ SPACINGS = 5                # sample spacings the held period is estimated from
 MAX_CORRECTIONS = 2
 #: A process is at rest for a change (``_at_rest``) when the PV's trend over the rest
 #: window stays within this fraction of the change's settling band.
-CORRECTION_BAND = 0.5
+REST_BAND = 0.5
 #: Estimated figures count only beyond this many of their own SDs (noise).
 CORRECTION_SIGMAS = 3.0
 #: The fast finish corrects when the PV predicted with mf held leaves this fraction of
@@ -180,23 +180,16 @@ UP, DOWN = "up", "down"
 REST, MOVING = "rest", "moving"       # how a transient started (Transient.start)
 
 
-def _drift(t: np.ndarray, x: np.ndarray) -> float:
-    """How far the least-squares line through ``(t, x)`` moves over the span of ``t``."""
-    if t[-1] <= t[0]:
-        return 0.0
-    slope = np.polyfit(t - t[0], x, 1)[0]
-    return float(abs(slope) * (t[-1] - t[0]))
-
-
-def _drift_noise(t: np.ndarray, x: np.ndarray) -> float:
-    """Three SDs of :func:`_drift` from white scatter alone (``sigma sqrt(12/n)``, the
+def _drift(t: np.ndarray, x: np.ndarray) -> tuple[float, float]:
+    """How far the least-squares line through ``(t, x)`` moves over the span of ``t``,
+    and three SDs of that figure from white scatter alone (``sigma sqrt(12/n)``, the
     scatter measured about the line)."""
     if t[-1] <= t[0]:
-        return 0.0
+        return 0.0, 0.0
     tt = t - t[0]
     slope, icpt = np.polyfit(tt, x, 1)
     sigma = float(np.std(x - (icpt + slope * tt)))
-    return CORRECTION_SIGMAS * sigma * math.sqrt(12.0 / t.size)
+    return float(abs(slope) * tt[-1]), CORRECTION_SIGMAS * sigma * math.sqrt(12.0 / t.size)
 
 
 def _finite_number(x) -> bool:
@@ -595,7 +588,7 @@ class TimeOptimalController:
         snap = self.est.snapshot()
         if self.noise_sd() is None:
             return snap                        # the noise not measured yet
-        scale = self.noise_sd() / self.est.noise_sd
+        scale = self._sd_scale(self.est)
         for key in ("d_sd", "pv_sd"):
             snap[key] *= scale
         # The innovation's SD includes the measurement noise itself.
@@ -736,8 +729,8 @@ class TimeOptimalController:
         if len(rows) < max(3, self.preroll):
             return False
         t, _, pv = (np.array(x) for x in zip(*rows))
-        tol = CORRECTION_BAND * self.settle_band * abs(r - c_ref)
-        return _drift(t, pv) <= max(tol, _drift_noise(t, pv))
+        drift, noise = _drift(t, pv)
+        return drift <= max(REST_BAND * self.settle_band * abs(r - c_ref), noise)
 
     def _start(self, t: float, r: float) -> None:
         """Act on the pending set point ``r`` at sample time ``t`` (s), the new time
@@ -798,10 +791,15 @@ class TimeOptimalController:
         self._emit("transient_started", r0=c_ref, r=r, m0=m_ref, model=model.to_dict(),
                    plan=tr.plan_dict(), warnings=res.warnings, start=start)
 
+    def _sd_scale(self, est: DisturbanceEstimator) -> float:
+        """Factor from ``est``'s uncertainty units (the noise it was made with) to the
+        measured noise's (:meth:`noise_sd`; 0 before any is measured)."""
+        return (self.noise_sd() or 0.0) / est.noise_sd
+
     def _rest_pv_sd(self, est: DisturbanceEstimator) -> float:
         """SD (PV units) of the estimator's rest PV: ``|Kp|`` times ``d``'s SD, in the
         units of the measured noise."""
-        scale = (self.noise_sd() or 0.0) / est.noise_sd
+        scale = self._sd_scale(est)
         return abs(est.model.Kp) * est.disturbance_sd * scale
 
     def _advance(self, t: float, pv: float) -> float:

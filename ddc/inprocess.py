@@ -524,18 +524,14 @@ def _learn(ctl: TimeOptimalController, tr, per_direction: bool,
     checks, the held-out record, the bounded step), adopt the model decided on (and
     re-tune the PID), and describe it as a :class:`CampaignRow`.
 
-    The campaign's evidence lives on ``ctl`` (``ctl.learner``), created at its first
-    transient.  The row's ``fit`` is the fit's :meth:`~controller.refit.FitResult.
+    The campaign's evidence lives on ``ctl`` (``ctl.learner``, made by
+    :func:`_controller`).  The row's ``fit`` is the fit's :meth:`~controller.refit.FitResult.
     to_dict` plus ``adoption`` (the decision's reason) and ``adopted_model`` (the model
     adopted, which a bounded step makes differ from the fit's; None when refused)."""
-    # Imported here, not at the top: the campaign's evidence is this function's alone.
-    from controller.evidence import Learner
     rec = tr.record()
     # The rest MV is the pre-roll mean the plan used, not the first (noisy) row.
     fit = refit(*rec, model0=tr.model, m0=tr.m_ref, rel_rms_limit=rel_rms_limit)
-    learner = getattr(ctl, "learner", None)
-    if learner is None:
-        learner = ctl.learner = Learner(per_direction, rel_rms_limit)
+    learner = ctl.learner                  # made with the controller (_controller)
     d = learner.decide(fit, rec, tr.model, r0=tr.r0, r=tr.r, m0=tr.m_ref, K=ctl.mv_max,
                        k=ctl.mv_min, direction=tr.direction)
     learner.learn(d, d.adopt)

@@ -57,6 +57,22 @@ def _unrolled(n: int):
 _UNROLLED = {n: _unrolled(n) for n in range(1, _UNROLL_MAX + 1)}
 
 
+
+def lag_chain_matrices(taus, gain: float = 1.0):
+    """``(A, B, C, D)`` of ``gain / prod(tau_i s + 1)`` (taus in s, all > 0) as a
+    bidiagonal cascade: ``tau_i x_i' = x_{i-1} - x_i`` with ``x_0 = u``, state ``x_i``
+    the output of lag ``i`` (MV units), ``y = gain x_n``; no lags: ``D = gain``."""
+    taus = [float(t) for t in taus]
+    n = len(taus)
+    A, B, C = np.zeros((n, n)), np.zeros(n), np.zeros(n)
+    for i, tau in enumerate(taus):
+        A[i, i] = -1.0 / tau
+        if i:
+            A[i, i - 1] = 1.0 / tau
+    if n:
+        B[0], C[-1] = 1.0 / taus[0], gain
+    return A, B, C, 0.0 if n else float(gain)
+
 class LinearPlant(Plant):
     """Single-input single-output linear plant with dead time (see the module docstring).
 
@@ -141,17 +157,8 @@ class LinearPlant(Plant):
         taus = [float(t) for t in time_constants]
         if any(not (math.isfinite(t) and t >= 0) for t in taus):
             raise ValueError(f"time constants must be finite and >= 0 (got {taus})")
-        taus = [t for t in taus if t > 0]
-        n = len(taus)
-        A, B, C = np.zeros((n, n)), np.zeros(n), np.zeros(n)
-        for i, tau in enumerate(taus):
-            A[i, i] = -1.0 / tau
-            if i:
-                A[i, i - 1] = 1.0 / tau
-        if n:
-            B[0] = 1.0 / taus[0]
-            C[-1] = gain
-        return cls(A, B, C, 0.0 if n else gain, dead_time=dead_time, **kwargs)
+        A, B, C, D = lag_chain_matrices([t for t in taus if t > 0], gain)
+        return cls(A, B, C, D, dead_time=dead_time, **kwargs)
 
     @classmethod
     def second_order(cls, T: float, zeta: float, gain: float = 1.0,
