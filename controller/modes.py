@@ -98,6 +98,9 @@ from .estimator import DisturbanceEstimator, plan_with_disturbance
 from .models import SOPDT, ModelState, propagate, response_from_state
 from .pid import PID
 from .plan import plan_from_state
+from . import classes
+from .mintime import output_at
+from .segments import mean_mv, plan_segments, rest_start, state_after
 from .refit import refit_joint
 from .switching import DEGENERATE, INVALID, SwitchingResult, switching_times
 from .tuning import DEFAULT_TAU_C, closed_loop_tc, pid_from_model, simc
@@ -171,6 +174,9 @@ RECHECK_BAND = 0.5
 #: against the plan's 53 %; at 0.5 the Eq 8 plant from half its gain is still caught
 #: (first IAE 1.04x the PID alone's, 1.73x without the guard).
 GUARD_FRACTION = 0.5
+#: Instants the guard's prediction of an N-segment plan is made at (to t5), interpolated
+#: between: its error is far below GUARD_FRACTION of the change.
+GUARD_POINTS = 400
 #: The PID measures the filtered PV when the raw PV's noise would move the MV by more
 #: than this fraction of its span (one SD; :meth:`TimeOptimalController.filtering`).
 FILTER_MV_FRACTION = 0.01
@@ -208,6 +214,8 @@ class _Plan(NamedTuple):
     model: SOPDT
     est: DisturbanceEstimator | None = None   # planned from (on the plan's model)
     start: str = "rest"                       # "rest" or "moving" (Transient.start)
+    plan_model: object | None = None          # an N-segment plan's planning model
+    lin: object | None = None                 # ... linear about (c_ref, m_ref)
 
 
 @dataclass
@@ -238,6 +246,13 @@ class Transient:
     plan: dict | None = None   # the change's plan (Transient.plan_dict)
     recheck: float = math.inf  # plant time (s) the finish is checked again after t5
     adapted: bool = False      # the in-transient refit was tried (_adapt)
+    # An N-segment plan (controller.segments): its sequence [(t, mv), ...] in absolute
+    # plant time (s), the planning model and its linear form about the rest point.
+    segments: list | None = None
+    plan_model: object | None = None
+    lin: object | None = None
+    switched: int = 1          # the last segment (index) an N-segment plan switched to
+    predicted: tuple | None = None   # its guard's predicted PV (_prediction)
     t: list = field(default_factory=list)
     mv: list = field(default_factory=list)
     pv: list = field(default_factory=list)
@@ -250,11 +265,33 @@ class Transient:
 
     def current_plan(self) -> dict:
         """The plan the MV follows now (a correction's after one), times relative to
-        ``t_start``."""
+        ``t_start``; an N-segment plan's sequence as ``segments`` (``[[t, mv], ...]``)."""
         z = self.t_start
-        return {"t2": self.t2 - z, "t4": self.t4 - z, "t5": self.t5 - z,
-                "first_bound": self.first_bound, "second_bound": self.second_bound,
-                "mf": self.mf, "r0": self.r0, "r": self.r, "replans": self.replans}
+        out = {"t2": self.t2 - z, "t4": self.t4 - z, "t5": self.t5 - z,
+               "first_bound": self.first_bound, "second_bound": self.second_bound,
+               "mf": self.mf, "r0": self.r0, "r": self.r, "replans": self.replans}
+        if self.segments is not None:
+            out["segments"] = [[t - z, u] for t, u in self.segments]
+        return out
+
+    def follow(self, t: float, p: SwitchingResult) -> None:
+        """Follow plan ``p`` (times s from ``t``, plant time s) from now on."""
+        self.t2, self.t4, self.t5 = t + p.t2, t + p.t4, t + p.t5
+        self.first_bound, self.second_bound, self.mf = p.first_bound, p.second_bound, p.mf
+        self.segments = (None if p.segments is None
+                         else [(t + ts, u) for ts, u in p.segments])
+
+    def schedule(self) -> list:
+        """The planned MV as ``[(t, mv), ...]`` (plant time s): the segments, or the
+        first bound, the second from t2, ``mf`` from t4."""
+        if self.segments is not None:
+            return self.segments
+        return [(self.t_start, self.first_bound), (self.t2, self.second_bound),
+                (self.t4, self.mf)]
+
+    def next_switch(self, t: float, eps: float = 0.0) -> float:
+        """Plant time (s) of the first planned switch after ``t`` (t5 when none)."""
+        return next((ts for ts, _ in self.schedule() if ts > t + eps), self.t5)
 
     def keep_plan(self) -> None:
         """Remember the plan now as the change's (:meth:`plan_dict`)."""
@@ -264,12 +301,9 @@ class Transient:
         return np.array(self.t), np.array(self.mv), np.array(self.pv)
 
     def mean_mv(self, t: float, h: float) -> float:
-        """Time-average (MV units) over ``[t, t + h]`` of the planned MV: the first bound
-        before t2, the second to t4, ``mf`` after."""
-        a = min(max(self.t2, t), t + h)
-        b = min(max(self.t4, t), t + h)
-        return ((a - t) * self.first_bound + (b - a) * self.second_bound
-                + (t + h - b) * self.mf) / h
+        """Time-average (MV units) over ``[t, t + h]`` of the planned MV
+        (:meth:`schedule`)."""
+        return mean_mv(self.schedule(), t, h)
 
 
 class TimeOptimalController:
@@ -328,6 +362,13 @@ class TimeOptimalController:
         filter's gains do not depend on it) and the rules that compare with the noise.
         Default: measured from the PV's second differences while regulating
         (:meth:`noise_sd`).
+    plan_model : model or dict, optional
+        A planning model beyond the SOPDT (:mod:`controller.classes`: lags, underdamped,
+        state space), or ``{"up": ..., "down": ...}``; None (default) or an SOPDT plans
+        with the closed form.  With one, changes from rest and re-plans of its
+        transients are planned numerically with as many bang segments as it needs
+        (module docstring, N-segment plans); ``model`` still tunes the PID, runs the
+        estimator and sizes the records.
     """
 
     def __init__(self, model, mv_min: float, mv_max: float, pid: PID | None = None, *,
@@ -336,7 +377,7 @@ class TimeOptimalController:
                  mv0: float | None = None, setpoint: float | None = None,
                  handoff: bool = True, tau_c: float | str | None = DEFAULT_TAU_C,
                  switch_timing: str = DEFAULT_SWITCH_TIMING, estimate: bool = True,
-                 noise_sd: float | None = None) -> None:
+                 noise_sd: float | None = None, plan_model=None) -> None:
         models = model if isinstance(model, dict) else {UP: model, DOWN: model}
         for m in models.values():
             why = m.problem()
@@ -388,6 +429,12 @@ class TimeOptimalController:
         self._evidence: list | None = None    # the model's own record (hold_evidence)
         if self.estimate:
             self.counters["corrections"] = 0
+        self.plan_models: dict = {UP: None, DOWN: None}
+        if plan_model is not None:
+            pms = plan_model if isinstance(plan_model, dict) else {UP: plan_model,
+                                                                   DOWN: plan_model}
+            for d in (UP, DOWN):
+                self.set_plan_model(pms[d], d)
 
     # ------------------------------------------------------------------ inputs
     def model_for(self, r0: float, r: float) -> SOPDT:
@@ -404,6 +451,19 @@ class TimeOptimalController:
         self._evidence = None
         if self.est is not None and not self._on_plan():
             self._est_model(self.tuning_model())
+
+    def set_plan_model(self, model, direction: str | None = None) -> None:
+        """Plan changes of one direction (both when None) on ``model``, a planning model
+        of :mod:`controller.classes`; None or an SOPDT goes back to the closed form.
+        Takes effect at the next change."""
+        if isinstance(model, SOPDT):
+            model = None
+        if model is not None:
+            why = model.problem()
+            if why:
+                raise ValueError(f"invalid plan model: {why}")
+        for d in (UP, DOWN) if direction is None else (direction,):
+            self.plan_models[d] = model
 
     def hold_evidence(self, t, m, c, m0: float) -> None:
         """Keep the record ``(t, m, c)`` (rest MV ``m0``) the model was identified from
@@ -693,6 +753,12 @@ class TimeOptimalController:
         of the change's direction."""
         if self._on_plan():
             tr = self.transient
+            if tr.lin is not None:
+                x0, hist = state_after(tr.lin, tr.m_ref, self._applied(tr),
+                                       self.t - tr.t_start)
+                res = plan_segments(tr.lin, x0, hist, r, self.mv_max, self.mv_min)
+                return _Plan(res, True, tr.c_ref, tr.m_ref, tr.model, self.est,
+                             plan_model=tr.plan_model, lin=tr.lin)
             if self.est is not None:
                 res = plan_with_disturbance(self.est, r, self.mv_max, self.mv_min)
             else:
@@ -715,8 +781,29 @@ class TimeOptimalController:
                 est, start = self.est, MOVING
                 if est.model != model.normalized():
                     est = self._fresh_estimator(model)
+            pm = self.plan_models[UP if r >= c_ref else DOWN]
+            if start == REST and pm is not None:
+                return self._plan_segments(r, c_ref, m_ref, model, est, pm)
             res = plan_with_disturbance(est, r, self.mv_max, self.mv_min)
+        elif self.est is None and res.status not in (DEGENERATE, INVALID):
+            pm = self.plan_models[UP if r >= c_ref else DOWN]
+            if pm is not None:
+                return self._plan_segments(r, c_ref, m_ref, model, None, pm)
         return _Plan(res, False, c_ref, m_ref, model, est, start)
+
+    def _plan_segments(self, r, c_ref, m_ref, model, est, pm) -> _Plan:
+        """A change from rest at ``(c_ref, m_ref)`` planned on the planning model ``pm``
+        (N segments, :func:`controller.segments.plan_segments`)."""
+        lin = classes.linear(pm, c_ref, m_ref)
+        x0, hist = rest_start(lin, m_ref)
+        res = plan_segments(lin, x0, hist, r, self.mv_max, self.mv_min, m0=m_ref)
+        return _Plan(res, False, c_ref, m_ref, model, est, REST, plan_model=pm, lin=lin)
+
+    @staticmethod
+    def _applied(tr: Transient) -> list:
+        """The MV applied since the change, ``[(t, mv), ...]`` (s from ``t_start``):
+        each sample's MV held to the next."""
+        return [(ti - tr.t_start, mi) for ti, mi in zip(tr.t, tr.mv) if ti >= tr.t_start]
 
     def _at_rest(self, r: float, c_ref: float) -> bool:
         """Whether the process is at rest for a change to ``r``: over the rest point's
@@ -761,8 +848,7 @@ class TimeOptimalController:
             return
         tr = self.transient
         tr.r, tr.replans = r, tr.replans + 1
-        tr.t2, tr.t4, tr.t5 = t + p.t2, t + p.t4, t + p.t5
-        tr.first_bound, tr.second_bound, tr.mf = p.first_bound, p.second_bound, p.mf
+        tr.follow(t, p)
         tr.keep_plan()
         self.mode = BANG1
         self.setpoint = r
@@ -779,7 +865,9 @@ class TimeOptimalController:
             self._use_estimator(plan.est)
         tr = Transient(t, c_ref, r, c_ref, m_ref, model, UP if r >= c_ref else DOWN,
                        t + res.t2, t + res.t4, t + res.t5, res.first_bound,
-                       res.second_bound, res.mf, ModelState.at_rest(m_ref), start=start)
+                       res.second_bound, res.mf, ModelState.at_rest(m_ref), start=start,
+                       plan_model=plan.plan_model, lin=plan.lin)
+        tr.follow(t, res)
         tr.keep_plan()
         for s in self._recent:                # the pre-roll opens the record
             tr.t.append(s[0]), tr.mv.append(s[1]), tr.pv.append(s[2])
@@ -788,8 +876,10 @@ class TimeOptimalController:
         self.setpoint = r
         self.counters["setpoints_accepted"] += 1
         self.counters["transients"] += 1
+        extra = ({} if plan.plan_model is None
+                 else {"plan_model": classes.to_dict(plan.plan_model)})
         self._emit("transient_started", r0=c_ref, r=r, m0=m_ref, model=model.to_dict(),
-                   plan=tr.plan_dict(), warnings=res.warnings, start=start)
+                   plan=tr.plan_dict(), warnings=res.warnings, start=start, **extra)
 
     def _sd_scale(self, est: DisturbanceEstimator) -> float:
         """Factor from ``est``'s uncertainty units (the noise it was made with) to the
@@ -814,6 +904,8 @@ class TimeOptimalController:
         if (self.mode == HOLD and self.handoff and t >= tr.t5 - eps
                 and not self._correct(t, tr)):
             self.mode = REGULATING
+            if tr.lin is not None and self.est is not None:
+                y = self._restart_at_plan_end(t, tr, pv)
             self.pid.set_auto(t, y, tr.r, tr.mf)
             self._emit("handoff", planned=tr.t5, pv=pv)
             tr.recheck = t + FINISH_RECHECK * tr.model.T
@@ -823,6 +915,16 @@ class TimeOptimalController:
         if self.mode == REGULATING and tr is not None and t >= tr.recheck - eps:
             self._recheck(t, tr, pv)
         return self._mode_mv(t, pv, y, tr, eps)
+
+    def _restart_at_plan_end(self, t: float, tr: Transient, pv: float) -> float:
+        """At an N-segment plan's hand-off: the estimator (on the SOPDT, which cannot
+        follow the richer model's transient: its filtered PV would be off by the two
+        models' difference and kick the PID) starts again at rest where the plan ends,
+        at ``r`` under ``mf``.  Returns what the PID measures now."""
+        est = DisturbanceEstimator(tr.model, tr.r, tr.mf, noise_sd=self._noise_scale(pv))
+        est.update(t, pv, self.mv)
+        self._use_estimator(est)
+        return self._pid_pv(pv)
 
     def _recheck(self, t: float, tr: Transient, pv: float) -> None:
         """The fast finish's second look, :data:`FINISH_RECHECK` T after the hand-off,
@@ -843,7 +945,7 @@ class TimeOptimalController:
         1.19 1.00 1.03x."""
         ev = self._evidence
         if (ev is None or self.est is None or tr.replans or tr.corrections
-                or tr.adapted):
+                or tr.adapted or tr.lin is not None):
             return
         tr.adapted = True
         rt, rm, rc = tr.record()
@@ -862,8 +964,7 @@ class TimeOptimalController:
         self._emit("adapted", model=model.to_dict())
         p = plan_with_disturbance(est, tr.r, self.mv_max, self.mv_min)
         if p.ok:
-            tr.t2, tr.t4, tr.t5 = t + p.t2, t + p.t4, t + p.t5
-            tr.first_bound, tr.second_bound, tr.mf = p.first_bound, p.second_bound, p.mf
+            tr.follow(t, p)
 
     def _take_switches(self, t: float, tr: Transient, eps: float,
                        adapt: bool = False) -> None:
@@ -875,6 +976,12 @@ class TimeOptimalController:
         if self.mode == BANG1 and t >= tr.t2 - eps:
             self.mode = BANG2
             self._emit("switched", to=BANG2.value, planned=tr.t2)
+        if self.mode == BANG2 and tr.segments is not None:
+            # An N-segment plan's bangs between t2 and t4 stay BANG2, each switch an event.
+            for i, (ts, u) in enumerate(tr.segments[2:-1], start=2):
+                if tr.switched < i and t >= ts - eps:
+                    tr.switched = i
+                    self._emit("switched", to=BANG2.value, planned=ts, segment=i, mv=u)
         if self.mode == BANG2 and t >= tr.t4 - eps:
             self.mode = HOLD
             self._emit("switched", to=HOLD.value, planned=tr.t4)
@@ -914,7 +1021,12 @@ class TimeOptimalController:
             return False
         m = tr.model
         tau = t - tr.t_start - m.dead_time
-        if tau <= 0:
+        if tr.lin is not None:
+            if tr.predicted is None:
+                tr.predicted = self._prediction(tr)
+            grid, y = tr.predicted
+            predicted = float(np.interp(t - tr.t_start, grid, y))
+        elif tau <= 0:
             predicted = tr.c_ref
         else:
             y = response_from_state(m, ModelState.at_rest(tr.m_ref), [tau],
@@ -926,6 +1038,16 @@ class TimeOptimalController:
         ahead = (self.pv - predicted) * math.copysign(1.0, tr.r - tr.r0)
         return ahead > max(GUARD_FRACTION * abs(tr.r - tr.r0),
                            CORRECTION_SIGMAS * (self.noise_sd() or 0.0))
+
+    @staticmethod
+    def _prediction(tr: Transient) -> tuple[np.ndarray, np.ndarray]:
+        """An N-segment plan's predicted PV (the planning model's exact response from
+        the rest point) on :data:`GUARD_POINTS` instants to t5: made once, interpolated
+        at every sample by the guard (one exact response per sample costs far more)."""
+        x0, hist = rest_start(tr.lin, tr.m_ref)
+        rel = [(ts - tr.t_start, u) for ts, u in tr.segments]
+        grid = np.linspace(0.0, max(tr.t5 - tr.t_start, 1e-9), GUARD_POINTS)
+        return grid, output_at(tr.lin, x0, hist, rel, grid)
 
     def _measured_miss(self, tr: Transient, pv: float) -> float:
         """``PV - r`` (PV units) over the last ``preroll`` samples and this one: the
@@ -959,7 +1081,7 @@ class TimeOptimalController:
         plan a corrective minimum-time move from the estimated state and follow it
         (BANG1 again); True when one was planned."""
         est = self.est
-        if est is None or tr.corrections >= MAX_CORRECTIONS:
+        if est is None or tr.corrections >= MAX_CORRECTIONS or tr.lin is not None:
             return False
         # At t5 the MV to be held is mf; after the hand-off, the one the PID holds now.
         miss = self._predicted_miss(est, tr, tr.mf if self.mode == HOLD else self.mv)
@@ -972,8 +1094,7 @@ class TimeOptimalController:
         if not p.ok:
             return False
         tr.corrections += 1
-        tr.t2, tr.t4, tr.t5 = t + p.t2, t + p.t4, t + p.t5
-        tr.first_bound, tr.second_bound, tr.mf = p.first_bound, p.second_bound, p.mf
+        tr.follow(t, p)
         self.mode = BANG1
         self.counters["corrections"] += 1
         self._emit("corrected", miss=miss, plan=tr.current_plan())
@@ -984,8 +1105,12 @@ class TimeOptimalController:
         """The MV (MV units) over the period from ``t`` in BANG1 or BANG2: the segment's
         bound, or with ``"average"`` timing the planned MV's mean over a period that
         contains the switch."""
-        u, ts = ((tr.first_bound, tr.t2) if self.mode == BANG1
-                 else (tr.second_bound, tr.t4))
+        if tr.segments is not None:
+            ts = tr.next_switch(t, eps)
+            u = next(v for tv, v in reversed(tr.segments) if tv <= t + eps)
+        else:
+            u, ts = ((tr.first_bound, tr.t2) if self.mode == BANG1
+                     else (tr.second_bound, tr.t4))
         if self.switch_timing == SwitchTiming.AVERAGE:
             h = self._period(t)
             if t + h > ts + eps:              # this period contains the switch
@@ -1055,6 +1180,6 @@ class TimeOptimalController:
         if tr is not None:
             out["plan"] = tr.plan_dict()
             if self.mode in ON_PLAN and self.t is not None:
-                nxt = {BANG1: tr.t2, BANG2: tr.t4, HOLD: tr.t5}[self.mode]
+                nxt = {BANG1: tr.t2, BANG2: tr.next_switch(self.t), HOLD: tr.t5}[self.mode]
                 out["time_left"] = max(0.0, nxt - self.t)
         return out

@@ -73,6 +73,9 @@ class SwitchingResult:
     mf: float | None = None
     reason: str = ""
     warnings: list[str] = field(default_factory=list)
+    #: An N-segment plan's whole sequence, ``[(t, mv), ...]`` from the change (s, MV
+    #: units; :mod:`controller.segments`); None for the two-segment closed form.
+    segments: list[tuple[float, float]] | None = None
 
     @property
     def ok(self) -> bool:
@@ -90,6 +93,8 @@ class SwitchingResult:
             "status", "t2", "t4", "t5", "first_bound", "second_bound", "m0", "mf",
             "reason", "warnings")}
         out["status"] = str(self.status)
+        if self.segments is not None:
+            out["segments"] = [list(s) for s in self.segments]
         return out
 
 

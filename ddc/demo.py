@@ -40,7 +40,10 @@ rel_rms = number(lambda v: 0 < v < 1, " in (0, 1)")
 #: settings).  The reactor is nonlinear, its dynamics differ by direction, so it learns
 #: one model per direction (as the services demo did when its optimizer drove).
 DEMO_DEFAULTS = {
-    "reactor": {"per_direction": True},
+    # The nonlinear plants are planned on their SOPDT (the paper's model; the richer
+    # classes are linear, and their plans skip the fast finish those loops rely on).
+    "reactor": {"per_direction": True, "plan_classes": False},
+    "water-tank": {"plan_classes": False},
 }
 
 
@@ -48,12 +51,13 @@ def plant_defaults(plant: str) -> dict:
     """The per-plant settings both demo modes read: ``step_size`` (fraction of the MV
     span, None: the mode's default), ``step_direction`` (``up``/``down``: the sign of
     the step-test MV step; ``mid``: the mode's default), ``rel_rms_limit`` (None: the
-    refit's default) and ``per_direction``.  ``ddc up`` applies the same
+    refit's default), ``per_direction`` and ``plan_classes`` (in process: learn a
+    planning model beyond the SOPDT, :class:`controller.planlearn.PlanLearner`).  ``ddc up`` applies the same
     :data:`runtime.sitefile.PLANT_DEFAULTS`; :data:`DEMO_DEFAULTS` adds the rest."""
     from runtime.sitefile import PLANT_DEFAULTS
 
     out = {"step_size": None, "step_direction": "mid", "rel_rms_limit": None,
-           "per_direction": False}
+           "per_direction": False, "plan_classes": True}
     out.update(PLANT_DEFAULTS.get(plant, {}))
     out.update(DEMO_DEFAULTS.get(plant, {}))
     return out
@@ -83,6 +87,12 @@ def add_parser(sub) -> None:
     p.add_argument("--rel-rms-limit", type=rel_rms, metavar="FRAC",
                    help="--in-process: the refit's residual limit as a fraction of the "
                         "excursion (default: the plant's, 0.05 for the reactor, else 0.02)")
+    p.add_argument("--plan-classes", action="store_true", default=None,
+                   help="--in-process: plan on the model class that fits best (lag chains, "
+                        "Strejc's equal lags, underdamped) with the numerical planner, "
+                        "re-chosen after every transient (default on for linear plants)")
+    p.add_argument("--sopdt-only", dest="plan_classes", action="store_false",
+                   help="--in-process: plan every change on the SOPDT model (the paper's)")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object {plant, ok, transients} and nothing else")
     p.add_argument("--runs", metavar="DIR", help="where records and plots go "
@@ -102,6 +112,9 @@ def run(args) -> int:
         if args.rel_rms_limit is not None:
             raise CliError("--rel-rms-limit needs --in-process (the services take the "
                            "plant's default; a site file sets rel_rms_limit per loop)")
+        if args.plan_classes:
+            raise CliError("--plan-classes needs --in-process (the services plan on the "
+                           "SOPDT model)")
         mode = demo_services
     if args.per_direction is None:
         args.per_direction = plant_defaults(args.plant)["per_direction"]

@@ -47,6 +47,8 @@ def run(args) -> tuple[int, dict]:
         raise CliError(f"cannot create {runs}: {e.strerror}", code=1) from None
     defaults = plant_defaults(args.plant)
     rel = args.rel_rms_limit if args.rel_rms_limit is not None else defaults["rel_rms_limit"]
+    classes_on = getattr(args, "plan_classes", None)
+    classes_on = defaults["plan_classes"] if classes_on is None else classes_on
     true = true_model(plant)
     print(f"timeopt-ddc demo: {plant.name}, dt {dt:g} s, set points {', '.join(f'{c:g}' for c in changes)}"
           + (", one model per direction" if args.per_direction else ""))
@@ -66,7 +68,7 @@ def run(args) -> tuple[int, dict]:
     try:
         run_campaign(plant, changes, model0, dt, on_row=on_row,
                      per_direction=args.per_direction, rel_rms_limit=rel,
-                     step_test=ident)
+                     step_test=ident, plan_classes=classes_on)
     except (ValueError, RuntimeError) as e:
         raise CliError(str(e), code=1) from None
     print()
@@ -117,6 +119,10 @@ def _row(i: int, row, args, plant, dt: float, true, runs: Path) -> tuple[dict, l
     verdict = ("adopted " + str(SOPDT.from_dict(fit.get("adopted_model") or fit))
                if row.adopted else
                f"kept model ({(fit.get('adoption') or fit.get('reason', ''))[:60]})")
+    if row.plan_model is not None:
+        from controller import classes
+        verdict = (f"planned on {classes.describe(classes.from_dict(row.plan_model))} "
+                   f"({len(plan.get('segments', []))} segments); SOPDT {verdict}")
     print(row_line(i, row.r0, row.r, plan, fig, pid, opt, verdict, true_fig,
                    noisy=args.noise > 0))
     stem = runs / f"transient-{i:02d}-{row.r0:.4g}-to-{row.r:.4g}"
@@ -128,4 +134,7 @@ def _row(i: int, row, args, plant, dt: float, true, runs: Path) -> tuple[dict, l
                            f"model {row.model_used}", pv_legend="PV")
     item = transient_json(i, row.r0, row.r, start, plan, fig, true_fig, pid, opt,
                           row.model_used, refit_json(row.fit, row.adopted))
+    if row.plan_model is not None:
+        item.update(segments=plan.get("segments"), plan_model=row.plan_model,
+                    plan_fit=row.plan_fit)
     return item, ([] if math.isfinite(fig["settling_2"]) else [f"transient {i} did not settle"])

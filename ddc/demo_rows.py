@@ -8,6 +8,7 @@ noise-free PV (simulation only; the plain definitions, ``noise = 0``).
 """
 from __future__ import annotations
 
+import functools
 import math
 
 from controller.metrics import start_state, summary
@@ -33,14 +34,33 @@ def true_model(plant) -> SOPDT | None:
 def comparisons(plant_name: str, r0: float, r: float, dt: float, model: SOPDT,
                 true: SOPDT | None, t5: float):
     """Figures of the same change answered by the SIMC-tuned PID alone (tuned from the
-    true model when known, else ``model``) and by the exact time-optimum (None without a
-    true model).  Both noise-free, from rest at ``r0``, in process."""
+    true model when known, else ``model``) and by the exact time-optimum: the closed form
+    on the true SOPDT, or for another linear plant its minimum-time bound
+    (:func:`plant_sim.bound.bound`: ``settling_2`` the least 2 % settling any admissible
+    MV achieves; None for a nonlinear plant without a true model).  Noise-free, from rest
+    at ``r0``, in process."""
     horizon = 6 * max(t5, model.T)
     pid = run_change(make_plant(plant_name), r0, r, dt, horizon, policy="pid",
                      model=true or model).metrics()
-    opt = (run_change(make_plant(plant_name), r0, r, dt, 2 * t5 + true.T, policy="auto",
-                      model=true).metrics() if true else None)
+    if true is not None:
+        opt = run_change(make_plant(plant_name), r0, r, dt, 2 * t5 + true.T, policy="auto",
+                         model=true).metrics()
+    else:
+        opt = _bound(plant_name, round(r0, 9), round(r, 9))
     return pid, opt
+
+
+@functools.lru_cache(maxsize=16)
+def _bound(plant_name: str, r0: float, r: float) -> dict | None:
+    """The minimum-time bound's 2 % figure of a linear catalogue plant (None for others),
+    cached: a campaign repeats its changes."""
+    from plant_sim.bound import bound
+    from plant_sim.linear import LinearPlant
+
+    plant = make_plant(plant_name)
+    if not isinstance(plant, LinearPlant):
+        return None
+    return {"settling_2": bound(plant, r0, r).t_band}
 
 
 def record_figures(t, pv, r0: float, r: float, t_change: float, pv_true=None):
@@ -87,8 +107,11 @@ def transient_json(index: int, r0: float, r: float, start: str, plan: dict, fig:
     PV (null outside simulation); ``pid_settling_2``, ``pid_iae`` (the SIMC PID alone on
     the same change from rest); ``optimum_settling_2`` (the exact time-optimum for the
     true linear plant from rest at ``r0``, no load; null without one, e.g. the reactor);
-    ``model`` (the model used) and ``refit`` (:func:`refit_json`).  Non-finite numbers
-    become null when printed (:func:`schemas.plain.plain`).
+    ``model`` (the model used) and ``refit`` (:func:`refit_json`); with a planning
+    model beyond the SOPDT (``ddc demo --plan-classes``) also ``segments`` (the plan's
+    ``[[t, mv], ...]``), ``plan_model`` (its class and parameters) and ``plan_fit`` (what
+    the plan learner decided after the transient).  Non-finite numbers become null when
+    printed (:func:`schemas.plain.plain`).
     """
     out = {"index": index, "r0": r0, "r": r, "start": start,
            **{k: plan.get(k) for k in ("t2", "t4", "t5")},

@@ -368,6 +368,11 @@ class CampaignRow:
     #: How the controller planned it: ``"rest"``, or ``"moving"`` (from the estimated
     #: state of a process not at rest; controller.modes).
     start: str = "rest"
+    #: The planning model beyond the SOPDT it was planned on (controller.classes dict),
+    #: None for the closed form; and what the plan learner decided after it
+    #: (controller.planlearn.PlanDecision.to_dict), None without one.
+    plan_model: dict | None = None
+    plan_fit: dict | None = None
 
 
 def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
@@ -376,7 +381,8 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
                  tau_c: float | str | None = DEFAULT_TAU_C,
                  retune: bool = True,
                  switch_timing: str = DEFAULT_SWITCH_TIMING,
-                 step_test: dict | None = None) -> list[CampaignRow]:
+                 step_test: dict | None = None,
+                 plan_classes: bool = False) -> list[CampaignRow]:
     """A series of set-point changes on one continuously running plant, refitting the
     model after every transient (the product's adaptive loop, in process).
 
@@ -398,6 +404,12 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
     gave ``model0``; its record is held out for the first refits, as the controller
     service holds out its step test's (:class:`controller.evidence.Learner`).
 
+    ``plan_classes``: learn a planning model beyond the SOPDT
+    (:class:`controller.planlearn.PlanLearner`: its class chosen on the step test's record,
+    re-chosen after every transient by held-out prediction) and plan changes on it with
+    the numerical planner (N segments); the SOPDT still tunes the PID and runs the
+    estimator.  Each row's ``plan_model`` and ``plan_fit`` say what was used and learnt.
+
     With a load schedule (a :class:`~plant_sim.noise.Disturbed` plant) the change to
     ``setpoints[N - 1]`` is transient N, starting at the sample its set point is
     requested; the schedule is told that time as soon as it is known: at the start for
@@ -410,6 +422,13 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
     plant.reset(m0)
     ctl = _controller(model0, plant, dt, m0, tau_c, switch_timing, per_direction,
                       rel_rms_limit, step_test)
+    ctl.plan_learner = None
+    if plan_classes:
+        from controller.planlearn import PlanLearner
+        ctl.plan_learner = PlanLearner()
+        if step_test is not None:
+            t_, m_, c_ = step_test["record"]
+            ctl.set_plan_model(ctl.plan_learner.identified((t_, m_, c_, step_test["m0"])).model)
     rows: list[CampaignRow] = []
     todo = list(setpoints)
     return _campaign(ctl, plant, todo, dt, rest, per_direction, max_samples, on_row,
@@ -541,6 +560,15 @@ def _learn(ctl: TimeOptimalController, tr, per_direction: bool,
             ctl.retune_pid()
     row_fit = {**fit.to_dict(), "adoption": d.reason,
                "adopted_model": d.model.to_dict() if d.adopt else None}
+    plan_fit = None
+    if getattr(ctl, "plan_learner", None) is not None:
+        pd = ctl.plan_learner.learn((*rec, tr.m_ref), ctl.model_for(tr.r0, tr.r))
+        ctl.set_plan_model(pd.model)
+        plan_fit = pd.to_dict()
+    from controller import classes
     return CampaignRow(tr.r0, tr.r, tr.model, tr.plan_dict(),
                        summary(rec[0], rec[2], tr.r0, tr.r, t_change=tr.t_start),
-                       row_fit, d.adopt, rec, start=tr.start)
+                       row_fit, d.adopt, rec, start=tr.start,
+                       plan_model=(None if tr.plan_model is None
+                                   else classes.to_dict(tr.plan_model)),
+                       plan_fit=plan_fit)

@@ -50,12 +50,6 @@ from plant_sim.catalog import make_plant, plant_names
 
 from .common import CliError, finite, fmt, positive, print_json
 
-KINDS = {
-    "sopdt": (("Kp", "T", "b"), ("d", "a")),
-    "lags": (("Kp", "taus"), ("dead", "zero")),
-    "underdamped": (("Kp", "wn", "zeta"), ("dead",)),
-    "ss": (("A", "B", "C"), ("D", "dead")),
-}
 #: The LP grid period is this fraction of the model's time scale (module docstring).
 DT_FRACTION = 1.0 / 200.0
 
@@ -102,97 +96,37 @@ def _load_json(text: str, what: str):
         raise CliError(f"{what} is not JSON: {e}") from None
 
 
-def _num(d: dict, key: str, default: float | None = None) -> float:
-    v = d.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise CliError(f"model: {key} must be a finite number (got {v!r})")
-    return float(v)
-
-
-def _nums(v, key: str, shape: str) -> list:
-    """A list (of lists) of finite numbers, else CliError naming ``key`` and ``shape``."""
-    flat = v if isinstance(v, list) else None
-    if flat is not None and flat and all(isinstance(r, list) for r in flat):
-        flat = [x for r in flat for x in r]
-    if (not flat or any(isinstance(x, bool) or not isinstance(x, (int, float))
-                        or not math.isfinite(x) for x in flat)):
-        raise CliError(f"model: {key} must be {shape} of finite numbers (got {v!r})")
-    return v
-
-
 def parse_model(text: str) -> dict:
     """The ``--model`` JSON as a checked dict (CliError, exit 2, saying what is wrong)."""
     d = _load_json(text, "--model")
     if not isinstance(d, dict):
         raise CliError("--model must be one JSON object")
-    kind = d.get("kind")
-    if kind not in KINDS:
-        raise CliError(f"model: unknown kind {kind!r}; one of {', '.join(KINDS)}")
-    required, optional = KINDS[kind]
-    missing = [k for k in required if k not in d]
-    if missing:
-        raise CliError(f"model {kind}: missing key(s) {', '.join(missing)}")
-    unknown = sorted(set(d) - {"kind", "offset", *required, *optional})
-    if unknown:
-        raise CliError(f"model {kind}: unknown key(s) {', '.join(unknown)}")
+    build_model(d)
     return d
 
 
 def build_model(d: dict):
-    """The :class:`~controller.mintime.LinearModel` of a checked model dict."""
-    from controller.mintime import LinearModel
+    """The :class:`~controller.mintime.LinearModel` of a model dict (its optional
+    ``"offset"`` the PV at rest with the MV at 0); CliError with the reason when the dict
+    is unusable (:func:`controller.classes.from_dict`)."""
+    from controller import classes
 
-    offset = _num(d, "offset", 0.0)
-    model = _BUILD[d["kind"]](LinearModel, d)
-    model = LinearModel.build(model.A, model.B, model.C, model.D, dead=model.dead,
-                              offset=offset)
-    bad = model.problem()
+    try:
+        model = classes.from_dict(d, extra=("offset",))
+        lm = classes.linear(model, c0=_offset(d), m0=0.0)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    bad = lm.problem()
     if bad:
         raise CliError(f"model {d['kind']}: {bad}")
-    return model
+    return lm
 
 
-def _sopdt(LM, d):
-    from controller.models import SOPDT
-
-    m = SOPDT(*(_num(d, k, 0.0 if k in ("d", "a") else None) for k in ("Kp", "T", "b", "d", "a")))
-    bad = m.problem()
-    if bad:
-        raise CliError(f"model sopdt: {bad}")
-    return LM.from_sopdt(m)
-
-
-def _lags(LM, d):
-    """The lag chain; with ``zero`` (s) the output is ``Kp (x_n + zero x_n')``, the
-    numerator ``zero s + 1`` on the chain's last state (its rate from A's last row)."""
-    taus = _nums(d["taus"], "taus", "a list")
-    if any(isinstance(t, list) or t <= 0 for t in taus):
-        raise CliError(f"model lags: taus must be time constants > 0 s (got {taus!r})")
-    Kp, zero = _num(d, "Kp"), _num(d, "zero", 0.0)
-    chain = LM.lag_chain(taus, Kp=Kp, dead=_num(d, "dead", 0.0))
-    C = chain.C + zero * Kp * chain.A[-1]
-    return LM.build(chain.A, chain.B, C, zero * Kp * chain.B[-1], dead=chain.dead)
-
-
-def _underdamped(LM, d):
-    """States ``x1 = y/Kp`` and ``x2 = x1'/wn`` (MV units), so A scales as wn."""
-    Kp, wn, zeta = _num(d, "Kp"), _num(d, "wn"), _num(d, "zeta")
-    if not (wn > 0 and zeta > 0):
-        raise CliError(f"model underdamped: need wn > 0 and zeta > 0 (got wn={wn}, zeta={zeta})")
-    A = [[0.0, wn], [-wn, -2.0 * zeta * wn]]
-    return LM.build(A, [0.0, wn], [Kp, 0.0], 0.0, dead=_num(d, "dead", 0.0))
-
-
-def _ss(LM, d):
-    A, B, C = (_nums(d[k], k, s) for k, s in (("A", "a list of rows"), ("B", "a list"),
-                                             ("C", "a list")))
-    try:
-        return LM.build(A, B, C, _num(d, "D", 0.0), dead=_num(d, "dead", 0.0))
-    except ValueError as e:
-        raise CliError(f"model ss: A, B, C do not fit together: {e}") from None
-
-
-_BUILD = {"sopdt": _sopdt, "lags": _lags, "underdamped": _underdamped, "ss": _ss}
+def _offset(d: dict) -> float:
+    v = d.get("offset", 0.0)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ValueError(f"model: offset must be a finite number (got {v!r})")
+    return float(v)
 
 
 # ------------------------------------------------------------------- a catalogue plant
@@ -259,11 +193,11 @@ def _state(model, text: str):
 
 
 def _dt(model) -> float:
-    """Default LP grid: (sum of 1/|Re lambda| + dead time) * DT_FRACTION, s."""
-    import numpy as np
+    """Default LP grid: the model's time scale (:func:`controller.classes.time_scale`:
+    sum of 1/|Re lambda| + dead time) * DT_FRACTION, s."""
+    from controller.classes import time_scale
 
-    scale = float(np.sum(1.0 / np.abs(np.linalg.eigvals(model.A).real))) + model.dead
-    return scale * DT_FRACTION
+    return time_scale(model) * DT_FRACTION
 
 
 # ------------------------------------------------------------------- the command

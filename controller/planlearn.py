@@ -1,0 +1,136 @@
+"""Which planning model the loop plans with, learned from its records (issue 14, item 4).
+
+The SOPDT model (:mod:`controller.refit`, :mod:`controller.evidence`) tunes the PID, runs
+the estimator and sizes the records in every case.  What this module decides is whether
+set-point changes are planned on a richer model class (:mod:`controller.classes`) with
+the numerical planner (:mod:`controller.segments`), and on which:
+
+1. **After the step test** the record is fitted in every class and the class chosen by
+   :func:`controller.classfit.select_class` (an information criterion that keeps the
+   SOPDT where it fits).  A class other than the SOPDT becomes the planning model.
+2. **After every transient** the newest record is fitted the same way, and the candidate
+   is adopted only when it predicts the records kept from before (held out, at most
+   :data:`MAX_HELD` of them) no worse than the planning model in use, within
+   :data:`HELD_OUT_SLACK` (relative): a fit that explains its own record but not the
+   others would make the next transient worse.  A candidate that is the SOPDT drops the
+   planning model (back to the closed form) on the same test against the SOPDT in use.
+
+Prediction error: the model's exact response to a record's MV from the record's rest
+point (:func:`controller.classes.response`; rest PV the mean of the first
+:data:`REST_SAMPLES`), RMS over the record, relative to the record's PV change; the
+figure of a set of records is the largest.
+
+Pure: no I/O; records are ``(t, m, c, m0)`` (plant time s, MV, PV, rest MV before).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import classes
+from .models import SOPDT
+
+__all__ = ["PlanLearner", "PlanDecision", "prediction_error", "MAX_HELD",
+           "HELD_OUT_SLACK"]
+
+#: Records held out for the check (the newest before the candidate's own).
+MAX_HELD = 3
+#: A candidate may predict the held-out records this much (relative) worse and still win:
+#: two fits of one exact class differ by rounding, not by what they predict.
+HELD_OUT_SLACK = 0.1
+#: Samples at a record's start averaged for its rest PV (the controller's pre-roll).
+REST_SAMPLES = 5
+#: Prediction errors below this (relative to the change) are equal: both models predict
+#: the records to within what the arithmetic and the plant's sampling decide.
+PREDICTION_FLOOR = 1e-3
+
+
+def prediction_error(model, records) -> float:
+    """Largest relative RMS prediction error of ``model`` over ``records`` (module
+    docstring); 0 for no records, inf for a record without a PV change."""
+    worst = 0.0
+    for t, m, c, m0 in records:
+        c = np.asarray(c, dtype=float)
+        c0 = float(np.mean(c[:REST_SAMPLES]))
+        span = float(np.max(np.abs(c - c0)))
+        if not span > 0:
+            return float("inf")
+        y = classes.response(model, t, m, m0=m0, c0=c0)
+        worst = max(worst, float(np.sqrt(np.mean((y - c) ** 2))) / span)
+    return worst
+
+
+@dataclass
+class PlanDecision:
+    """What :class:`PlanLearner` decided: ``model`` the planning model from now on (None:
+    the closed form on the SOPDT), ``changed`` whether that is new, ``reason`` in words,
+    ``candidates`` the selection's table."""
+
+    model: object | None
+    changed: bool
+    reason: str
+    candidates: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"plan_model": None if self.model is None else classes.to_dict(self.model),
+                "changed": self.changed, "reason": self.reason}
+
+
+class PlanLearner:
+    """The planning model of one loop (module docstring).
+
+    Parameters
+    ----------
+    select : callable, optional
+        ``select(records) -> selection`` with ``.model`` (any class, an SOPDT included)
+        and ``.reason``; default :func:`controller.classfit.select_class`.
+    """
+
+    def __init__(self, select=None) -> None:
+        if select is None:
+            from .classfit import select_class as select
+        self._select = select
+        self.model = None
+        self.records: list = []
+
+    def identified(self, record) -> PlanDecision:
+        """The step test's record: choose the class (module docstring, 1)."""
+        sel = self._select([record])
+        self.records = [record]
+        chosen = None if isinstance(sel.model, SOPDT) else sel.model
+        changed = chosen is not None or self.model is not None
+        self.model = chosen
+        what = "the closed form on the SOPDT" if chosen is None else classes.describe(chosen)
+        return PlanDecision(chosen, changed, f"step test: plan with {what} ({sel.reason})",
+                            _table(sel))
+
+    def learn(self, record, sopdt: SOPDT) -> PlanDecision:
+        """A finished transient's record (module docstring, 2); ``sopdt`` the SOPDT model
+        in use (what the closed form would plan with)."""
+        held = self.records[-MAX_HELD:]
+        self.records.append(record)
+        sel = self._select([record])
+        if not held:
+            return self._adopt(sel, "nothing held out", sopdt)
+        current = self.model if self.model is not None else sopdt
+        e_now = max(prediction_error(current, held), PREDICTION_FLOOR)
+        e_new = max(prediction_error(sel.model, held), PREDICTION_FLOOR)
+        if e_new <= e_now * (1.0 + HELD_OUT_SLACK):
+            return self._adopt(sel, f"held out: {e_new:.3g} against {e_now:.3g}", sopdt)
+        return PlanDecision(self.model, False, f"kept: the fit ({classes.describe(sel.model)})"
+                            f" predicts the held-out records worse ({e_new:.3g} against "
+                            f"{e_now:.3g})", _table(sel))
+
+    def _adopt(self, sel, why: str, sopdt: SOPDT) -> PlanDecision:
+        chosen = None if isinstance(sel.model, SOPDT) else sel.model
+        changed = chosen != self.model
+        self.model = chosen
+        what = "the closed form on the SOPDT" if chosen is None else classes.describe(chosen)
+        return PlanDecision(chosen, changed, f"plan with {what} ({why}; {sel.reason})",
+                            _table(sel))
+
+
+def _table(sel) -> list:
+    table = getattr(sel, "table", None)
+    return list(table() if callable(table) else table or [])
