@@ -39,6 +39,11 @@ taken when accepted, else the step estimate (as :func:`ddc.inprocess.
 identify_by_step_test`); it is adopted when it is a valid model and the change back to
 the pre-test PV can be planned with it.
 
+Planning models beyond the SOPDT (``--plan-classes``) are chosen from the same records
+by :class:`controller.planlearn.PlanLearner` after these checks (see
+:mod:`controller.learning`); a record :func:`file_problem` finds fault with teaches
+it nothing either.
+
 Fits run in one worker thread (:class:`Worker`): the sample loop never waits for one.
 """
 from __future__ import annotations
@@ -55,8 +60,8 @@ from .models import SOPDT
 from .refit import refit
 from .switching import switching_times
 
-__all__ = ["PLAUSIBILITY", "refit_file", "adoption", "refit_adoption", "refit_decision",
-           "identify_file", "Worker"]
+__all__ = ["PLAUSIBILITY", "refit_file", "adoption", "file_problem", "refit_adoption",
+           "refit_decision", "identify_file", "Worker"]
 
 
 def refit_file(path, model0: SOPDT, m0: float, loop: str | None = None,
@@ -88,7 +93,7 @@ def adoption(fit, old: SOPDT, r0: float, r: float, m0: float, K: float, k: float
     return True, f"adopted: {new}", revised
 
 
-def _file_problem(rec: dict, tr, file_error: str | None) -> str | None:
+def file_problem(rec: dict, tr, file_error: str | None) -> str | None:
     """Why the transient file cannot be trusted (None when it can): it failed
     (``file_error``) or holds fewer samples than the transient recorded."""
     if rec["t"].size != len(tr.t) or file_error:
@@ -103,7 +108,7 @@ def refit_adoption(fit, tr, rec: dict, K: float, k: float, file_error: str | Non
     never adopted from a file that failed (``file_error``) or holds fewer samples than
     the transient recorded.  Returns ``(adopt, reason, revised)``."""
     adopt, why, revised = adoption(fit, tr.model, tr.r0, tr.r, tr.m_ref, K, k)
-    bad = _file_problem(rec, tr, file_error)
+    bad = file_problem(rec, tr, file_error)
     if bad:
         adopt, why = False, f"{bad}; " + why
     return adopt, why, revised
@@ -118,7 +123,7 @@ def refit_decision(learner: evidence.Learner, fit, tr, rec: dict, K: float, k: f
     d = learner.decide(fit, (rec["t"], rec["mv"], rec["pv"]), tr.model, r0=tr.r0, r=tr.r,
                        m0=tr.m_ref, K=K, k=k, direction=tr.direction)
     adopt, why = d.adopt, d.reason
-    bad = _file_problem(rec, tr, file_error)
+    bad = file_problem(rec, tr, file_error)
     if bad:
         adopt, why = False, f"{bad}; " + why
     learner.learn(d, adopt)

@@ -390,6 +390,25 @@ def as_sopdt(model) -> SOPDT | None:
     return None
 
 
+def half_rule(model) -> SOPDT | None:
+    """Skogestad's half rule (SIMC, 2003): the SOPDT a lag chain is tuned from.  Lags
+    ``tau_1 >= tau_2 >= ...`` and dead time ``theta``: ``T = tau_1``, minor lag
+    ``tau_2 + tau_3 / 2``, dead time ``theta + tau_3 / 2 + sum(tau_4, ...)`` (what the
+    lags after the second add to a PID's view of the process is delay).  A positive
+    zero shortens the dead time by its own time constant (the rule's treatment of a
+    lead, as far as the dead time lasts).  An SOPDT is itself; other classes: None."""
+    if isinstance(model, SOPDT):
+        return model
+    if not isinstance(model, Lags):
+        return None
+    taus = list(model.taus) + [0.0, 0.0]
+    T, minor = taus[0], taus[1] + taus[2] / 2.0
+    dead = model.dead + taus[2] / 2.0 + sum(taus[3:])
+    if model.zero > 0:
+        dead = max(0.0, dead - model.zero)
+    return SOPDT(model.Kp, T, minor / T, dead / T)
+
+
 # ------------------------------------------------------------------- responses
 
 def response(model, t, m, m0: float | None = None, c0: float = 0.0) -> np.ndarray:

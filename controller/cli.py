@@ -4,7 +4,7 @@
         --identify) [--per-direction] [--runs DIR] [--pv-timeout S] [--failsafe MV]
         [--step-size FRAC] [--step-direction mid|up|down] [--step-return optimal|step]
         [--mv-limits LO:HI] [--tuning robust|tight|TAU_C] [--switch-timing average|sample]
-        [--describe-timeout S] [--listen ..] [--connect ..] [--zmode ..]
+        [--plan-classes] [--describe-timeout S] [--listen ..] [--connect ..] [--zmode ..]
     python -m controller --site FILE [--group NAME | --loops A,B] [zenoh options]
 
 ``--site`` runs the controllers of several loops of a site file
@@ -12,7 +12,13 @@
 
 ``--model`` gives b, d and a as fractions of T (the paper's convention).  ``--model-file``
 is a JSON object ``{"Kp":, "T":, "b":, "d":, "a":}``, or ``{"up": {...}, "down": {...}}``
-for direction-specific models, or a model_update message (its ``model``).  Exit codes:
+for direction-specific models, or ``{"model": <either of those>, "plan_model": {"kind":
+...}}``, or a model_update message (its ``model`` and, version 2, ``plan_model``).  The
+SOPDT model is always required: it tunes the PID and runs the estimator.  A
+``plan_model`` (the JSON form of :mod:`controller.classes`: kind ``lags``,
+``underdamped`` or ``ss``; null: none) is what changes are planned on from the first,
+with as many bang segments as it needs.  ``--plan-classes`` learns the planning model
+from the step test and every transient (:mod:`controller.planlearn`).  Exit codes:
 0 stopped by SIGTERM/SIGINT, 1 a runtime failure (Zenoh refused to open, the plant never
 described itself), 2 unusable arguments.  Errors are one line on stderr (``DDC_DEBUG=1``
 shows a traceback).  See :mod:`controller.service` for what is published where.
@@ -72,14 +78,31 @@ def _model_of(d, where: str) -> SOPDT:
     return m
 
 
-def _model_file(path: str) -> dict:
+def _plan_model_of(d, where: str):
+    """The planning model of a model file's ``plan_model`` (None for null)."""
+    if d is None:
+        return None
+    from . import classes
+    if not isinstance(d, dict) or d.get("kind") not in (set(classes.KINDS) - {"sopdt"}):
+        raise Usage(f"{where}: plan_model must be an object with kind lags, underdamped "
+                    "or ss (the SOPDT is \"model\")")
+    try:
+        return classes.from_dict(d)
+    except ValueError as e:
+        raise Usage(f"{where}: plan_model: {e}") from None
+
+
+def _model_file(path: str) -> tuple[dict, object | None]:
+    """``({"up": SOPDT, "down": SOPDT}, planning model or None)`` of a model file."""
     d = read_json(path, "model file")
+    plan = None
     if isinstance(d, dict) and "model" in d:
+        plan = _plan_model_of(d.get("plan_model"), path)
         d = d["model"]
     if isinstance(d, dict) and {"up", "down"} <= set(d):
-        return {k: _model_of(d[k], f"{path} [{k}]") for k in ("up", "down")}
+        return {k: _model_of(d[k], f"{path} [{k}]") for k in ("up", "down")}, plan
     m = _model_of(d, path)
-    return {"up": m, "down": m}
+    return {"up": m, "down": m}, plan
 
 
 fraction = number(lambda v: 0 < v <= 1, " in (0, 1]")
@@ -132,6 +155,11 @@ def build_parser() -> Parser:
                         "planned MV's time-average over it (default; exact to first "
                         "order in dt) or the old bound until the next sample (the "
                         "paper's; for on/off final control elements)")
+    p.add_argument("--plan-classes", action="store_true",
+                   help="learn a planning model beyond the SOPDT (lag chains, underdamped, "
+                        "state space) from the step test and every transient, and plan "
+                        "changes on it with as many bang segments as it needs (the SOPDT "
+                        "still tunes the PID)")
     p.add_argument("--describe-timeout", type=positive, default=30.0, metavar="S",
                    help="wall s to wait for the plant's description at start (default 30)")
     session.add_arguments(p, role="connect")
@@ -139,18 +167,19 @@ def build_parser() -> Parser:
     return p
 
 
-def _models(args) -> dict | None:
+def _models(args) -> tuple[dict | None, object | None]:
+    """``(the initial SOPDT models or None, the initial planning model or None)``."""
     if args.model is not None:
-        return {"up": args.model, "down": args.model}
+        return {"up": args.model, "down": args.model}, None
     if args.model_file:
         return _model_file(args.model_file)
-    return None
+    return None, None
 
 
 def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     site, chosen = _chosen(args)
-    specs = [(ns, _models(ns)) for ns in chosen]          # usage errors before Zenoh
+    specs = [(ns, *_models(ns)) for ns in chosen]         # usage errors before Zenoh
     try:
         zsettings = site_settings(args, site) if site else session.settings_from_args(args)
     except ValueError as e:
@@ -199,7 +228,7 @@ def _chosen(args):
     return site, chosen
 
 
-def _start_one(zs, args, models, zsettings, stop, services: list) -> int | None:
+def _start_one(zs, args, models, plan, zsettings, stop, services: list) -> int | None:
     """Wait for the plant of the one loop and start its controller into ``services``;
     an exit code when there is none to run (1: no description, 0: stopped)."""
     from runtime.startup import describe_once
@@ -212,7 +241,7 @@ def _start_one(zs, args, models, zsettings, stop, services: list) -> int | None:
     if isinstance(plant, int):
         return plant
     try:
-        cfg = _config(args, models, plant, zsettings)
+        cfg = _config(args, models, plan, plant, zsettings)
     except ValueError as e:
         raise Usage(str(e)) from None
     services.append(ControllerService(zs, cfg, plant))
@@ -226,18 +255,18 @@ def _start_site(zs, specs, zsettings, timeout: float, stop, services: list) -> l
 
     from .service import ControllerService
 
-    by_loop = {ns.loop: (ns, models) for ns, models in specs}
+    by_loop = {ns.loop: (ns, models, plan) for ns, models, plan in specs}
     lock = threading.Lock()
 
     def start(loop, plant):
-        ns, models = by_loop[loop]
-        svc = ControllerService(zs, _config(ns, models, plant, zsettings), plant)
+        ns, models, plan = by_loop[loop]
+        svc = ControllerService(zs, _config(ns, models, plan, plant, zsettings), plant)
         with lock:
             services.append(svc)
     return start_when_described(zs, list(by_loop), timeout, stop, start, log)
 
 
-def _config(args, models, plant: dict, zsettings):
+def _config(args, models, plan, plant: dict, zsettings):
     """The ServiceConfig of one loop for its plant's description ``plant`` (ValueError
     if the options do not fit the plant)."""
     from runtime.startup import operating_limits
@@ -254,10 +283,15 @@ def _config(args, models, plant: dict, zsettings):
                         step_size=args.step_size, step_direction=args.step_direction,
                         step_return=args.step_return,
                         rel_rms_limit=args.rel_rms_limit, mv_limits=args.mv_limits,
-                        tau_c=args.tuning, switch_timing=args.switch_timing)
+                        tau_c=args.tuning, switch_timing=args.switch_timing,
+                        plan_classes=args.plan_classes, plan_model=plan)
     what = ("identifying the model by a step test" if args.identify else
             f"model {models['up']}" if models["up"] == models["down"] else
             f"models up {models['up']} / down {models['down']}")
+    if plan is not None:
+        what += f", planning on {plan}"
+    if args.plan_classes:
+        what += ", learning the planning model (--plan-classes)"
     log(args.loop, f"plant {plant['name']} (MV [{lo:g}, {hi:g}], dt {plant['dt']:g} s, "
                    f"{plant['mode']}); {what}; tuning {args.tuning}; switch timing "
                    f"{args.switch_timing}; runs "

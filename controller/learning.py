@@ -7,10 +7,35 @@ What the fit changes is changed through ``deliver``: the service runs it under i
 with the mode logic in force then, and publishes the events it returns.  What is
 checked before a model is adopted is written down in :mod:`controller.adapt`; the step
 test's own decisions are :class:`controller.identification.Identification`'s.
+
+Planning models (``plan_classes``, issue 14)
+--------------------------------------------
+A :class:`controller.planlearn.PlanLearner` decides whether changes are planned on a
+model class beyond the SOPDT (numerically, N bang segments) and on which; the SOPDT
+refit and its adoption are unchanged and still tune the PID.  Its fits run in the
+worker too, outside the lock:
+
+* the first step test's record (as read back from its file, with the step's rest MV)
+  is classified in the same job as the identification, before the decision is
+  delivered, so that the class chosen is in force for the way back to the pre-test PV
+  (planned on it when the mode logic sees the process at rest; from a still-moving
+  process it plans with the closed form); the ``model_update`` of the identification
+  carries it (version 2).  An identification then not adopted leaves no planning
+  model, and the next step test's classification starts the learner over;
+* every transient's record is classified after its refit was delivered, against the
+  SOPDT then in use for its direction (what the closed form would plan with), and the
+  decision delivered in turn; a ``model_update`` (version 2) says so at the first
+  decision and whenever the planning model changes, into the record's file, which is
+  closed only then.  A record whose file failed or is incomplete teaches nothing.
+
+The step back of ``step_return = "step"`` does not take part (its record is the first
+step's in reverse).  While a planning model is in force every ``model_update`` carries
+it, so that the newest one always says how the loop plans.  A planning model from the
+model file (``plan_model``) is in force from the start and is where the learner starts.
 """
 from __future__ import annotations
 
-from . import adapt, evidence, wire
+from . import adapt, classes, evidence, wire
 from .identification import Phase
 
 __all__ = ["Learning"]
@@ -42,11 +67,17 @@ class Learning:
     worker : optional
         Runs the fits: ``submit(job)``, ``close()`` (default a new
         :class:`controller.adapt.Worker` thread; tests pass one run by hand).
+    plan_classes : bool
+        Learn a planning model beyond the SOPDT (module docstring).
+    plan_model : optional
+        The planning model in force from the start (:mod:`controller.classes`; None: the
+        closed form), the learner's starting point with ``plan_classes``.
     """
 
     def __init__(self, loop: str, *, ident, outbox, pacer, say, deliver, mv_min: float,
                  mv_max: float, per_direction: bool = False,
-                 rel_rms_limit: float | None = None, worker=None) -> None:
+                 rel_rms_limit: float | None = None, worker=None,
+                 plan_classes: bool = False, plan_model=None) -> None:
         self.loop, self.ident, self.outbox, self.pacer = loop, ident, outbox, pacer
         self._say, self._deliver = say, deliver
         self.mv_min, self.mv_max = mv_min, mv_max
@@ -59,6 +90,15 @@ class Learning:
         #: starts nothing new.
         self.closing = False
         self.last_fit: dict | None = None    #: the status's ``last_fit``
+        #: The planning model in force (None: the closed form on the SOPDT).
+        self.plan_model = plan_model
+        #: The planning-model learner (None without ``plan_classes``); only the worker
+        #: thread touches it.
+        self.plans = None
+        if plan_classes:
+            from .planlearn import PlanLearner
+            self.plans = PlanLearner(model=plan_model)
+        self._plan_told = False              # a decision published since the start
         self.counters = dict.fromkeys(
             ("refits", "refits_accepted", "models_adopted", "identifications"), 0)
 
@@ -75,23 +115,47 @@ class Learning:
             tr = ev["transient"]
             self._run(lambda: adapt.refit_file(lg.path, tr.model, tr.m_ref, self.loop,
                                                self.rel_rms_limit),
-                      lambda ctl, res: self._refitted(ctl, tr, seq, lg, res))
+                      lambda ctl, res, then: self._refitted(ctl, tr, seq, lg, res, then))
             return []
         ticket, c_back = self.ident.fitting(ev)
-        self._run(lambda: adapt.identify_file(lg.path, c_back, self.mv_max, self.mv_min,
-                                              self.loop, self.rel_rms_limit),
-                  lambda ctl, res: self._identified(ctl, ev, seq, lg, ticket, res))
+        first = ticket.phase is Phase.FITTING
+
+        def fit():
+            res = adapt.identify_file(lg.path, c_back, self.mv_max, self.mv_min, self.loop,
+                                      self.rel_rms_limit)
+            plan = None
+            if self.plans is not None and first and res[0] is not None:
+                rec = res[3]
+                plan = self._plan_fit(self.plans.identified,
+                                      (rec["t"], rec["mv"], rec["pv"], float(ev["m0"])))
+            return (*res, plan)
+        self._run(fit, lambda ctl, res, then: self._identified(ctl, ev, seq, lg, ticket,
+                                                               res))
         return []
 
     def _run(self, fit, apply) -> None:
-        """``fit()`` in the worker, then ``apply(ctl, its result)`` delivered."""
+        """``fit()`` in the worker, then ``apply(ctl, its result, then)`` delivered;
+        then, in the worker again, each ``step()`` that ``apply`` put in ``then`` (the
+        fits that need what ``apply`` decided)."""
         def job():
             result = fit()
-            self._deliver(lambda ctl: apply(ctl, result))
+            then: list = []
+            self._deliver(lambda ctl: apply(ctl, result, then))
+            for step in then:
+                step()
         self.worker.submit(job)
 
-    def _refitted(self, ctl, tr, event_seq: int, lg, result) -> list[dict]:
-        """Transient ``tr`` refitted from its file, starting from the model it used."""
+    def _plan_fit(self, decide, *args):
+        """``decide(*args)`` (a :class:`PlanLearner` step, worker thread): its decision,
+        or the text of what went wrong (a bug in a fit must not lose the SOPDT's)."""
+        try:
+            return decide(*args)
+        except Exception as e:
+            return f"plan-model fit failed: {type(e).__name__}: {e}"
+
+    def _refitted(self, ctl, tr, event_seq: int, lg, result, then: list) -> list[dict]:
+        """Transient ``tr`` refitted from its file, starting from the model it used;
+        with a plan learner, its record's classification queued on ``then``."""
         fit, rec = result
         self.counters["refits"] += 1
         self.counters["refits_accepted"] += fit.accepted
@@ -101,14 +165,63 @@ class Learning:
         if adopt:
             ctl.set_model(decision.model, direction)
             ctl.retune_pid()
+        learn = (self.plans is not None and not self.closing
+                 and adapt.file_problem(rec, tr, lg.error) is None)
         self._publish_fit(ctl.t, fit.to_dict(), lg, "refit", adopt, why, event_seq,
-                          decision.model, direction or "both", direction=tr.direction,
-                          r0=tr.r0, r=tr.r, m0=tr.m_ref, model0=tr.model, revised=revised)
+                          decision.model, direction or "both", close=not learn,
+                          direction=tr.direction, r0=tr.r0, r=tr.r, m0=tr.m_ref,
+                          model0=tr.model, revised=revised)
+        if learn:
+            record = (rec["t"], rec["mv"], rec["pv"], float(tr.m_ref))
+            sopdt = ctl.model_for(tr.r0, tr.r)        # what the closed form plans with
+            fit_seq = self.last_fit["seq"]
+
+            def step():
+                plan = self._plan_fit(self.plans.learn, record, sopdt)
+                self._deliver(lambda ctl: self._plan_learned(ctl, plan, fit_seq, lg))
+            then.append(step)
         return []
 
+    def _plan_learned(self, ctl, plan, fit_seq: int, lg) -> list[dict]:
+        """The plan learner's decision ``plan`` on a transient's record (or the text of
+        its failure): in force from the next change, published when it is the first or
+        a change; then the record's file is closed."""
+        try:
+            if isinstance(plan, str):
+                self._say(f"{plan}; planning model unchanged")
+            elif not self._apply_plan(ctl, plan):
+                pass
+            elif plan.changed or not self._plan_told:
+                self._publish_plan(ctl, plan, "refit", fit_seq, lg)
+            else:
+                self._say(f"planning model unchanged: {plan.reason}")
+        finally:
+            lg.close()
+        return []
+
+    def _apply_plan(self, ctl, plan) -> bool:
+        """Plan changes on ``plan.model`` from the next one; False (said) when the mode
+        logic refuses it."""
+        try:
+            ctl.set_plan_model(plan.model)
+        except ValueError as e:
+            self._say(f"planning model refused: {e}")
+            return False
+        self.plan_model = plan.model
+        return True
+
+    def _publish_plan(self, ctl, plan, source: str, fit_seq: int | None, lg) -> None:
+        """A ``model_update`` (version 2) per distinct SOPDT in use, with the planning
+        model of ``plan``."""
+        up, down = ctl.models["up"], ctl.models["down"]
+        for d, m in ([("both", up)] if up == down else [("up", up), ("down", down)]):
+            self.publish_model(m, d, source, plan.reason, ctl.t, fit_seq, lg,
+                               plan_model=plan.model, adopted=False)
+
     def _identified(self, ctl, ev: dict, event_seq: int, lg, ticket, result) -> list[dict]:
-        """A step test identified from its file; then back to the pre-test PV."""
-        model, fit, why, rec = result
+        """A step test identified from its file (and, with a plan learner, classified);
+        then back to the pre-test PV."""
+        model, fit, why, rec, plan = result
         self.counters["identifications"] += 1
         if not self.ident.current(ticket):       # started over meanwhile
             lg.close()
@@ -122,10 +235,15 @@ class Learning:
                               applies_to, **where)
             return self.ident.regulate(ctl, "identified")
         adopt, why = self.ident.identified(ctl, ev, model, why)
+        told = wire.NO_PLAN
         if adopt:
             self._hold_out_step_test(fit, rec, ev["m0"], None)
+            if isinstance(plan, str):
+                self._say(f"{plan}; planning on the closed form")
+            elif plan is not None and self._apply_plan(ctl, plan):
+                told, why = plan.model, f"{why}; {plan.reason}"
         self._publish_fit(ctl.t, fit, lg, "identify", adopt, why, event_seq, model, "both",
-                          **where)
+                          plan_model=told, **where)
         if not adopt or self.closing:
             return []
         return self.ident.go_back(ctl, ev)
@@ -144,30 +262,48 @@ class Learning:
         self.learner.hold_out(held, direction)
 
     def _publish_fit(self, t, fit: dict, lg, source: str, adopt: bool, why: str,
-                     event_seq: int, model, applies_to: str, **kw) -> None:
-        """Publish the fit (and the adopted model), write them to the record's file,
-        close it."""
+                     event_seq: int, model, applies_to: str, close: bool = True,
+                     plan_model=wire.NO_PLAN, **kw) -> None:
+        """Publish the fit (and the adopted model, with ``plan_model`` as
+        :meth:`publish_model`), write them to the record's file, close it (unless
+        ``close`` is False: more is to come)."""
         msg = self.outbox.send("fit_result", wire.fit_message(
             fit, t=t, source=source, adopted=adopt, adoption=why, file=lg.path,
             event_seq=event_seq, **kw), [lg])
         self.last_fit = {"seq": msg["seq"], "source": source, "verdict": msg["verdict"],
                          "adopted": bool(adopt), "adoption": msg["adoption"]}
         if adopt:
-            self.publish_model(model, applies_to, source, why, t, msg["seq"], lg)
-        lg.close()
+            self.publish_model(model, applies_to, source, why, t, msg["seq"], lg,
+                               plan_model=plan_model)
+        if close:
+            lg.close()
         self._say(f"{source} {msg['verdict']}, {'ADOPTED' if adopt else 'not adopted'}: "
                   f"{why}")
         self.pacer.soon()
 
     def publish_model(self, model, direction: str, source: str, reason: str, t,
-                      fit_seq: int | None = None, lg=None) -> None:
+                      fit_seq: int | None = None, lg=None, plan_model=wire.NO_PLAN,
+                      adopted: bool = True) -> None:
         """Publish a ``model_update`` (``direction``: up, down or both; ``source``:
-        config, refit or identify), also into transient file ``lg``."""
-        self.counters["models_adopted"] += source != "config"
+        config, refit or identify), also into transient file ``lg``.
+
+        ``plan_model``: the planning model the message announces (None: the closed
+        form; version 2 either way); by default the one in force, when there is one
+        (version 2), else none (version 1, as before the classes).  ``adopted``: the
+        SOPDT ``model`` is newly adopted (counted in ``models_adopted`` unless from
+        the configuration); False for a planning model's own announcement."""
+        self.counters["models_adopted"] += adopted and source != "config"
+        if plan_model is wire.NO_PLAN and self.plan_model is not None:
+            plan_model = self.plan_model
+        if plan_model is not wire.NO_PLAN:
+            self._plan_told = True
         self.outbox.send("model_update", wire.model_message(
             model, t=t, direction=direction, source=source, reason=reason,
-            fit_seq=fit_seq, file=None if lg is None else lg.path), [lg])
-        self._say(f"model ({direction}, {source}): {model}")
+            fit_seq=fit_seq, file=None if lg is None else lg.path, plan_model=plan_model),
+            [lg])
+        plan = ("" if plan_model is wire.NO_PLAN else "; planning on the closed form"
+                if plan_model is None else f"; planning on {classes.describe(plan_model)}")
+        self._say(f"model ({direction}, {source}): {model}{plan}")
 
     def close(self) -> None:
         """Finish the queued fits, then stop the worker."""

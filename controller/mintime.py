@@ -1,4 +1,4 @@
-"""Numerical minimum-time plans for linear models with a bounded MV (issue 14, step 1).
+"""Numerical minimum-time plans for linear models with a bounded MV (issue 14).
 
 The model is a continuous single-input single-output state space with an input dead time
 (:class:`LinearModel`)::
@@ -16,26 +16,63 @@ delayed state ``x0`` (the state the PV shows now) and the MV history of the last
 time.  Bringing ``z`` to rest at the steady state for ``r`` at ``t_f`` puts the PV at rest
 at ``r`` at ``t_f + theta``.
 
-Method
-------
-1. Exact zero-order-hold discretisation at the period ``dt``:
-   ``[[Phi, Gamma], [0, 1]] = expm([[A, B], [0, 0]] dt)``.
+Method (objective ``rest``)
+---------------------------
+1. Exact zero-order-hold discretisation at a period ``h``:
+   ``[[Phi, Gamma], [0, 1]] = expm([[A, B], [0, 0]] h)`` (:func:`_expm`, in numpy).
 2. For a horizon of ``N`` steps, "``z_N`` is the rest state for ``mf`` with
-   ``k <= u_j <= K``" (objective ``rest``) is a linear feasibility problem, solved by
-   :func:`scipy.optimize.linprog` (HiGHS).  Feasibility is monotone in ``N`` (a plan for
-   ``N`` steps followed by one step at ``mf`` is a plan for ``N + 1``), so the smallest
-   feasible ``N`` is found by doubling, then bisection.  Objective ``band``: the output
-   inside ``r +- band |r - y0|`` at every step from ``N`` on, and at rest at ``r`` (``mf``
-   held) by ``N + N_rest`` (``N_rest`` the rest objective's horizon, so the search is
-   bracketed by the plan to rest); bisection on ``N``, then one more LP at that ``N``
-   keeps the MV after entry as near ``mf`` as it can (least sum of ``|u - mf|``).
-3. The LP's solution is bang-bang up to a few samples at the switches (a vertex has at
-   most ``n`` samples off the bounds).  Its runs give the switch count and order; for the
-   rest objective the segment lengths are then solved continuously
-   (:func:`scipy.optimize.least_squares`, bounds ``>= 0``) on the exact terminal
-   condition, so the times are not tied to the grid.  For real poles this is Feldbaum's
-   plan with ``n - 1`` switches between the bounds and one to ``mf``.  The band objective
-   keeps the grid plan (its continuous polish is left for issue 14).
+   ``k <= u_j <= K``" is a linear feasibility problem (:func:`scipy.optimize.linprog`,
+   HiGHS).  Feasibility is monotone in ``N`` (a plan for ``N`` steps followed by one step
+   at ``mf`` is a plan for ``N + 1``), so the smallest feasible ``N`` is bracketed by
+   galloping from a guess and found by bisection.  This runs first on a *coarse* grid,
+   ``h`` about the model's time scale over :data:`COARSE_STEPS` (a few dozen small LPs),
+   unless the caller's ``dt`` is that coarse already.
+3. The LP "minimise the largest scaled distance of ``z_(N-1)`` from rest" one step short
+   has a dual ``lambda`` that is the costate of Pontryagin's principle on the grid; the
+   switching function ``lambda^T exp(A (T - t)) B``, evaluated between the samples, gives
+   the switch count and order.  The segment lengths are then solved continuously on the
+   exact terminal condition (Gauss-Newton from the grid's lengths, converging in a few
+   steps; :func:`scipy.optimize.least_squares` with bounds ``>= 0`` where a segment must
+   vanish), so the times are not tied to any grid.  For real poles this is Feldbaum's
+   plan with ``n - 1`` switches between the bounds and one to ``mf``.
+4. The minimum horizon on the caller's grid ``dt`` (``steps``) is then certified without
+   an LP over the whole horizon: every continuous plan is at least as fast as a grid plan,
+   so ``N >= T / dt`` for the polished time ``T``; the grid samples away from the
+   polished switches are fixed at their bounds and a small LP over the few samples next
+   to the switches shows ``N`` feasible, while at ``N - 1`` its dual ``lambda`` proves
+   infeasibility over *all* samples (weak duality: no MV sequence gets nearer to rest
+   than ``min_u lambda . (M u - d)``).  Samples whose bound disagrees with ``lambda`` are
+   freed and the LP solved again.  Where the certificate or the polish fails, the plan
+   falls back to the LP search on the caller's grid itself.
+
+Objective ``band``
+------------------
+Minimum time into ``r +- band |r - y0|`` and staying there with the final MV held: the plan
+is bang-bang segments, then ``mf`` held for good, whose lengths minimise the band entry
+``t_e`` subject to the output being inside the band at every point of a fine grid from
+``t_e`` on (:func:`scipy.optimize.minimize`, SLSQP, exact Jacobians from the impulse
+response; the rest plan's segments as the start).  The output then converges to ``r``
+inside the band; it is at rest only asymptotically, so ``t_rest`` is the last switch plus
+the dead time (the final MV reaches the output).  When the band polish does not beat the
+rest plan's own band exit, the rest plan is returned: the band objective is never slower
+into the band than the plan to rest.
+
+MV rate limit
+-------------
+With ``rate`` (MV units per s), ``|u_j - u_(j-1)| <= rate dt`` on the grid, from the MV
+now (``u_hist``'s last value) to ``mf`` after the last sample.  The plan is then not
+bang-bang: it is the grid sequence itself (one switch per changed sample, ``polished``
+False), from the LP search on the caller's grid with the rate rows added, galloping up
+from the unlimited minimum (a lower bound).  The band objective then plans to rest (a
+band LP over every sample after entry costs seconds at a few hundred steps, and its band
+holds only at the samples); ``reason`` says so.
+
+Responses
+---------
+``t_band`` and the band polish use the exact response in closed form per piece of the
+input, ``xs + exp(A tau) (x_i - xs)``, sampled uniformly by one row sequence
+``C exp(A h)^j`` (built by doubling) per grid; local extrema near the band's edge are
+refined between the samples, the last exit by root finding.
 
 All times are in s from now (the moment the plan starts).  Pure: numpy and scipy only.
 """
@@ -45,8 +82,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import expm
-from scipy.optimize import least_squares, linprog
+from scipy.optimize import brentq, least_squares, linprog, minimize, minimize_scalar
+from scipy.sparse import diags, vstack
 
 from .models import SOPDT
 
@@ -55,6 +92,48 @@ __all__ = ["LinearModel", "MinTimeResult", "minimum_time", "undelayed_state", "o
 OBJECTIVES = ("rest", "band")
 #: Relative terminal residual below which the continuous polish is accepted.
 _POLISH_TOL = 1e-9
+#: The coarse grid: the model's time scale (sum of 1/|Re lambda|) over this many steps.
+COARSE_STEPS = 48
+#: Largest scaled distance from rest (in state rest units per MV span) taken as reached:
+#: HiGHS's own primal feasibility tolerance.
+_FEAS_TOL = 1e-7
+#: Band polish: constraint points on the output from the band entry on.
+_BAND_POINTS = 600
+
+
+#: Higham's degree-13 Pade coefficients and the 1-norm up to which it needs no scaling.
+_PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0,
+           1187353796428800.0, 129060195264000.0, 10559470521600.0, 670442572800.0,
+           33522128640.0, 1323241920.0, 40840800.0, 960960.0, 16380.0, 182.0, 1.0)
+_THETA13 = 5.371920351148152
+
+
+def _expm(M: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring with the degree-13 Pade approximant
+    (Higham 2005, the algorithm of :func:`scipy.linalg.expm` without its lower degrees).
+
+    In numpy's own products: scipy's expm calls its bundled BLAS, whose thread pool stalls
+    on a loaded machine even for 11 x 11 matrices (measured with both cores busy: 20 us
+    median at best, phases of 8 ms median per call; this one 32-60 us mean throughout),
+    and a plan takes hundreds of them.  Agrees with scipy's to 1e-12 relative or better on
+    matrices of norm up to a few (the planner's), a few 1e-11 at norm 300."""
+    M = np.asarray(M, dtype=float)
+    norm = float(np.max(np.sum(np.abs(M), axis=0))) if M.size else 0.0
+    s = max(0, int(math.ceil(math.log2(norm / _THETA13)))) if norm > _THETA13 else 0
+    A = M / 2.0 ** s
+    b = _PADE13
+    I = np.eye(A.shape[0])
+    A2 = A @ A
+    A4 = A2 @ A2
+    A6 = A4 @ A2
+    U = A @ (A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2) + b[7] * A6 + b[5] * A4
+             + b[3] * A2 + b[1] * I)
+    V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 \
+        + b[0] * I
+    E = np.linalg.solve(V - U, V + U)
+    for _ in range(s):
+        E = E @ E
+    return E
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,7 +227,7 @@ class LinearModel:
         n = self.order
         M = np.zeros((n + 1, n + 1))
         M[:n, :n], M[:n, n] = self.A * h, self.B * h
-        E = expm(M)
+        E = _expm(M)
         return E[:n, :n], E[:n, n]
 
 
@@ -160,11 +239,12 @@ class MinTimeResult:
     plan within ``max_steps``) or ``"invalid"`` (bad arguments); ``reason`` says why.
     ``switches`` is a list of ``(t, mv)``: the MV ``mv`` (MV units) applied from ``t`` s
     after now, the last entry being ``mf`` held for good.  ``t_rest`` (s from now) is when
-    the output is at rest at ``r``: last switch plus the dead time (for the band objective,
-    the rest its plan ends in, later than its band entry).  ``t_band`` (s from now) is the
-    last exit of the output from ``r +- band |r - y0|``, from the exact response of the
-    returned sequence.  ``steps`` is the minimum LP horizon, ``polished`` whether the
-    times were solved continuously.
+    the output is at rest at ``r``: last switch plus the dead time (for a polished band
+    plan the output is then inside the band and converging to ``r``, at rest only
+    asymptotically).  ``t_band`` (s from now) is the last exit of the output from
+    ``r +- band |r - y0|``, from the exact response of the returned sequence.  ``steps``
+    is the minimum LP horizon to rest on the grid ``dt``, ``polished`` whether the times
+    were solved continuously (False: the grid sequence itself).
     """
 
     status: str
@@ -235,6 +315,97 @@ def undelayed_state(model: LinearModel, x0, u_hist) -> np.ndarray:
     return _advance(model, np.asarray(x0, dtype=float), pieces, -model.dead, 0.0)
 
 
+# ------------------------------------------------------------------- exact responses
+
+def _powers(P: np.ndarray, v: np.ndarray, count: int, rows: bool = False) -> np.ndarray:
+    """``[P^j v]`` (or the rows ``[v P^j]``) for ``j < count``, shape ``(count, n)``, by
+    doubling: the block for ``m <= j < 2m`` is the one for ``j < m`` times ``P^m``, so
+    the cost is ``log2(count)`` products instead of ``count`` Python-level ones."""
+    out = np.empty((max(count, 1), v.size))
+    out[0] = v
+    m, Pm = 1, P
+    while m < count:
+        k = min(m, count - m)
+        out[m:m + k] = out[:k] @ (Pm if rows else Pm.T)
+        m *= 2
+        if m < count:
+            Pm = Pm @ Pm
+    return out[:count]
+
+
+class _Path:
+    """The exact response to a piecewise-constant input ``pieces`` (``(s, u)`` on input
+    time, the first at ``-dead`` where the delayed state is ``x0``).
+
+    Within piece ``i`` the state is ``xs_i + exp(A (s - S_i)) (X_i - xs_i)`` (``xs_i`` the
+    rest state of ``u_i``, ``X_i`` the state at its start), so the output at uniformly
+    spaced times is one row sequence ``C exp(A h)^j`` (:func:`_powers`) times one vector per
+    piece: no Python loop over the times."""
+
+    def __init__(self, model: LinearModel, x0, pieces):
+        self.model = model
+        self.S = np.array([p[0] for p in pieces], dtype=float)
+        self.U = np.array([p[1] for p in pieces], dtype=float)
+        self.rest = model.rest_per_mv
+        self._exp: dict = {}
+        cache: dict = {}
+        x = np.asarray(x0, dtype=float)
+        X = [x]
+        for i in range(len(pieces) - 1):
+            h = self.S[i + 1] - self.S[i]
+            if h > 0:
+                key = round(h, 12)
+                if key not in cache:
+                    cache[key] = model.hold(h)
+                Phi, Gam = cache[key]
+                x = Phi @ x + Gam * self.U[i]
+            X.append(x)
+        self.X = np.array(X)
+
+    def expA(self, tau: float) -> np.ndarray:
+        key = round(tau, 13)
+        if key not in self._exp:
+            self._exp[key] = _expm(self.model.A * tau)
+        return self._exp[key]
+
+    def piece(self, s) -> np.ndarray:
+        """Index of the piece holding input time ``s`` (right-continuous at the starts)."""
+        return np.clip(np.searchsorted(self.S, s, side="right") - 1, 0, None)
+
+    def state(self, s: float) -> tuple[np.ndarray, float]:
+        """Delayed state and input at input time ``s``."""
+        i = int(self.piece(s))
+        xs = self.rest * self.U[i]
+        return xs + self.expA(s - self.S[i]) @ (self.X[i] - xs), self.U[i]
+
+    def y(self, t: float) -> float:
+        """Output at ``t`` (s from now, >= 0)."""
+        x, u = self.state(t - self.model.dead)
+        m = self.model
+        return float(m.C @ x + m.D * u + m.offset)
+
+    def uniform(self, t0: float, h: float, count: int, deriv: bool = False, R=None):
+        """Output at ``t0 + j h`` (``j < count``); with ``deriv`` ``(y, its time
+        derivative C A (x - xs), the input times, the rows R)``.  ``R`` (the rows
+        ``C exp(A h)^j``) may be passed in when several paths share the grid."""
+        m = self.model
+        s = (t0 - m.dead) + h * np.arange(count)
+        idx = self.piece(s)
+        if R is None:
+            R = _powers(_expm(m.A * h), m.C, count, rows=True)
+        y = np.empty(count)
+        dy = np.empty(count) if deriv else None
+        cuts = np.flatnonzero(np.diff(idx)) + 1
+        for a, b in zip(np.r_[0, cuts], np.r_[cuts, count]):
+            i = idx[a]
+            xs = self.rest * self.U[i]
+            w = self.expA(s[a] - self.S[i]) @ (self.X[i] - xs)
+            y[a:b] = R[:b - a] @ w + (m.gain * self.U[i] + m.offset)
+            if deriv:
+                dy[a:b] = R[:b - a] @ (m.A @ w)
+        return (y, dy, s, R) if deriv else y
+
+
 def output_at(model: LinearModel, x0, u_hist, switches, t) -> np.ndarray:
     """Exact PV at times ``t`` (s from now, >= 0) from the delayed state ``x0``, the MV
     history ``u_hist`` and the plan ``switches`` (``(t, mv)`` pairs, the first at 0).
@@ -243,147 +414,192 @@ def output_at(model: LinearModel, x0, u_hist, switches, t) -> np.ndarray:
     pieces = _history(model, u_hist)
     if isinstance(pieces, str):
         raise ValueError(pieces)
-    pieces = pieces + [(float(s), float(u)) for s, u in switches]
-    starts = np.array([p[0] for p in pieces])
-    t = np.asarray(t, dtype=float)
-    order = np.argsort(t)
-    y = np.empty(t.size)
-    x, s_prev, cache = np.asarray(x0, dtype=float), -model.dead, {}
-    for i in order:
-        s = t[i] - model.dead
-        x = _advance(model, x, pieces, s_prev, s, cache)
-        s_prev = s
-        u = pieces[int(np.searchsorted(starts, s, side="right")) - 1][1]
-        y[i] = model.C @ x + model.D * u + model.offset
-    return y
+    path = _Path(model, x0, pieces + [(float(s), float(u)) for s, u in switches])
+    t = np.asarray(t, dtype=float).ravel()
+    if t.size > 16:
+        step = np.diff(t)
+        if step[0] > 0 and np.allclose(step, step[0], rtol=1e-9, atol=0.0):
+            return path.uniform(float(t[0]), float(step[0]), t.size)
+    return np.array([path.y(float(v)) for v in t])
 
 
-# ------------------------------------------------------------------- the LP on the grid
+# ------------------------------------------------------------------- the LP on a grid
 
 class _Grid:
-    """The discretised problem: ``z_N = Phi^N z0 + sum_j Phi^(N-1-j) Gamma u_j``."""
+    """The discretised problem on period ``dt``: ``z_N = Phi^N z0 + sum_j Phi^(N-1-j)
+    Gamma u_j``, each terminal row in units of its state's rest value per MV span."""
 
-    def __init__(self, model: LinearModel, z0, mf, K, k, dt, tol):
+    def __init__(self, model: LinearModel, z0, mf, K, k, dt):
         self.model, self.z0, self.K, self.k, self.dt = model, z0, K, k, dt
         self.mf, self.x_ss = mf, model.rest_per_mv * mf
         self.Phi, self.Gam = model.hold(dt)
-        self.cols = [self.Gam]           # Phi^i Gamma, grown on demand
-        self.free = [z0]                 # Phi^N z0
-        # Each terminal condition in units of its state's rest value per MV span; a
-        # state that rests at zero whatever the MV (an underdamped model's rate state)
+        self._cols = self.Gam[None, :]   # Phi^i Gamma, grown by doubling on demand
+        self._free = z0[None, :]         # Phi^i z0
+        # A state that rests at zero whatever the MV (an underdamped model's rate state)
         # in the largest state's units, which is its size in a transient.
         rest = np.abs(model.rest_per_mv)
         self.scale = np.where(rest > 1e-9 * rest.max(), rest, rest.max()) * (K - k)
-        # The LP's band is a hair narrower: its solution touches the band edge at the
-        # samples, and the solver's feasibility tolerance would put it just outside.
-        self.tol = None if tol is None else tol * (1.0 - 1e-4)
-        self.lead = 0                    # band objective: steps allowed after entry
 
-    def terminal(self, N: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(M, e)`` with ``z_N - x_ss = M u + e``."""
-        while len(self.cols) < N:
-            self.cols.append(self.Phi @ self.cols[-1])
-        while len(self.free) <= N:
-            self.free.append(self.Phi @ self.free[-1])
-        M = np.array(self.cols[:N][::-1]).T.reshape(self.model.order, N)
-        return M, self.free[N] - self.x_ss
+    def _grow(self, N: int) -> None:
+        if len(self._free) <= N:
+            L = max(N + 1, 2 * len(self._free))
+            self._cols = _powers(self.Phi, self.Gam, L)
+            self._free = _powers(self.Phi, self.z0, L)
 
-    def solve(self, N: int, tail_cost: bool = False) -> np.ndarray | None:
-        """A feasible MV sequence, or None: ``N`` steps to rest (objective rest), or
-        ``N + lead`` steps to rest with the output in the band from step ``N`` (band;
-        ``tail_cost`` then keeps the MV after entry as near ``mf`` as it can)."""
-        P = N + (self.lead if self.tol is not None else 0)
-        M, e = self.terminal(P)
-        if P == 0:
-            return np.zeros(0) if np.all(np.abs(e) <= 1e-12 * self.scale) else None
-        kw = dict(A_eq=M / self.scale[:, None], b_eq=-e / self.scale,
-                  bounds=[(self.k, self.K)] * P, method="highs")
-        c = np.zeros(P)
-        if self.tol is not None:
-            kw["A_ub"], kw["b_ub"], c = self._band(N, P, tail_cost)
-            kw["A_eq"] = np.hstack((kw["A_eq"], np.zeros((M.shape[0], c.size - P))))
-            kw["bounds"] += [(0, None)] * (c.size - P)
-        res = linprog(c, **kw)
-        return res.x[:P] if res.status == 0 else None
+    def scaled(self, N: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(Ms, ds)``: the MV sequence ``u`` of ``N`` steps brings ``z`` to rest when
+        ``Ms u = ds`` (rows scaled by :attr:`scale`)."""
+        self._grow(N)
+        M = self._cols[:N][::-1].T
+        e = self._free[N] - self.x_ss
+        return M / self.scale[:, None], -e / self.scale
 
-    def _band(self, N: int, P: int, tail_cost: bool):
-        """``|y_j - r| <= tol`` for undelayed steps ``N <= j < P`` (at rest from ``P``), in
-        the MV itself: ``y_j - r = C Phi^j (z0 - x_ss) + sum_i C Phi^(j-1-i) Gamma
-        (u_i - mf) + D (u_j - mf)``; with ``tail_cost`` slacks ``w_i >= |u_i - mf|`` for
-        ``i >= N`` and their sum as the cost."""
-        C, n = self.model.C, P - N
-        self.terminal(P)
-        h = np.array([C @ g for g in self.cols[:P]])
-        j = np.arange(N, P)[:, None]
-        lag = j - 1 - np.arange(P)[None, :]
-        T = np.where(lag >= 0, h[np.clip(lag, 0, None)], 0.0)
-        T[np.arange(n), np.arange(N, P)] += self.model.D
-        # The sum over mf folds into the rest state: Phi^j x_ss + sum Phi^.. Gamma mf = x_ss.
-        f = np.array([C @ self.free[i] for i in range(N, P)]) - C @ self.x_ss
-        f -= self.model.D * self.mf
-        A_ub, b_ub = np.vstack((T, -T)), np.concatenate((self.tol - f, self.tol + f))
-        if not tail_cost:
-            return A_ub, b_ub, np.zeros(P)
-        S = np.zeros((n, P))
-        S[np.arange(n), np.arange(N, P)] = 1.0
-        I = -np.eye(n)
-        A_ub = np.block([[A_ub, np.zeros((2 * n, n))], [S, I], [-S, I]])
-        b_ub = np.concatenate((b_ub, np.full(n, self.mf), np.full(n, -self.mf)))
-        return A_ub, b_ub, np.concatenate((np.zeros(P), np.ones(n)))
+    def solve(self, N: int, rate: float | None = None, u_prev: float | None = None):
+        """A feasible MV sequence of ``N`` steps to rest, or None (with ``rate``:
+        ``|u_j - u_(j-1)| <= rate dt`` from ``u_prev`` to ``mf`` after the last step)."""
+        Ms, ds = self.scaled(N)
+        if N == 0:
+            if not np.all(np.abs(ds) <= 1e-12):
+                return None
+            if rate is not None and abs(self.mf - u_prev) > rate * self.dt * (1 + 1e-12):
+                return None
+            return np.zeros(0)
+        kw = {}
+        if rate is not None:
+            kw = _rate_rows(N, rate * self.dt, u_prev, self.mf)
+        res = linprog(np.zeros(N), A_eq=Ms, b_eq=ds, bounds=(self.k, self.K),
+                      method="highs", **kw)
+        return res.x if res.status == 0 else None
 
 
-def _smallest(grid: _Grid, max_steps: int):
-    """Smallest feasible horizon and its MV sequence (doubling, then bisection)."""
-    u = grid.solve(0)
+def _rate_rows(N: int, step: float, u_prev: float, mf: float) -> dict:
+    """``A_ub``, ``b_ub`` for ``|u_j - u_(j-1)| <= step``, ``u_(-1) = u_prev``, and
+    ``|mf - u_(N-1)| <= step`` (sparse: two entries a row)."""
+    Dm = diags([np.ones(N), -np.ones(N)], [0, -1], shape=(N + 1, N), format="csr")
+    b = np.full(N + 1, step)
+    b_lo = np.full(N + 1, step)
+    b[0] += u_prev                  #  u_0 - u_prev <= step
+    b_lo[0] -= u_prev               # -u_0 + u_prev <= step
+    b[N] -= mf                      # -u_(N-1) <= step - mf  (row N is -u_(N-1))
+    b_lo[N] += mf
+    return {"A_ub": vstack([Dm, -Dm], format="csr"), "b_ub": np.concatenate((b, b_lo))}
+
+
+def _miss(Ms: np.ndarray, ds: np.ndarray, k: float, K: float):
+    """``(s, u, lam)``: the least largest scaled distance ``s = min ||Ms u - ds||_inf`` over
+    ``k <= u <= K``, its ``u``, and the dual ``lam`` (``||lam||_1 = 1``) with
+    ``lam . (Ms u' - ds) <= ||Ms u' - ds||_inf`` for every ``u'``, so that
+    ``min_u' lam . (Ms u' - ds)`` over any set of MV sequences bounds their distance from
+    below.  None for ``lam`` when the LP fails."""
+    n, m = Ms.shape
+    if m == 0:
+        return float(np.max(np.abs(ds))), np.zeros(0), None
+    A_ub = np.block([[Ms, -np.ones((n, 1))], [-Ms, -np.ones((n, 1))]])
+    c = np.zeros(m + 1)
+    c[-1] = 1.0
+    res = linprog(c, A_ub=A_ub, b_ub=np.concatenate((ds, -ds)),
+                  bounds=[(k, K)] * m + [(0, None)], method="highs")
+    if res.status != 0:
+        return math.inf, None, None
+    y = res.ineqlin.marginals                # <= 0: d objective / d b_ub
+    return float(res.x[-1]), res.x[:m], y[n:] - y[:n]
+
+
+def _lower_bound(Ms: np.ndarray, ds: np.ndarray, lam: np.ndarray, k: float, K: float):
+    """``(g, a)``: ``g = min over k <= u <= K of lam . (Ms u - ds)``, a lower bound on the
+    scaled distance from rest of every MV sequence, and ``a = Ms^T lam`` (the grid
+    switching function: ``u = K`` minimises where ``a < 0``)."""
+    a = Ms.T @ lam
+    return float(np.sum(np.minimum(k * a, K * a)) - lam @ ds), a
+
+
+def _smallest(grid: _Grid, max_steps: int, guess: int | None = None, **rate):
+    """``(N, u, N - 1)``: the smallest feasible horizon on ``grid`` and its MV sequence, or
+    ``(None, None, None)``; galloping from ``guess`` (from 1 without one), then bisection.
+    A bracket of more than one step would save an LP or two but cost the polish more (its
+    start is the nearest miss)."""
+    u = grid.solve(0, **rate)
     if u is not None:
-        return 0, u
-    lo, hi = 0, 1
-    while (u := grid.solve(hi)) is None:
-        if hi >= max_steps:
-            return None, None
-        lo, hi = hi, min(2 * hi, max_steps)
+        return 0, u, -1
+    g = 1 if guess is None else min(max(int(guess), 1), max_steps)
+    u = grid.solve(g, **rate)
+    if u is None:
+        lo, hi, d = g, None, max(1, g // 8)
+        while hi is None:
+            if lo >= max_steps:
+                return None, None, None
+            nxt = min(lo + d, max_steps)
+            v = grid.solve(nxt, **rate)
+            if v is None:
+                lo, d = nxt, 2 * d
+            else:
+                hi, u = nxt, v
+    else:
+        hi, lo, d = g, None, max(1, g // 8)
+        while lo is None:
+            nxt = max(hi - d, 0)
+            v = grid.solve(nxt, **rate) if nxt > 0 else None
+            if v is None:
+                lo = nxt
+            else:
+                hi, u, d = nxt, v, 2 * d
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        v = grid.solve(mid)
+        v = grid.solve(mid, **rate)
         if v is None:
             lo = mid
         else:
             hi, u = mid, v
-    return hi, u
+    return hi, u, lo
 
 
 # ------------------------------------------------------------------- the continuous polish
 
-def _pattern(grid: _Grid, N: int) -> list[list[float]]:
-    """Bang-bang runs ``[bound, length s]`` for a plan of about ``N`` steps.
-
-    The signs come from the switching function of the nearest miss one step short: the
-    LP "minimise the largest scaled distance of ``z_(N-1)`` from rest" has reduced costs
-    ``-M^T y`` whose sign is the sign of ``lambda^T Phi^(N-2-j) Gamma`` (Pontryagin's
-    switching function on the grid), so the run order is clean where the feasibility
-    vertex has stray samples.  The lengths are a starting guess for the polish."""
-    M, e = grid.terminal(N - 1)
-    n, m = M.shape
-    Ms = M / grid.scale[:, None]
-    A_ub = np.block([[Ms, -np.ones((n, 1))], [-Ms, -np.ones((n, 1))]])
-    b_ub = np.concatenate((-e / grid.scale, e / grid.scale))
-    c = np.zeros(m + 1)
-    c[-1] = 1.0
-    res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=[(grid.k, grid.K)] * m + [(0, None)],
-                  method="highs")
-    if res.status != 0 or m == 0:
-        return [[grid.K if grid.mf > grid.z0 @ grid.scale / grid.scale.sum() else grid.k,
-                 N * grid.dt]]
-    sigma = -(A_ub[:, :m].T @ res.ineqlin.marginals)
+def _runs(bounds, lengths, eps: float) -> list[list[float]]:
+    """``[bound, length]`` runs: equal neighbours merged, runs of ``eps`` or less dropped."""
     runs: list[list[float]] = []
-    for s in sigma:
-        bound = grid.K if s < 0 else grid.k
-        if runs and runs[-1][0] == bound:
-            runs[-1][1] += grid.dt
+    for b, h in zip(bounds, lengths):
+        if h <= eps:
+            continue
+        if runs and runs[-1][0] == b:
+            runs[-1][1] += h
         else:
-            runs.append([bound, grid.dt])
-    runs[-1][1] += 0.5 * grid.dt          # the miss is one step short of the plan
+            runs.append([b, float(h)])
     return runs
+
+
+def _patterns(grid: _Grid, N: int, lo: int) -> list[list[list[float]]]:
+    """Bang-bang runs ``[bound, length s]`` for a plan of about ``N`` steps (``lo < N``
+    steps being too few): candidates for the polish, best first.
+
+    The LP "minimise the largest scaled distance of ``z_lo`` from rest" (:func:`_miss`)
+    has a dual ``lam`` whose grid switching function ``Ms^T lam`` has the sign of
+    Pontryagin's ``mu^T exp(A (T - t)) B`` (``mu = lam / scale``, ``T = lo dt``), so the
+    run order is clean where the feasibility vertex has stray samples.  The first
+    candidate evaluates that function between the samples (a segment shorter than a
+    sample is kept), the second takes its sign per sample.  The lengths are a starting
+    guess for the polish: the last run is stretched to ``N - 1/2`` steps in all."""
+    toward = grid.K if grid.mf > grid.z0 @ grid.scale / grid.scale.sum() else grid.k
+    if lo < 1:
+        return [[[toward, max(N, 1) * grid.dt]]]
+    Ms, ds = grid.scaled(lo)
+    _, _, lam = _miss(Ms, ds, grid.k, grid.K)
+    if lam is None:
+        return [[[toward, N * grid.dt]]]
+    dt, T = grid.dt, lo * grid.dt
+    out = []
+    # Between the samples: sigma at the midpoints of 16 sub-steps per sample, from the end.
+    count = 16 * lo
+    h = T / count
+    mu = lam / grid.scale
+    rows = _powers(_expm(grid.model.A * h), mu, count, rows=True)
+    sigma = (rows @ (_expm(grid.model.A * (0.5 * h)) @ grid.model.B))[::-1]
+    for signs, step in ((sigma, h), (_lower_bound(Ms, ds, lam, grid.k, grid.K)[1], dt)):
+        runs = _runs([grid.K if s < 0 else grid.k for s in signs], [step] * len(signs), 0.0)
+        runs[-1][1] += (N - lo - 0.5) * dt
+        if runs not in out:
+            out.append(runs)
+    return out
 
 
 def _terminal(model: LinearModel, z0, bounds, h):
@@ -403,60 +619,257 @@ def _terminal(model: LinearModel, z0, bounds, h):
     return z, J
 
 
-def _polish(grid: _Grid, N: int):
-    """Continuous segment lengths for the run pattern of :func:`_pattern`: ``[(bound, length)]`` or
-    None when the terminal condition cannot be met with that pattern."""
-    runs = _pattern(grid, N)
+def _polish(grid: _Grid, runs, limit: float):
+    """Continuous segment lengths for the run pattern ``runs``: ``[(bound, length)]``, or
+    None when the terminal condition cannot be met with that pattern or the plan is longer
+    than ``limit`` s (then it is not the minimum: a grid plan is faster)."""
     bounds = [b for b, _ in runs]
     h0 = np.array([h for _, h in runs])
+    memo: dict = {}
 
-    def fun(h):
-        return (_terminal(grid.model, grid.z0, bounds, h)[0] - grid.x_ss) / grid.scale
+    def both(h):
+        key = h.tobytes()
+        if key not in memo:
+            z, J = _terminal(grid.model, grid.z0, bounds, h)
+            memo.clear()
+            memo[key] = ((z - grid.x_ss) / grid.scale, J / grid.scale[:, None])
+        return memo[key]
 
-    def jac(h):
-        return _terminal(grid.model, grid.z0, bounds, h)[1] / grid.scale[:, None]
-
-    if N == 1:
-        h0 = np.array([grid.dt])
-    sol = least_squares(fun, h0, jac=jac, bounds=(0.0, np.inf), method="trf",
-                        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
-    if not np.all(np.abs(fun(sol.x)) <= _POLISH_TOL) or sol.x.sum() > h0.sum() + grid.dt:
+    h = _newton(both, h0)
+    if h is None:
+        # A segment that must vanish or a poor start: the bounded trust-region solver.
+        h = least_squares(lambda h: both(h)[0], h0, jac=lambda h: both(h)[1],
+                          bounds=(0.0, np.inf), method="trf", xtol=1e-15, ftol=1e-15,
+                          gtol=1e-15, max_nfev=200).x
+    if not np.all(np.abs(both(h)[0]) <= _POLISH_TOL) or h.sum() > limit:
         return None
     # Segments the solver shrank to nothing are dropped and their neighbours merged.
-    eps = 1e-12 * max(1.0, float(sol.x.sum()))
-    segs: list[list[float]] = []
-    for b, h in zip(bounds, sol.x):
-        if h <= eps:
-            continue
-        if segs and segs[-1][0] == b:
-            segs[-1][1] += h
+    return _runs(bounds, h, 1e-12 * max(1.0, float(h.sum())))
+
+
+def _newton(both, h: np.ndarray, iters: int = 12):
+    """Gauss-Newton with step halving on ``both(h) = (F, J)`` while every length stays
+    positive: a few iterations from the grid's start (quadratic convergence), or None."""
+    F, J = both(h)
+    for _ in range(iters):
+        if np.all(np.abs(F) <= 0.1 * _POLISH_TOL):
+            return h
+        step = np.linalg.lstsq(J, -F, rcond=None)[0]
+        f0, a = np.linalg.norm(F), 1.0
+        while a > 1e-3:
+            hn = h + a * step
+            if np.all(hn > 0):
+                Fn, Jn = both(hn)
+                if np.linalg.norm(Fn) < f0:
+                    break
+            a *= 0.5
         else:
-            segs.append([b, float(h)])
-    return segs
+            return None
+        h, F, J = hn, Fn, Jn
+    return h if np.all(np.abs(F) <= _POLISH_TOL) else None
 
 
-def _switches_from(segments, mf: float) -> list[tuple[float, float]]:
-    out, t = [], 0.0
-    for u, h in segments:
-        out.append((t, float(u)))
-        t += h
-    out.append((t, float(mf)))
-    return out
+def _polished(grid: _Grid, N: int, lo: int):
+    """The polished plan from a grid bracket ``lo < N`` (``N`` steps feasible), or None."""
+    for runs in _patterns(grid, N, lo):
+        segs = _polish(grid, runs, (N + 0.5) * grid.dt)
+        if segs:
+            return segs
+    return None
 
 
-def _grid_switches(u: np.ndarray, dt: float, mf: float):
-    segs: list[list[float]] = []
-    for v in u:
-        if segs and segs[-1][0] == v:
-            segs[-1][1] += dt
-        else:
-            segs.append([float(v), dt])
-    return _switches_from(segs, mf)
+# ------------------------------------------------------------------- the grid minimum
+
+def _reached(fine: _Grid, N: int, segs) -> bool | None:
+    """Whether ``N`` steps of ``fine`` reach rest (None: undecided), from the polished plan
+    ``segs`` (module docstring, step 4).
+
+    The samples away from the plan's switches (its times squeezed into ``N dt`` when that
+    is shorter) are fixed at the plan's bound there; a small :func:`_miss` over the others
+    either reaches rest (feasible: those bounds and the LP's samples are a grid plan) or
+    gives ``lam``, which proves ``N`` infeasible when no sample's bound beats it."""
+    if N == 0:
+        return bool(np.all(np.abs(fine.scaled(0)[1]) <= 1e-12))
+    Ms, ds = fine.scaled(N)
+    bounds = np.array([b for b, _ in segs] + [fine.mf])
+    edges = np.cumsum([h for _, h in segs])
+    squeeze = min(1.0, N * fine.dt / edges[-1])
+    mid = (np.arange(N) + 0.5) * fine.dt / squeeze
+    u = bounds[np.searchsorted(edges, mid, side="right")]
+    free = np.zeros(N, dtype=bool)
+    at = np.clip((edges * squeeze / fine.dt).astype(int), 0, N - 1)
+    for d in (-1, 0, 1):
+        free[np.clip(at + d, 0, N - 1)] = True
+    for _ in range(6):
+        fixed = ~free
+        s, uF, lam = _miss(Ms[:, free], ds - Ms[:, fixed] @ u[fixed], fine.k, fine.K)
+        if uF is None:
+            return None
+        if s <= _FEAS_TOL:
+            return True
+        g, a = _lower_bound(Ms, ds, lam, fine.k, fine.K)
+        if g > _FEAS_TOL:
+            return False
+        best = np.where(a < 0, fine.K, fine.k)
+        wrong = fixed & (best != u) & (a != 0)
+        if not wrong.any() or free.sum() + wrong.sum() > 8 * (len(segs) + 4):
+            return None
+        free |= wrong
+    return None
+
+
+def _certified_steps(fine: _Grid, segs, max_steps: int) -> int | None:
+    """The minimum horizon of ``fine`` from the polished plan ``segs`` (``N >= T / dt``,
+    ``T`` its length), or None when the certificates do not settle it."""
+    T = sum(h for _, h in segs)
+    N = max(1, math.ceil(T / fine.dt - 1e-9))
+    ok = _reached(fine, N, segs)
+    if ok is None:
+        return None
+    if ok:
+        # Within the LP's tolerance a grid plan may reach rest a step below T / dt; one
+        # more than half a step faster than the polished plan proves it not minimal (the
+        # polish's own acceptance, as on the grid it starts from).
+        while True:
+            below = _reached(fine, N - 1, segs)
+            if not below:
+                return None if below is None else N
+            N -= 1
+            if N < T / fine.dt - 0.5:
+                return None
+    for N in range(N + 1, min(N + 3 * len(segs) + 4, max_steps) + 1):
+        ok = _reached(fine, N, segs)
+        if ok is None:
+            return None
+        if ok:
+            return N
+    return None
+
+
+def _coarse_factor(model: LinearModel, dt: float) -> int:
+    scale = float(np.sum(1.0 / np.abs(np.linalg.eigvals(model.A).real)))
+    return max(1, int(scale / (COARSE_STEPS * dt)))
+
+
+@dataclass
+class _Plan:
+    N: int                          # minimum horizon on the caller's grid
+    u: np.ndarray | None = None     # that grid plan, when the search found it
+    segs: list | None = None        # the polished runs [bound, length], or None
+
+
+def _plan_rest(fine: _Grid, max_steps: int) -> _Plan | None:
+    """Minimum-time plan to rest: coarse search, polish, certified fine horizon; the LP
+    search on the fine grid where a step of that fails.  None: no plan in ``max_steps``."""
+    if fine.solve(0) is not None:
+        return _Plan(0, np.zeros(0))
+    c, guess = _coarse_factor(fine.model, fine.dt), None
+    while c > 1:
+        coarse = _Grid(fine.model, fine.z0, fine.mf, fine.K, fine.k, fine.dt * c)
+        Nc, _, lo = _smallest(coarse, max(1, max_steps // c),
+                              COARSE_STEPS if guess is None else guess // c)
+        if Nc is None:
+            break
+        guess = Nc * c
+        segs = _polished(coarse, Nc, lo)
+        if segs:
+            N = _certified_steps(fine, segs, max_steps)
+            if N is not None:
+                # N - 1 steps are certified too few: beyond max_steps there is no plan.
+                return _Plan(N, None, segs) if N <= max_steps else None
+            break
+        c //= 4
+    N, u, lo = _smallest(fine, max_steps, guess)
+    if N is None:
+        return None
+    return _Plan(N, u, _polished(fine, N, lo) if N > 0 else None)
+
+
+# ------------------------------------------------------------------- the band objective
+
+def _tail(model: LinearModel) -> float:
+    """Time after which a free response has decayed below 1e-4 of its start (s): the
+    horizon beyond the last switch over which the band is checked."""
+    t = 1.0 / float(np.min(np.abs(np.linalg.eigvals(model.A).real)))
+    for _ in range(60):
+        if np.linalg.norm(_expm(model.A * t), 2) <= 1e-4:
+            break
+        t *= 1.5
+    return t
+
+
+def _band_rows(model, path: _Path, S, levels, t0: float, h: float, count: int, R):
+    """Output at ``t0 + j h`` and its Jacobian in the segment lengths and ``t0``.
+
+    ``d y / d S_q = g(s - S_q) (u_(q-1) - u_q)`` for ``s > S_q`` (moving switch ``q`` later
+    holds the earlier MV longer; ``g`` the impulse response ``C exp(A tau) B``), and a
+    length moves every later switch; ``d y / d t0`` is the output's rate."""
+    y, dy, s, R = path.uniform(t0, h, count, deriv=True, R=R)
+    m = len(S) - 1
+    dS = np.zeros((count, m))
+    for q in range(1, m + 1):
+        j = int(np.searchsorted(s, S[q], side="right"))
+        if j < count:
+            g = R[:count - j] @ (path.expA(s[j] - S[q]) @ model.B)
+            dS[j:, q - 1] = g * (levels[q - 1] - levels[q])
+    J = np.empty((count, m + 1))
+    J[:, :m] = np.cumsum(dS[:, ::-1], axis=1)[:, ::-1]
+    J[:, m] = dy
+    return y, J
+
+
+def _band_polish(model, x0, hist, segs, mf, r, tol, t_e0, t_end, margin):
+    """Bang-bang lengths then ``mf`` held, minimising the band entry ``t_e`` (module
+    docstring), from ``segs`` (``[bound, length]``) entering at ``t_e0``: ``(runs, t_e)``
+    or None.  The band, ``margin`` narrower, is imposed at points from ``t_e`` to
+    ``t_end``: densely up to twice the start's last switch (its dead time included),
+    the slow tail more sparsely."""
+    bounds = [b for b, _ in segs]
+    levels = np.array(bounds + [mf])
+    m = len(bounds)
+    t_f0 = sum(h for _, h in segs) + model.dead
+    dense = 2.0 * max(t_f0 - t_e0, 0.0) + 0.1 * t_f0
+    blocks = [(0.0, dense / (_BAND_POINTS - 1), _BAND_POINTS)]
+    if t_end > t_e0 + dense:
+        blocks.append((dense, (t_end - t_e0 - dense) / (_BAND_POINTS // 2),
+                       _BAND_POINTS // 2 + 1))
+    blocks = [(o, step, n, _powers(_expm(model.A * step), model.C, n, rows=True))
+              for o, step, n in blocks]
+    tol_in = tol - margin
+    memo: dict = {}
+
+    def evaluate(x):
+        key = x.tobytes()
+        if key not in memo:
+            h, t_e = np.maximum(x[:-1], 0.0), x[-1]
+            S = np.concatenate(([0.0], np.cumsum(h)))
+            path = _Path(model, x0, hist + [(float(v), float(u)) for v, u in zip(S, levels)])
+            rows = [_band_rows(model, path, S, levels, t_e + o, step, n, R)
+                    for o, step, n, R in blocks]
+            memo.clear()
+            memo[key] = (np.concatenate([y for y, _ in rows]) - r,
+                         np.vstack([J for _, J in rows]))
+        return memo[key]
+
+    grad = np.zeros(m + 1)
+    grad[-1] = 1.0
+    # One smooth row a point, (tol_in^2 - e^2) / tol >= 0, rather than two linear ones:
+    # half the rows for SLSQP's dense subproblem, which dominates its cost.
+    cons = {"type": "ineq",
+            "fun": lambda x: (tol_in ** 2 - evaluate(x)[0] ** 2) / tol,
+            "jac": lambda x: (-2.0 / tol) * evaluate(x)[0][:, None] * evaluate(x)[1]}
+    sol = minimize(lambda x: x[-1], np.array([h for _, h in segs] + [t_e0]),
+                   jac=lambda x: grad, method="SLSQP", bounds=[(0.0, None)] * (m + 1),
+                   constraints=[cons], options={"maxiter": 100, "ftol": 1e-10})
+    if not np.all(np.isfinite(sol.x)):
+        return None
+    h = np.maximum(sol.x[:-1], 0.0)
+    return _runs(bounds, h, 1e-12 * max(1.0, float(h.sum()))), float(sol.x[-1])
 
 
 # ------------------------------------------------------------------- the planner
 
-def _check(model, x0, r, K, k, dt, objective, band, max_steps) -> str | None:
+def _check(model, x0, r, K, k, dt, objective, band, max_steps, rate) -> str | None:
     """Why the arguments of :func:`minimum_time` are unusable, or None."""
     if not isinstance(model, LinearModel):
         return "model must be a LinearModel (LinearModel.from_sopdt for an SOPDT)"
@@ -476,34 +889,55 @@ def _check(model, x0, r, K, k, dt, objective, band, max_steps) -> str | None:
         return f"band must be in (0, 1) (got {band})"
     if not isinstance(max_steps, int) or max_steps < 1:
         return f"max_steps must be an integer >= 1 (got {max_steps!r})"
+    if rate is not None and (not isinstance(rate, (int, float)) or isinstance(rate, bool)
+                             or not math.isfinite(rate) or not rate > 0):
+        return f"rate must be None or a finite number > 0 (got {rate!r})"
     x0 = np.asarray(x0, dtype=float)
     if x0.shape != (model.order,) or not np.all(np.isfinite(x0)):
         return f"x0 must be {model.order} finite numbers"
     return None
 
 
-def _t_band(model, x0, u_hist, switches, r, tol, t_end) -> float:
-    """Last exit of the exact output from ``r +- tol`` up to ``t_end`` (s from now);
-    sampled finely, the crossing refined by bisection."""
-    t = np.linspace(0.0, t_end, 2001)
-    y = output_at(model, x0, u_hist, switches, t)
-    out = np.flatnonzero(np.abs(y - r) > tol)
-    if out.size == 0:
+def _t_band(model, x0, pieces, switches, r, tol, t_end) -> float:
+    """Last exit of the exact output from ``r +- tol`` up to ``t_end`` (s from now):
+    sampled finely, local extrema near the band's edge refined (an exit between two
+    samples inside the band), the crossing refined by root finding."""
+    path = _Path(model, x0, pieces + [(float(s), float(u)) for s, u in switches])
+    n = 4001
+    h = t_end / (n - 1)
+    y = path.uniform(0.0, h, n) if t_end > 0 else np.array([path.y(0.0)])
+    dev = np.abs(y - r) - tol
+    out = np.flatnonzero(dev > 0)
+    last = float(out[-1]) * h if out.size else None
+    # A local extremum of |y - r| just inside the band at the samples may cross it between.
+    peaks = np.flatnonzero((dev[1:-1] >= dev[:-2]) & (dev[1:-1] >= dev[2:])
+                           & (dev[1:-1] > -0.05 * tol)) + 1
+    f = lambda t: abs(path.y(t) - r) - tol                       # noqa: E731
+    for i in peaks[::-1]:
+        if last is not None and i * h <= last:
+            break
+        if dev[i] > 0:
+            continue
+        opt = minimize_scalar(lambda t: -f(t), bounds=((i - 1) * h, (i + 1) * h),
+                              method="bounded", options={"xatol": 1e-9 * h})
+        if -opt.fun > 0:
+            last = float(opt.x)
+            break
+    if last is None:
         return 0.0
-    i = int(out[-1])
-    if i == t.size - 1:
+    if last >= t_end - 0.5 * h:
         return float(t_end)
-    lo, hi = t[i], t[i + 1]
-    for _ in range(50):
-        mid = 0.5 * (lo + hi)
-        outside = abs(output_at(model, x0, u_hist, switches, [mid])[0] - r) > tol
-        lo, hi = (mid, hi) if outside else (lo, mid)
-    return float(hi)
+    hi = (math.floor(last / h) + 1) * h
+    while f(hi) > 0:                           # the sample after the exit is in the band
+        hi += h
+        if hi > t_end:
+            return float(t_end)
+    return float(brentq(f, last, hi, xtol=1e-12 * max(1.0, t_end), rtol=1e-15))
 
 
 def minimum_time(model: LinearModel, x0, u_hist, r: float, K: float, k: float, dt: float, *,
                  objective: str = "rest", band: float = 0.02,
-                 max_steps: int = 20000) -> MinTimeResult:
+                 max_steps: int = 20000, rate: float | None = None) -> MinTimeResult:
     """Minimum-time MV sequence that takes the model's output to ``r`` (module docstring).
 
     Parameters
@@ -520,7 +954,9 @@ def minimum_time(model: LinearModel, x0, u_hist, r: float, K: float, k: float, d
     K, k : float
         Upper and lower MV limits, MV units (``K > k``).
     dt : float
-        Grid period of the LP, s; the rest objective's times are then solved continuously.
+        Grid period of the LP, s: ``steps`` counts it; the polished times do not depend on
+        it (it must resolve the plan's shortest segment for the switch order), the
+        rate-limited plan is made on it.
     objective : {"rest", "band"}
         Minimum time to rest at ``r``, or into ``r +- band |r - y0|`` and staying there with
         ``mf`` held (``y0`` the output now).
@@ -528,12 +964,16 @@ def minimum_time(model: LinearModel, x0, u_hist, r: float, K: float, k: float, d
         Band half-width as a fraction of the change (0.02: the 2 % band).
     max_steps : int
         Largest LP horizon tried, steps of ``dt``.
+    rate : float, optional
+        MV rate limit, MV units per s (``> 0``): ``|u_j - u_(j-1)| <= rate dt`` on the grid,
+        from the MV now (``u_hist``'s last value) to ``mf``; the plan is then the grid
+        sequence (``polished`` False).
 
     Returns
     -------
     MinTimeResult
     """
-    bad = _check(model, x0, r, K, k, dt, objective, band, max_steps)
+    bad = _check(model, x0, r, K, k, dt, objective, band, max_steps, rate)
     pieces = _history(model, u_hist) if bad is None else None
     if bad is None and isinstance(pieces, str):
         bad = pieces
@@ -545,42 +985,88 @@ def minimum_time(model: LinearModel, x0, u_hist, r: float, K: float, k: float, d
                              f"r={r:g} is not strictly inside the MV limits ({k:g}, {K:g})")
     x0 = np.asarray(x0, dtype=float)
     z0 = _advance(model, x0, pieces, -model.dead, 0.0)
-    y0 = float(output_at(model, x0, pieces, [(0.0, pieces[-1][1])], [0.0])[0])
+    y0 = float(_Path(model, x0, pieces).y(0.0))
     tol = band * abs(r - y0)
-    grid = _Grid(model, z0, mf, K, k, dt, None)
-    N, u = _smallest(grid, max_steps)
-    if N is None:
+    fine = _Grid(model, z0, mf, K, k, dt)
+    if rate is not None:
+        return _rate_limited(fine, pieces, x0, r, tol, objective, max_steps, rate)
+    plan = _plan_rest(fine, max_steps)
+    if plan is None:
         return MinTimeResult("infeasible", mf=mf, reason=f"no plan within max_steps="
                              f"{max_steps} steps of {dt:g} s")
+    if plan.segs:
+        res = _result(model, pieces, x0, _switches_from(plan.segs, mf), plan.N, r, tol, True)
+    else:
+        res = _result(model, pieces, x0, _grid_switches(plan.u, dt, mf), plan.N, r, tol,
+                      False)
+    if objective == "band" and plan.segs:
+        res = _best_band(model, pieces, x0, plan, res, r, tol)
+    return res
+
+
+def _best_band(model, pieces, x0, plan: _Plan, rest: MinTimeResult, r, tol) -> MinTimeResult:
+    """The band-polished plan when it enters the band sooner than the rest plan ``rest``,
+    else ``rest``.  The band holds at the polish's points only: where the exact response
+    leaves it between them (its last exit after the polish's entry), the polish is run
+    again with a wider margin."""
+    best, segs, tail = rest, plan.segs, _tail(model)
+    t_end = rest.t_rest + tail
+    for margin in (1e-3 * tol, 1e-2 * tol, 1e-1 * tol):
+        got = _band_polish(model, x0, pieces, segs, rest.mf, r, tol, best.t_band, t_end,
+                           margin)
+        if got is None:
+            break
+        new, t_e = got
+        switches = _switches_from(new, rest.mf)
+        t_rest = switches[-1][0] + model.dead
+        t_band = _t_band(model, x0, pieces, switches, r, tol, t_rest + tail)
+        if t_band < best.t_band:
+            best = MinTimeResult("ok", switches, rest.mf, t_rest, t_band, steps=plan.N,
+                                 polished=True)
+            segs = new
+        if t_band <= t_e * (1.0 + 1e-9):
+            break
+    return best
+
+
+def _rate_limited(fine: _Grid, pieces, x0, r, tol, objective, max_steps, rate):
+    """The grid plan to rest under the MV rate limit (module docstring)."""
+    model, mf, dt = fine.model, fine.mf, fine.dt
+    kw = {"rate": rate, "u_prev": pieces[-1][1]}
+    # The unlimited minimum is a lower bound (the rate limit only removes plans).
+    free = _plan_rest(fine, max_steps)
+    N, u, _ = (None, None, None) if free is None else _smallest(fine, max_steps,
+                                                                 max(free.N, 1), **kw)
+    if N is None:
+        return MinTimeResult("infeasible", mf=mf, reason=f"no plan within max_steps="
+                             f"{max_steps} steps of {dt:g} s at rate {rate:g}/s")
+    res = _result(model, pieces, x0, _grid_switches(u, dt, mf), N, r, tol, False,
+                  t_rest=N * dt + model.dead)
     if objective == "band":
-        N, u = _band_search(grid, N, u, tol)
-    return _result(grid, pieces, x0, u, N, r, tol, objective)
+        res.reason = "with a rate limit the band objective plans to rest (t_band its exit)"
+    return res
 
 
-def _band_search(grid: _Grid, n_rest: int, u_rest: np.ndarray, tol: float):
-    """Smallest band-entry step, allowing ``n_rest`` steps after entry to come to rest
-    (the plan to rest is then one candidate, so the search is bracketed)."""
-    grid.lead = n_rest
-    grid.tol = tol * (1.0 - 1e-4)
-    lo, hi = -1, n_rest
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        if grid.solve(mid) is None:
-            lo = mid
-        else:
-            hi = mid
-    u = grid.solve(hi, tail_cost=True)
-    if u is None:                     # round-off at the bracket's end: the rest plan
-        return n_rest, np.concatenate((u_rest, np.full(n_rest, grid.mf)))
-    return hi, u
+def _switches_from(segments, mf: float) -> list[tuple[float, float]]:
+    out, t = [], 0.0
+    for u, h in segments:
+        out.append((t, float(u)))
+        t += h
+    out.append((t, float(mf)))
+    return out
 
 
-def _result(grid: _Grid, pieces, x0, u, N, r, tol, objective) -> MinTimeResult:
-    """The plan from the grid solution: polished for the rest objective when it can be."""
-    model, mf = grid.model, grid.mf
-    segs = _polish(grid, N) if objective == "rest" and N > 0 else None
-    switches = _switches_from(segs, mf) if segs else _grid_switches(u, grid.dt, mf)
-    t_last = switches[-1][0]
-    t_rest = t_last + model.dead
+def _grid_switches(u: np.ndarray, dt: float, mf: float):
+    """One switch per changed sample, then ``mf`` after the last sample."""
+    out = []
+    for j, v in enumerate(np.append(u, mf)):
+        if not out or out[-1][1] != float(v):
+            out.append((j * dt, float(v)))
+    return out
+
+
+def _result(model, pieces, x0, switches, N, r, tol, polished, t_rest=None) -> MinTimeResult:
+    t_rest = switches[-1][0] + model.dead if t_rest is None else t_rest
     t_band = _t_band(model, x0, pieces, switches, r, tol, t_rest)
-    return MinTimeResult("ok", switches, mf, t_rest, t_band, steps=N, polished=bool(segs))
+    return MinTimeResult("ok", switches, switches[-1][1], t_rest, t_band, steps=N,
+                         polished=polished)

@@ -183,6 +183,9 @@ FILTER_MV_FRACTION = 0.01
 #: Weight of the newest sample in the running noise estimate (noise_sd is None).
 NOISE_WEIGHT = 1.0 / 64.0
 UP, DOWN = "up", "down"
+#: What an N-segment plan minimises (TimeOptimalController's ``objective``).
+OBJECTIVES = ("band", "rest")
+DEFAULT_OBJECTIVE = "rest"
 REST, MOVING = "rest", "moving"       # how a transient started (Transient.start)
 
 
@@ -369,6 +372,15 @@ class TimeOptimalController:
         transients are planned numerically with as many bang segments as it needs
         (module docstring, N-segment plans); ``model`` still tunes the PID, runs the
         estimator and sizes the records.
+    objective : {"rest", "band"}
+        What an N-segment plan minimises (:func:`controller.segments.plan_segments`):
+        the time to rest at ``r`` (default, as the closed form on the SOPDT: the PID
+        takes over a process at rest), or the time into the settling band
+        (``settle_band`` of the change) for good with ``mf`` held.  The band plan enters
+        sooner (tenth-order: 2 % at 90.8 s against 97.9 s, 10 % at 85.0 against 88.0 s)
+        but rides the band's edge and is not at rest at t5: in a noise-free campaign the
+        PID then took 140-390 s to settle the changes after the first, and the next
+        change started from a moving process.
     """
 
     def __init__(self, model, mv_min: float, mv_max: float, pid: PID | None = None, *,
@@ -377,7 +389,8 @@ class TimeOptimalController:
                  mv0: float | None = None, setpoint: float | None = None,
                  handoff: bool = True, tau_c: float | str | None = DEFAULT_TAU_C,
                  switch_timing: str = DEFAULT_SWITCH_TIMING, estimate: bool = True,
-                 noise_sd: float | None = None, plan_model=None) -> None:
+                 noise_sd: float | None = None, plan_model=None,
+                 objective: str = DEFAULT_OBJECTIVE) -> None:
         models = model if isinstance(model, dict) else {UP: model, DOWN: model}
         for m in models.values():
             why = m.problem()
@@ -429,6 +442,9 @@ class TimeOptimalController:
         self._evidence: list | None = None    # the model's own record (hold_evidence)
         if self.estimate:
             self.counters["corrections"] = 0
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
+        self.objective = objective
         self.plan_models: dict = {UP: None, DOWN: None}
         if plan_model is not None:
             pms = plan_model if isinstance(plan_model, dict) else {UP: plan_model,
@@ -756,7 +772,8 @@ class TimeOptimalController:
             if tr.lin is not None:
                 x0, hist = state_after(tr.lin, tr.m_ref, self._applied(tr),
                                        self.t - tr.t_start)
-                res = plan_segments(tr.lin, x0, hist, r, self.mv_max, self.mv_min)
+                res = plan_segments(tr.lin, x0, hist, r, self.mv_max, self.mv_min,
+                                    objective=self.objective, band=self.settle_band)
                 return _Plan(res, True, tr.c_ref, tr.m_ref, tr.model, self.est,
                              plan_model=tr.plan_model, lin=tr.lin)
             if self.est is not None:
@@ -796,7 +813,8 @@ class TimeOptimalController:
         (N segments, :func:`controller.segments.plan_segments`)."""
         lin = classes.linear(pm, c_ref, m_ref)
         x0, hist = rest_start(lin, m_ref)
-        res = plan_segments(lin, x0, hist, r, self.mv_max, self.mv_min, m0=m_ref)
+        res = plan_segments(lin, x0, hist, r, self.mv_max, self.mv_min, m0=m_ref,
+                            objective=self.objective, band=self.settle_band)
         return _Plan(res, False, c_ref, m_ref, model, est, REST, plan_model=pm, lin=lin)
 
     @staticmethod

@@ -41,6 +41,9 @@ MAX_HELD = 3
 HELD_OUT_SLACK = 0.1
 #: Samples at a record's start averaged for its rest PV (the controller's pre-roll).
 REST_SAMPLES = 5
+#: Two planning models whose parameters agree to this (relative) are one: a refit of an
+#: exact class moves its figures in the sixth digit, which is no news to publish.
+SAME_REL = 1e-3
 #: Prediction errors below this (relative to the change) are equal: both models predict
 #: the records to within what the arithmetic and the plant's sampling decide.
 PREDICTION_FLOOR = 1e-3
@@ -85,13 +88,15 @@ class PlanLearner:
     select : callable, optional
         ``select(records) -> selection`` with ``.model`` (any class, an SOPDT included)
         and ``.reason``; default :func:`controller.classfit.select_class`.
+    model : optional
+        The planning model to start from (a model file's); None: the closed form.
     """
 
-    def __init__(self, select=None) -> None:
+    def __init__(self, select=None, model=None) -> None:
         if select is None:
             from .classfit import select_class as select
         self._select = select
-        self.model = None
+        self.model = None if isinstance(model, SOPDT) else model
         self.records: list = []
 
     def identified(self, record) -> PlanDecision:
@@ -99,7 +104,7 @@ class PlanLearner:
         sel = self._select([record])
         self.records = [record]
         chosen = None if isinstance(sel.model, SOPDT) else sel.model
-        changed = chosen is not None or self.model is not None
+        changed = not same_model(chosen, self.model)
         self.model = chosen
         what = "the closed form on the SOPDT" if chosen is None else classes.describe(chosen)
         return PlanDecision(chosen, changed, f"step test: plan with {what} ({sel.reason})",
@@ -124,11 +129,39 @@ class PlanLearner:
 
     def _adopt(self, sel, why: str, sopdt: SOPDT) -> PlanDecision:
         chosen = None if isinstance(sel.model, SOPDT) else sel.model
-        changed = chosen != self.model
+        changed = not same_model(chosen, self.model)
         self.model = chosen
         what = "the closed form on the SOPDT" if chosen is None else classes.describe(chosen)
         return PlanDecision(chosen, changed, f"plan with {what} ({why}; {sel.reason})",
                             _table(sel))
+
+
+def same_model(a, b, rel: float = SAME_REL) -> bool:
+    """Whether two planning models (or None) are one: the same class and structure, and
+    every parameter within ``rel`` (relative, of the larger magnitude; absolute for the
+    dead time and zero, in units of the largest time constant)."""
+    if a is None or b is None:
+        return a is b
+    da, db = classes.to_dict(a), classes.to_dict(b)
+    if da.keys() != db.keys() or da["kind"] != db["kind"]:
+        return False
+    va, vb = _numbers(da), _numbers(db)
+    if len(va) != len(vb):
+        return False
+    scale = max([abs(x) for x in va + vb] + [1e-300])
+    return all(abs(x - y) <= rel * max(abs(x), abs(y), 1e-3 * scale)
+               for x, y in zip(va, vb))
+
+
+def _numbers(d: dict) -> list:
+    out = []
+    for k in sorted(d):
+        v = d[k]
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            out.append(float(v))
+        elif isinstance(v, (list, tuple)):
+            out.extend(_numbers({str(i): x for i, x in enumerate(v)}))
+    return out
 
 
 def _table(sel) -> list:

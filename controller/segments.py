@@ -64,7 +64,8 @@ def state_after(lin: LinearModel, m_ref: float, schedule, tau: float):
 
 
 def plan_segments(lin: LinearModel, x0, u_hist, r: float, K: float, k: float,
-                  m0: float | None = None) -> SwitchingResult:
+                  m0: float | None = None, objective: str = "rest",
+                  band: float = 0.02) -> SwitchingResult:
     """The minimum-time plan to rest at ``r`` from ``(x0, u_hist)`` (module docstring).
 
     Parameters
@@ -80,6 +81,12 @@ def plan_segments(lin: LinearModel, x0, u_hist, r: float, K: float, k: float,
         Upper and lower MV limits, MV units.
     m0 : float, optional
         The rest MV the change starts from, reported in the result.
+    objective : {"rest", "band"}
+        :func:`controller.mintime.minimum_time`'s: at rest at ``r`` at ``t5`` soonest, or
+        into ``r +- band |r - y0|`` soonest and staying there with ``mf`` held (then the
+        PV at ``t5`` is inside the band, converging to ``r``).
+    band : float
+        The band objective's half-width, fraction of the change.
 
     Returns
     -------
@@ -87,7 +94,7 @@ def plan_segments(lin: LinearModel, x0, u_hist, r: float, K: float, k: float,
         ``ok`` with ``segments``; ``infeasible``/``invalid`` with the planner's reason.
     """
     dt = time_scale(lin) / GRID_STEPS
-    res = minimum_time(lin, x0, u_hist, r, K, k, dt, objective="rest")
+    res = minimum_time(lin, x0, u_hist, r, K, k, dt, objective=objective, band=band)
     if res.status != "ok":
         status = INFEASIBLE if res.status == "infeasible" else INVALID
         return SwitchingResult(status, m0=m0, mf=res.mf, reason=res.reason)

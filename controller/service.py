@@ -22,7 +22,8 @@ what they return:
   and the set point that started it;
 * :class:`controller.identification.Identification` runs the ``--identify`` step test;
 * :class:`controller.learning.Learning` fits every finished record in a worker thread
-  and adopts the models (:mod:`controller.adapt`);
+  and adopts the models (:mod:`controller.adapt`), and with ``plan_classes`` learns
+  the planning model beyond the SOPDT (:mod:`controller.planlearn`);
 * :class:`controller.outbox.Outbox` numbers, encodes and records the messages;
   :mod:`runtime.reporting` counts rejected input and paces the status.
 
@@ -101,6 +102,11 @@ class ServiceConfig:
     sample period that contains a switch: ``average`` (the planned MV's time-average
     over it) or ``sample`` (the old bound until the next sample, the paper's convention,
     for an on/off final control element); see :mod:`controller.modes`.
+    ``plan_model`` is a planning model beyond the SOPDT (:mod:`controller.classes`;
+    None: the closed form) that changes are planned on from the start (N bang segments,
+    :mod:`controller.segments`); ``plan_classes`` learns it from the step test and every
+    transient (:class:`controller.learning.Learning`).  The SOPDT ``models`` still tune
+    the PID and run the estimator either way.
     """
 
     loop: str
@@ -117,6 +123,8 @@ class ServiceConfig:
     mv_limits: tuple[float, float] | None = None
     tau_c: float | str = DEFAULT_TAU_C
     switch_timing: str = DEFAULT_SWITCH_TIMING
+    plan_classes: bool = False
+    plan_model: object | None = None
 
 
 class ControllerService:
@@ -156,7 +164,7 @@ class ControllerService:
             self.loop, ident=self.ident, outbox=self.outbox, pacer=self.pacer,
             say=self._say, deliver=self._deliver, mv_min=self.mv_min, mv_max=self.mv_max,
             per_direction=cfg.per_direction, rel_rms_limit=cfg.rel_rms_limit,
-            worker=worker)
+            worker=worker, plan_classes=cfg.plan_classes, plan_model=cfg.plan_model)
         placeholder = SOPDT(1.0, PREROLL * self.dt)   # only until identified
         self.ctl = self._new_controller(
             cfg.models or {"up": placeholder, "down": placeholder}, self._plant_mv)
@@ -179,9 +187,11 @@ class ControllerService:
         self._log(text if t is None else f"t={t:.6g} s: {text}")
 
     def _new_controller(self, models: dict, mv0: float, old=None) -> TimeOptimalController:
+        # The planning models go on with the mode logic, as the SOPDT models do.
+        plan = self.cfg.plan_model if old is None else dict(old.plan_models)
         ctl = TimeOptimalController(dict(models), self.mv_min, self.mv_max, dt=self.dt,
                                     preroll=PREROLL, mv0=mv0, tau_c=self.cfg.tau_c,
-                                    switch_timing=self.cfg.switch_timing)
+                                    switch_timing=self.cfg.switch_timing, plan_model=plan)
         if old is not None:                 # counters are totals since start
             ctl.counters = old.counters
         self.ident.hold(ctl, mv0)           # the MV still until the step test

@@ -9,11 +9,18 @@ from __future__ import annotations
 
 from schemas.plain import plain
 
+from . import classes
 from .metrics import summary
 from .models import SOPDT
 
 __all__ = ["event_message", "event_line", "status_message", "fit_message",
-           "model_message"]
+           "model_message", "plan_model_text", "NO_PLAN", "MODEL_VERSION"]
+
+#: ``model_message``'s ``plan_model`` when the message says nothing about a planning
+#: model: a version-1 message, exactly as before the classes.
+NO_PLAN = object()
+#: The ``version`` of a ``model_update`` that carries ``plan_model``.
+MODEL_VERSION = 2
 
 _REASON_MAX = 1000
 
@@ -45,10 +52,14 @@ def event_message(ev: dict, file: str | None = None) -> dict:
                    direction="up" if ev["r"] >= ev["r0"] else "down",
                    warnings=[_short(w, 500) for w in ev.get("warnings", [])][:16],
                    start=ev.get("start", "rest"))
+        if ev.get("plan_model") is not None:
+            msg["plan_model"] = plain(ev["plan_model"])
     elif kind in _FINISH:
         msg.update(_FINISH[kind](ev))
     elif kind == "switched":
         msg.update(to=ev["to"], planned=ev["planned"])
+        if "segment" in ev:                 # a bang of an N-segment plan
+            msg.update(segment=ev["segment"], mv=ev["mv"])
     elif kind == "handoff":
         msg.update(to="REGULATING", planned=ev["planned"], pv=ev["pv"])
     elif kind == "replanned":
@@ -99,9 +110,14 @@ def _change_parts(msg: dict) -> list[str]:
     if plan and msg["kind"] in ("transient_started", "replanned", "corrected"):
         parts.append(f"t2 {plan['t2']:.4g} t4 {plan['t4']:.4g} t5 {plan['t5']:.4g} s after "
                      f"the change, MV {plan['first_bound']:.4g}/{plan['second_bound']:.4g}"
-                     f"/{plan['mf']:.4g}")
+                     f"/{plan['mf']:.4g}" + (f", {len(plan['segments'])} segments"
+                                             if plan.get("segments") else ""))
+    if "segment" in msg:
+        parts.append(f"segment {msg['segment']} MV {msg['mv']:.4g}")
     if "model" in msg and msg["kind"] in ("transient_started", "adapted"):
         parts.append(f"model {SOPDT.from_dict(msg['model'])}")
+    if msg.get("plan_model"):
+        parts.append(f"planned on {plan_model_text(msg['plan_model'])}")
     return parts
 
 
@@ -168,12 +184,29 @@ def fit_message(fit: dict, *, t: float, source: str, adopted: bool, adoption: st
     return msg
 
 
+def plan_model_text(d: dict) -> str:
+    """A planning model's JSON form in words (its kind and parameters)."""
+    try:
+        return classes.describe(classes.from_dict(d))
+    except ValueError:                      # shown, not used: say what it is
+        return f"{d.get('kind')} model"
+
+
 def model_message(model: SOPDT, *, t: float, direction: str, source: str,
                   reason: str = "", fit_seq: int | None = None,
-                  file: str | None = None) -> dict:
-    """``model_update`` fields (``direction``: ``up``, ``down`` or ``both``)."""
+                  file: str | None = None, plan_model=NO_PLAN) -> dict:
+    """``model_update`` fields (``direction``: ``up``, ``down`` or ``both``).
+
+    ``plan_model``: the planning model of :mod:`controller.classes` the direction's
+    changes are planned on (a version-2 message with its JSON form), None for the
+    closed form on ``model`` (version 2, ``plan_model`` null), or :data:`NO_PLAN`
+    (default) for a version-1 message without the key, as before the classes.
+    """
     msg = {"t": max(0.0, float(t or 0.0)), "direction": direction,
            "model": model.to_dict(), "source": source, "reason": _short(reason)}
+    if plan_model is not NO_PLAN:
+        msg["version"] = MODEL_VERSION
+        msg["plan_model"] = None if plan_model is None else plain(classes.to_dict(plan_model))
     if fit_seq is not None:
         msg["fit_seq"] = fit_seq
     if file is not None:

@@ -428,7 +428,8 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
         ctl.plan_learner = PlanLearner()
         if step_test is not None:
             t_, m_, c_ = step_test["record"]
-            ctl.set_plan_model(ctl.plan_learner.identified((t_, m_, c_, step_test["m0"])).model)
+            pd = ctl.plan_learner.identified((t_, m_, c_, step_test["m0"]))
+            _use_plan_model(ctl, pd.model, retune)
     rows: list[CampaignRow] = []
     todo = list(setpoints)
     return _campaign(ctl, plant, todo, dt, rest, per_direction, max_samples, on_row,
@@ -450,6 +451,16 @@ def _controller(model0, plant, dt, m0, tau_c, switch_timing, per_direction,
                                        step_test["fit_result"]))
         ctl.hold_evidence(*step_test["record"], step_test["m0"])
     return ctl
+
+
+def _use_plan_model(ctl: TimeOptimalController, model, retune: bool) -> None:
+    """Plan on ``model`` (None: the closed form) and, with ``retune``, tune the PID from
+    its half-rule SOPDT (:func:`controller.classes.half_rule`; the SOPDT in use when it
+    has none, or without a planning model)."""
+    from controller import classes
+    ctl.set_plan_model(model)
+    if retune:
+        ctl.retune_pid(None if model is None else classes.half_rule(model))
 
 
 def _campaign(ctl, plant, todo, dt, rest, per_direction, max_samples, on_row,
@@ -563,7 +574,7 @@ def _learn(ctl: TimeOptimalController, tr, per_direction: bool,
     plan_fit = None
     if getattr(ctl, "plan_learner", None) is not None:
         pd = ctl.plan_learner.learn((*rec, tr.m_ref), ctl.model_for(tr.r0, tr.r))
-        ctl.set_plan_model(pd.model)
+        _use_plan_model(ctl, pd.model, retune)
         plan_fit = pd.to_dict()
     from controller import classes
     return CampaignRow(tr.r0, tr.r, tr.model, tr.plan_dict(),

@@ -320,7 +320,13 @@ def follow_line(m) -> str | None:
     if m.kind == "fit_result":
         return f"{ts}  fit {msg['verdict']}: {_model_text(msg)}"
     if m.kind == "model_update":
-        return f"{ts}  model {msg['source']} ({msg['direction']}): {_model_text(msg['model'])}"
+        line = f"{ts}  model {msg['source']} ({msg['direction']}): {_model_text(msg['model'])}"
+        if "plan_model" in msg:             # version 2: the planning model too
+            from controller.wire import plan_model_text
+            pm = msg["plan_model"]
+            line += "  planning on " + ("the SOPDT (closed form)" if pm is None
+                                        else plan_model_text(pm))
+        return line
     return None
 
 

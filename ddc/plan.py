@@ -257,7 +257,10 @@ def print_human(out: dict) -> None:
     last = len(out["switches"]) - 1
     for i, s in enumerate(out["switches"]):
         print(f"{fmt(s['t']):>12}  {fmt(s['mv'])}" + ("   held (final MV)" if i == last else ""))
-    print(f"t_rest      {fmt(out['t_rest'], 's')}   PV at rest at r (dead time included)")
+    rest = ("PV at rest at r (dead time included)" if out["objective"] == "rest" else
+            "last switch plus the dead time (the band plan's PV converges to r inside "
+            "the band from t_band)")
+    print(f"t_rest      {fmt(out['t_rest'], 's')}   {rest}")
     print(f"t_band      {fmt(out['t_band'], 's')}   last exit from the band")
     print(f"grid        dt {fmt(out['dt'], 's')}, objective {out['objective']}, "
           f"times {'polished continuously' if out['polished'] else 'on the grid'}")

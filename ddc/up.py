@@ -22,7 +22,7 @@ from .sitecmd import add_state_arg, alive_by_loop, connect, site_of
 
 #: The single-loop flags (not allowed beside --config, where the site file says it all).
 _LOOP_FLAGS = ("plant", "loop", "lockstep", "speed", "dt", "model", "identify",
-               "per_direction", "noise", "seed", "load", "supervisor_args")
+               "per_direction", "plan_classes", "noise", "seed", "load", "supervisor_args")
 _MODULES = {"plant": "plant_sim", "controller": "controller", "supervisor": "supervisor",
             "recorder": "recorder"}
 
@@ -51,6 +51,9 @@ def add_parser(sub) -> None:
     m.add_argument("--identify", action="store_true",
                    help="identify the initial model by a step test (default without --model)")
     p.add_argument("--per-direction", action="store_true", help="separate models for increases and decreases")
+    p.add_argument("--plan-classes", action="store_true",
+                   help="the controller learns a planning model beyond the SOPDT and plans "
+                        "changes on it with N bang segments (site key plan_classes)")
     p.add_argument("--noise", type=float, default=None, help="PV measurement noise SD, PV units")
     p.add_argument("--seed", type=int, default=None,
                    help="seed of the plant's noise and load walk (default 1, so a run repeats)")
@@ -91,6 +94,8 @@ def _one_loop(args) -> sitefile.SiteSpec:
         loop["model"] = {"Kp": m.Kp, "T": m.T, "b": m.b, "d": m.d, "a": m.a}
     if args.per_direction:
         loop["per_direction"] = True
+    if args.plan_classes:
+        loop["plan_classes"] = True
     if args.noise:
         loop["noise"] = args.noise
     if args.load:

@@ -144,6 +144,7 @@ LOOP_KEYS = {
     "step_return": ("controller", "--step-return", _scalar),
     "switch_timing": ("controller", "--switch-timing", _scalar),
     "rel_rms_limit": ("controller", "--rel-rms-limit", _scalar),
+    "plan_classes": ("controller", "--plan-classes", None),
     "pv_range": ("supervisor", "--pv-range", _pair),
     "schedule": ("supervisor", "--schedule", lambda v, w: _rows(v, 2, w)),
     "optimizer": ("supervisor", "--optimizer", _scalar),
