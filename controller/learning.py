@@ -204,6 +204,7 @@ class Learning:
         logic refuses it."""
         try:
             ctl.set_plan_model(plan.model)
+            ctl.retune_pid()          # from the planning model's half-rule SOPDT
         except ValueError as e:
             self._say(f"planning model refused: {e}")
             return False

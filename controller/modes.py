@@ -322,7 +322,8 @@ class TimeOptimalController:
     pid : PID, optional
         The regulating controller; default SIMC-tuned from the model
         (:func:`controller.tuning.pid_from_model`; with two direction models, from the one
-        giving the smaller controller gain, see :meth:`tuning_model`).
+        giving the smaller controller gain, see :meth:`tuning_model`; with a planning
+        model, from its half-rule SOPDT, :meth:`pid_model`).
     dt : float
         Nominal sample period (s): the default PID tuning's sample-time allowance, and
         the period ``switch_timing="average"`` (the default, which needs it) averages
@@ -411,7 +412,13 @@ class TimeOptimalController:
         self.tau_c = tau_c
         self.dt = float(dt)
         self.switch_timing = SwitchTiming(switch_timing)
-        self.pid = pid or pid_from_model(self.tuning_model(), mv_min, mv_max, tau_c, dt=dt)
+        self.plan_models: dict = {UP: None, DOWN: None}
+        if plan_model is not None:
+            pms = plan_model if isinstance(plan_model, dict) else {UP: plan_model,
+                                                                   DOWN: plan_model}
+            for d in (UP, DOWN):
+                self.set_plan_model(pms[d], d)
+        self.pid = pid or pid_from_model(self.pid_model(), mv_min, mv_max, tau_c, dt=dt)
         self.preroll, self.settle_band = int(preroll), float(settle_band)
         self.handoff = bool(handoff)
         self._settle_time, self._max_after = settle_time, max_after_t5
@@ -445,12 +452,6 @@ class TimeOptimalController:
         if objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
         self.objective = objective
-        self.plan_models: dict = {UP: None, DOWN: None}
-        if plan_model is not None:
-            pms = plan_model if isinstance(plan_model, dict) else {UP: plan_model,
-                                                                   DOWN: plan_model}
-            for d in (UP, DOWN):
-                self.set_plan_model(pms[d], d)
 
     # ------------------------------------------------------------------ inputs
     def model_for(self, r0: float, r: float) -> SOPDT:
@@ -503,14 +504,24 @@ class TimeOptimalController:
                         for m in (up, down))
         return down if k_down < k_up else up
 
+    def pid_model(self) -> SOPDT:
+        """The SOPDT the default PID is tuned from: with a planning model that is a lag
+        chain, its half-rule SOPDT (:func:`controller.classes.half_rule`, SIMC's own
+        reduction, of the ``up`` one: a process the SOPDT fits poorly is tuned from the
+        model that fits it), else :meth:`tuning_model`."""
+        pm = self.plan_models[UP] or self.plan_models[DOWN]
+        half = None if pm is None else classes.half_rule(pm)
+        return self.tuning_model() if half is None else half
+
     def retune_pid(self, model: SOPDT | None = None) -> None:
         """Re-tune the PID by SIMC (with :attr:`tau_c`) from ``model`` (default
-        :meth:`tuning_model`, as at construction), without bumping the MV
+        :meth:`pid_model`, as at construction), without bumping the MV
         (:meth:`controller.pid.PID.set_tuning`).
 
-        :meth:`set_model` leaves the PID alone; a service adopting a refitted model
-        calls this too, so the regulation after the hand-off matches the model."""
-        model = self.tuning_model() if model is None else model
+        :meth:`set_model` and :meth:`set_plan_model` leave the PID alone; a service
+        adopting a refitted model calls this too, so the regulation after the hand-off
+        matches the model."""
+        model = self.pid_model() if model is None else model
         p = simc(model, self.tau_c, dt=self.dt).to_parallel()
         self.pid.set_tuning(p.Kc, p.Ti, p.Td)
 

@@ -454,13 +454,12 @@ def _controller(model0, plant, dt, m0, tau_c, switch_timing, per_direction,
 
 
 def _use_plan_model(ctl: TimeOptimalController, model, retune: bool) -> None:
-    """Plan on ``model`` (None: the closed form) and, with ``retune``, tune the PID from
-    its half-rule SOPDT (:func:`controller.classes.half_rule`; the SOPDT in use when it
-    has none, or without a planning model)."""
-    from controller import classes
+    """Plan on ``model`` (None: the closed form) and, with ``retune``, re-tune the PID
+    (:meth:`~controller.modes.TimeOptimalController.pid_model`: from the planning
+    model's half-rule SOPDT when it has one)."""
     ctl.set_plan_model(model)
     if retune:
-        ctl.retune_pid(None if model is None else classes.half_rule(model))
+        ctl.retune_pid()
 
 
 def _campaign(ctl, plant, todo, dt, rest, per_direction, max_samples, on_row,

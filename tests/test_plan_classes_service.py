@@ -21,6 +21,7 @@ from controller.identification import Phase
 from controller.metrics import summary
 from controller.models import SOPDT
 from controller.modes import TimeOptimalController
+from controller.planlearn import same_model
 from controller.recording import PREROLL
 from plant_sim.catalog import make_plant
 from runtime import sitefile
@@ -95,7 +96,10 @@ def test_identify_with_plan_classes_plans_the_change_on_three_lags_and_settles_a
     bus.setpoint(R)
     started = bus.wait_n("transient_event", 2, timeout=30, kind="transient_started")[-1]
     assert started["r"] == R and started["start"] == "rest"
-    assert started["plan_model"] == plan_back["plan_model"]
+    # The model in force: the last one published, or one no further from it than a
+    # decision worth publishing (controller.planlearn.same_model).
+    assert same_model(classes.from_dict(started["plan_model"]),
+                      classes.from_dict(plan_back["plan_model"]))
     assert len(started["plan"]["segments"]) == 4        # bang, bang, bang, final MV
     done = bus.wait_n("transient_event", 2, timeout=60, kind="transient_done")[-1]
     got = record_settling(done["file"], started)
