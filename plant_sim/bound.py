@@ -517,8 +517,16 @@ def bound(plant, r0: float, r: float, *, band: float = 0.02,
     h = p.scale / _FIRST_DIVS if refine else float(dt)
     if not (math.isfinite(h) and h > 0):
         raise ValueError(f"dt must be finite and > 0 (got {dt})")
+    rest, into, finest, coarse_maps = _refined(p, theta, h, refine)
+    return _assemble(p, theta, rest, into, finest, coarse_maps)
+
+
+def _refined(p: _Problem, theta: float, h: float, refine: bool):
+    """Both objectives on grids halved from ``h`` until each has converged (one grid
+    without ``refine``): ``(rest, into, finest step, the band grids' coarse maps)``."""
     rest, into = _Objective(), _Objective()
     coarse_maps: dict = {}
+    finest = h
     for _ in range(MAX_HALVINGS + 1 if refine else 1):
         # The rest horizon on this grid is needed by both objectives (it bounds the band
         # horizon and sets the band grid's length); the rest LP is cheap.
@@ -541,6 +549,12 @@ def bound(plant, r0: float, r: float, *, band: float = 0.02,
         if rest.converged and into.converged:
             break
         h /= 2.0
+    return rest, into, finest, coarse_maps
+
+
+def _assemble(p: _Problem, theta: float, rest, into, finest: float,
+              coarse_maps: dict) -> Bound:
+    """The :class:`Bound` of the finest grids' figures."""
     n_rest, rest_step, v_rest, _ = rest.result
     t_rest, t_band = rest.t[-1], into.t[-1]
     if t_band > t_rest:
