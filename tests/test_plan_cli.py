@@ -143,3 +143,40 @@ def test_help_imports_neither_numpy_nor_scipy():
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        timeout=60)
     assert "--objective" in p.stdout and p.stdout.strip().splitlines()[-1] == "[]", p.stdout
+
+
+def test_tenth_order_time_to_rest_agrees_with_the_plants_own_bound(capsys):
+    """Issue 14: ``ddc plan --plant tenth-order`` against plant_sim.bound, an independent
+    LP on the plant's own matrices (its t_rest is a grid figure, a slight over-estimate
+    by construction, within 0.2 % of its finer grids)."""
+    from plant_sim.bound import bound
+
+    code, res = plan("--plant", "tenth-order", capsys=capsys)
+    ref = bound(make_plant("tenth-order"), 0.5, 0.65)
+    assert code == 0 and len(res["switches"]) == 11        # ten bangs, then mf
+    assert res["t_rest"] == pytest.approx(ref.t_rest, rel=0.01)
+    assert res["t_rest"] <= ref.t_rest * (1 + 1e-6)         # the continuous plan is no slower
+
+
+def test_twenty_random_sopdt_models_plan_as_ddc_times(capsys):
+    """Issue 14: ``ddc plan`` and ``ddc times`` (the closed form) on 20 random SOPDT
+    models and changes agree to 1e-3 in t2, t4 and t5."""
+    rng = np.random.default_rng(14)
+    for _ in range(20):
+        Kp = float(rng.choice([-1, 1]) * rng.uniform(0.3, 3.0))
+        T, b = float(rng.uniform(1.0, 100.0)), float(rng.uniform(0.05, 1.0))
+        d, a = float(rng.uniform(0.0, 0.5)), 0.0
+        m0, mf = rng.uniform(0.15, 0.85, size=2)
+        m0, mf = float(m0), float(mf)
+        r0, r = 10.0 + Kp * m0, 10.0 + Kp * mf
+        change = ["--r0", repr(r0), "--r", repr(r), "--K", "1", "--k", "0",
+                  "--m0", repr(float(m0))]
+        model = {"kind": "sopdt", "Kp": Kp, "T": T, "b": b, "d": d, "a": a}
+        code, res = plan("--model", json.dumps(model), *change, capsys=capsys)
+        assert main(["times", "--Kp", repr(Kp), "--T", repr(T), "--b", repr(b), "--d",
+                     repr(d), *change, "--json"]) == 0
+        ref = json.loads(capsys.readouterr().out)
+        assert code == 0 and ref["status"] == "ok", (model, r0, r)
+        t, _ = times(res)
+        assert t[1:] == pytest.approx([ref["t2"], ref["t4"]], rel=1e-3), (model, r0, r)
+        assert res["t_rest"] == pytest.approx(ref["t5"], rel=1e-3)
