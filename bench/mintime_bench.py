@@ -144,7 +144,12 @@ def print_table(rows: list[dict]) -> None:
     load = " ".join(f"{v:.2f}" for v in os.getloadavg())
     threads = os.environ.get("OPENBLAS_NUM_THREADS", "-")
     print(f"load average {load}; OPENBLAS_NUM_THREADS={threads}")
-    plans = [r for r in rows if r["unit"] == "ms"]
+    _print_plans([r for r in rows if r["unit"] == "ms"])
+    _print_bands([r for r in rows if r["unit"] == "s"])
+    print()
+
+
+def _print_plans(plans: list[dict]) -> None:
     w = max(len(r["name"]) for r in plans)
     print(f"{'plan (median)':<{w}}  {'after':>9}  {'LPs':>4}  {'before':>9}  {'LPs':>4}  "
           f"{'ratio':>6}  target")
@@ -158,7 +163,9 @@ def print_table(rows: list[dict]) -> None:
         print(f"{r['name']:<{w}}  {r['value']:6.1f} ms  {r['lps']:>4}  {before}  {tgt}")
         if "t_rest_before" in r and abs(r["t_rest_before"] - r["t_rest"]) > 1e-9 * r["t_rest"]:
             print(f"{'':<{w}}    t_rest {r['t_rest']:.9g} s, before {r['t_rest_before']:.9g} s")
-    bands = [r for r in rows if r["unit"] == "s"]
+
+
+def _print_bands(bands: list[dict]) -> None:
     w = max(len(r["name"]) for r in bands)
     print(f"\n{'band exit (default grid)':<{w}}  {'band obj':>9}  {'rest plan':>9}  "
           f"{'before':>9}  {'plan ms':>8}  {'before ms':>9}")
@@ -166,7 +173,6 @@ def print_table(rows: list[dict]) -> None:
         before = (f"{r['t_band_before']:7.3f} s  {r['ms']:8.1f}  {r['ms_before']:9.1f}"
                   if "t_band_before" in r else f"{'-':>9}  {r['ms']:8.1f}")
         print(f"{r['name']:<{w}}  {r['value']:7.3f} s  {r['baseline']:7.3f} s  {before}")
-    print()
 
 
 def main(argv=None) -> int:

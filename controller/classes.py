@@ -390,13 +390,18 @@ def as_sopdt(model) -> SOPDT | None:
     return None
 
 
+#: The planning-model classes beyond the SOPDT (what the mode logic plans N segments on).
+PLAN_CLASSES = (Lags, Underdamped, StateSpace)
+
+
 def half_rule(model) -> SOPDT | None:
     """Skogestad's half rule (SIMC, 2003): the SOPDT a lag chain is tuned from.  Lags
     ``tau_1 >= tau_2 >= ...`` and dead time ``theta``: ``T = tau_1``, minor lag
     ``tau_2 + tau_3 / 2``, dead time ``theta + tau_3 / 2 + sum(tau_4, ...)`` (what the
     lags after the second add to a PID's view of the process is delay).  A positive
     zero shortens the dead time by its own time constant (the rule's treatment of a
-    lead, as far as the dead time lasts).  An SOPDT is itself; other classes: None."""
+    lead, as far as the dead time lasts); a negative one (an inverse response) adds its
+    magnitude to it, as SIMC does.  An SOPDT is itself; other classes: None."""
     if isinstance(model, SOPDT):
         return model
     if not isinstance(model, Lags):
@@ -404,8 +409,7 @@ def half_rule(model) -> SOPDT | None:
     taus = list(model.taus) + [0.0, 0.0]
     T, minor = taus[0], taus[1] + taus[2] / 2.0
     dead = model.dead + taus[2] / 2.0 + sum(taus[3:])
-    if model.zero > 0:
-        dead = max(0.0, dead - model.zero)
+    dead = max(0.0, dead - model.zero) if model.zero > 0 else dead - model.zero
     return SOPDT(model.Kp, T, minor / T, dead / T)
 
 

@@ -94,7 +94,9 @@ RMS_FLOOR = 1e-4
 BIC_MARGIN = 10.0
 #: Least rms difference between another class's response and the SOPDT's (to the
 #: records' MV, each record's mean removed), as a fraction of the PV change: a smaller
-#: difference is immaterial to control (the 2 % band is forty times as wide).
+#: difference is immaterial to control (the 2 % band is forty times as wide).  Which
+#: class fits is this module's question; whether the loop plans on it is decided on a
+#: held-out transient (controller.planlearn).
 MATERIAL = 5e-4
 #: Least damping ratio fitted: below it the oscillation outlasts any record.
 ZETA_MIN = 0.02
@@ -602,19 +604,9 @@ def _strejc_walk(data: _Data, ns: list) -> dict:
 def _choose(fits: dict, held: dict, data: _Data) -> Selection:
     base = fits.get("sopdt")
     ok = {s: f for s, f in fits.items() if f.ok}
-    if not ok:
-        return Selection(base or next(iter(fits.values())), fits,
-                         "no class fitted the records", held)
-    if base is None or not base.ok:
-        best = min(ok.values(), key=lambda f: f.bic)
-        why = base.reason if base is not None else "not tried"
-        return Selection(best, fits, f"the SOPDT did not fit ({why}); {best.spec} has the "
-                         "lowest BIC", held)
-    material = MATERIAL * data.change
-    better = [f for s, f in ok.items() if s != "sopdt" and f.bic < base.bic - BIC_MARGIN
-              and _difference(data, f.model, base.model) >= material]
-    if held:
-        better = [f for f in better if held[f.spec] <= held["sopdt"]]
+    if not ok or base is None or not base.ok:
+        return _choose_without_sopdt(fits, ok, base, held)
+    better = _better_than_sopdt(ok, base, held, data)
     if not better:
         why = (f"no other class lowers the BIC by more than {BIC_MARGIN:g} with a response "
                f"{100 * MATERIAL:g} % of the change (rms) from the SOPDT's"
@@ -628,6 +620,30 @@ def _choose(fits: dict, held: dict, data: _Data) -> Selection:
     if held:
         why += f", held-out rms {held[best.spec]:.3g} vs {held['sopdt']:.3g}"
     return Selection(best, fits, why, held)
+
+
+def _choose_without_sopdt(fits: dict, ok: dict, base, held: dict) -> Selection:
+    """The choice when the SOPDT is no yardstick (not tried or not fitted): the lowest
+    BIC of the classes that fitted, or, if none did, the SOPDT (or the first) anyway."""
+    if not ok:
+        return Selection(base or next(iter(fits.values())), fits,
+                         "no class fitted the records", held)
+    best = min(ok.values(), key=lambda f: f.bic)
+    why = base.reason if base is not None else "not tried"
+    return Selection(best, fits, f"the SOPDT did not fit ({why}); {best.spec} has the "
+                     "lowest BIC", held)
+
+
+def _better_than_sopdt(ok: dict, base, held: dict, data: _Data) -> list:
+    """The fitted classes that beat the SOPDT ``base``: the BIC lower by more than
+    ``BIC_MARGIN``, a response a material fraction of the change away, and (with
+    held-out records) a held-out rms no worse."""
+    material = MATERIAL * data.change
+    better = [f for s, f in ok.items() if s != "sopdt" and f.bic < base.bic - BIC_MARGIN
+              and _difference(data, f.model, base.model) >= material]
+    if held:
+        better = [f for f in better if held[f.spec] <= held["sopdt"]]
+    return better
 
 
 def _difference(data: _Data, a, b) -> float:

@@ -78,6 +78,10 @@ def _model_of(d, where: str) -> SOPDT:
     return m
 
 
+#: The largest planning model a model_update can carry (its schema's taus, A, B, C).
+MAX_PLAN_ORDER = 16
+
+
 def _plan_model_of(d, where: str):
     """The planning model of a model file's ``plan_model`` (None for null)."""
     if d is None:
@@ -87,9 +91,14 @@ def _plan_model_of(d, where: str):
         raise Usage(f"{where}: plan_model must be an object with kind lags, underdamped "
                     "or ss (the SOPDT is \"model\")")
     try:
-        return classes.from_dict(d)
+        model = classes.from_dict(d)
     except ValueError as e:
         raise Usage(f"{where}: plan_model: {e}") from None
+    # What model_update can carry (its schema's maxItems): found here, not at start-up.
+    if classes.linear(model).order > MAX_PLAN_ORDER:
+        raise Usage(f"{where}: plan_model: at most {MAX_PLAN_ORDER} states "
+                    f"(got {classes.linear(model).order})")
+    return model
 
 
 def _model_file(path: str) -> tuple[dict, object | None]:

@@ -174,10 +174,12 @@ class Learning:
         if learn:
             record = (rec["t"], rec["mv"], rec["pv"], float(tr.m_ref))
             sopdt = ctl.model_for(tr.r0, tr.r)        # what the closed form plans with
+            # A record that starts moving breaks the fit's rest start: no evidence.
+            usable = tr.start == "rest"
             fit_seq = self.last_fit["seq"]
 
             def step():
-                plan = self._plan_fit(self.plans.learn, record, sopdt)
+                plan = self._plan_fit(self.plans.learn, record, sopdt, usable)
                 self._deliver(lambda ctl: self._plan_learned(ctl, plan, fit_seq, lg))
             then.append(step)
         return []

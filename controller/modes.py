@@ -256,6 +256,7 @@ class Transient:
     lin: object | None = None
     switched: int = 1          # the last segment (index) an N-segment plan switched to
     predicted: tuple | None = None   # its guard's predicted PV (_prediction)
+    abandoned: bool = False    # the guard handed it to the PID (_abandon)
     t: list = field(default_factory=list)
     mv: list = field(default_factory=list)
     pv: list = field(default_factory=list)
@@ -283,6 +284,7 @@ class Transient:
         self.first_bound, self.second_bound, self.mf = p.first_bound, p.second_bound, p.mf
         self.segments = (None if p.segments is None
                          else [(t + ts, u) for ts, u in p.segments])
+        self.switched, self.predicted = 1, None      # the new plan's, from its start
 
     def schedule(self) -> list:
         """The planned MV as ``[(t, mv), ...]`` (plant time s): the segments, or the
@@ -393,18 +395,7 @@ class TimeOptimalController:
                  noise_sd: float | None = None, plan_model=None,
                  objective: str = DEFAULT_OBJECTIVE) -> None:
         models = model if isinstance(model, dict) else {UP: model, DOWN: model}
-        for m in models.values():
-            why = m.problem()
-            if why:
-                raise ValueError(f"invalid model: {why}")
-        if not mv_max > mv_min:
-            raise ValueError(f"need mv_max > mv_min (got {mv_max}, {mv_min})")
-        if switch_timing not in SWITCH_TIMINGS:
-            raise ValueError(f"switch_timing must be one of {SWITCH_TIMINGS}, "
-                             f"not {switch_timing!r}")
-        if switch_timing == SwitchTiming.AVERAGE and not dt > 0:
-            raise ValueError("switch_timing 'average' needs the sample period dt > 0 "
-                             "(or switch_timing='sample')")
+        self._check_args(models, mv_min, mv_max, dt, switch_timing, noise_sd, objective)
         self.models: dict[str, SOPDT] = {UP: models[UP].normalized(),
                                          DOWN: models[DOWN].normalized()}
         self.mv_min, self.mv_max = float(mv_min), float(mv_max)
@@ -439,8 +430,6 @@ class TimeOptimalController:
         self._events: list[dict] = []
         self.counters = {"samples": 0, "rejected_samples": 0, "setpoints_accepted": 0,
                          "setpoints_refused": 0, "replans": 0, "transients": 0}
-        if noise_sd is not None and not (_finite_number(noise_sd) and noise_sd >= 0):
-            raise ValueError(f"noise_sd must be a finite number >= 0 (got {noise_sd!r})")
         self.estimate = bool(estimate)
         self.est: DisturbanceEstimator | None = None     # made at the first sample
         self._noise_given = noise_sd
@@ -449,9 +438,29 @@ class TimeOptimalController:
         self._evidence: list | None = None    # the model's own record (hold_evidence)
         if self.estimate:
             self.counters["corrections"] = 0
+        self.objective = objective
+
+    @staticmethod
+    def _check_args(models: dict, mv_min: float, mv_max: float, dt: float,
+                    switch_timing: str, noise_sd: float | None, objective: str) -> None:
+        """The constructor's arguments that can be checked on their own (``tau_c`` and
+        ``plan_model`` are checked where they are used); ValueError on the first bad."""
+        for m in models.values():
+            why = m.problem()
+            if why:
+                raise ValueError(f"invalid model: {why}")
+        if not mv_max > mv_min:
+            raise ValueError(f"need mv_max > mv_min (got {mv_max}, {mv_min})")
+        if switch_timing not in SWITCH_TIMINGS:
+            raise ValueError(f"switch_timing must be one of {SWITCH_TIMINGS}, "
+                             f"not {switch_timing!r}")
+        if switch_timing == SwitchTiming.AVERAGE and not dt > 0:
+            raise ValueError("switch_timing 'average' needs the sample period dt > 0 "
+                             "(or switch_timing='sample')")
+        if noise_sd is not None and not (_finite_number(noise_sd) and noise_sd >= 0):
+            raise ValueError(f"noise_sd must be a finite number >= 0 (got {noise_sd!r})")
         if objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
-        self.objective = objective
 
     # ------------------------------------------------------------------ inputs
     def model_for(self, r0: float, r: float) -> SOPDT:
@@ -471,14 +480,21 @@ class TimeOptimalController:
 
     def set_plan_model(self, model, direction: str | None = None) -> None:
         """Plan changes of one direction (both when None) on ``model``, a planning model
-        of :mod:`controller.classes`; None or an SOPDT goes back to the closed form.
+        of :mod:`controller.classes` (``Lags``, ``Underdamped``, ``StateSpace``); None, an
+        SOPDT or a chain of one or two lags (an SOPDT too: :func:`controller.classes.
+        as_sopdt`) goes back to the closed form, the fast path with the fast finish.
         Takes effect at the next change."""
         if isinstance(model, SOPDT):
             model = None
         if model is not None:
+            if not isinstance(model, classes.PLAN_CLASSES):
+                raise ValueError(f"invalid plan model: a {type(model).__name__}, not one of "
+                                 + ", ".join(c.__name__ for c in classes.PLAN_CLASSES))
             why = model.problem()
             if why:
                 raise ValueError(f"invalid plan model: {why}")
+            if classes.as_sopdt(model) is not None:
+                model = None
         for d in (UP, DOWN) if direction is None else (direction,):
             self.plan_models[d] = model
 
@@ -507,11 +523,16 @@ class TimeOptimalController:
     def pid_model(self) -> SOPDT:
         """The SOPDT the default PID is tuned from: with a planning model that is a lag
         chain, its half-rule SOPDT (:func:`controller.classes.half_rule`, SIMC's own
-        reduction, of the ``up`` one: a process the SOPDT fits poorly is tuned from the
-        model that fits it), else :meth:`tuning_model`."""
-        pm = self.plan_models[UP] or self.plan_models[DOWN]
-        half = None if pm is None else classes.half_rule(pm)
-        return self.tuning_model() if half is None else half
+        reduction: a process the SOPDT fits poorly is tuned from the model that fits it;
+        with two direction models, the one whose tuning has the smaller controller gain,
+        as :meth:`tuning_model`), else :meth:`tuning_model`."""
+        halves = [classes.half_rule(self.plan_models[d]) for d in (UP, DOWN)
+                  if self.plan_models[d] is not None]
+        halves = [h for h in halves if h is not None]
+        if not halves:
+            return self.tuning_model()
+        return min(halves, key=lambda m: abs(simc(m, self.tau_c, dt=self.dt)
+                                             .to_parallel().Kc))
 
     def retune_pid(self, model: SOPDT | None = None) -> None:
         """Re-tune the PID by SIMC (with :attr:`tau_c`) from ``model`` (default
@@ -1035,6 +1056,14 @@ class TimeOptimalController:
         # The plan ends here (the record settles from the hand-off); the change's own
         # plan stays in Transient.plan.
         tr.t2, tr.t4, tr.t5 = min(tr.t2, t), min(tr.t4, t), t
+        tr.abandoned = True
+        if tr.lin is not None and self.est is not None:
+            # The SOPDT estimator did not follow the richer plan: start it afresh where
+            # the process is (the PID must not measure its error).
+            est = DisturbanceEstimator(tr.model, pv, self.mv, noise_sd=self._noise_scale(pv))
+            est.update(t, pv, self.mv)
+            self._use_estimator(est)
+            y = self._pid_pv(pv)
         self.pid.set_auto(t, y, tr.r, self.mv)
         self._emit("abandoned", pv=pv, reason="the PV ran ahead of the plan's "
                    f"prediction by more than {GUARD_FRACTION:.0%} of the change: "

@@ -7,24 +7,42 @@ the numerical planner (:mod:`controller.segments`), and on which:
 
 1. **After the step test** the record is fitted in every class and the class chosen by
    :func:`controller.classfit.select_class` (an information criterion that keeps the
-   SOPDT where it fits).  A class other than the SOPDT becomes the planning model.
-2. **After every transient** the newest record is fitted the same way, and the candidate
-   is adopted only when it predicts the records kept from before (held out, at most
-   :data:`MAX_HELD` of them) no worse than the planning model in use, within
-   :data:`HELD_OUT_SLACK` (relative): a fit that explains its own record but not the
-   others would make the next transient worse.  A candidate that is the SOPDT drops the
-   planning model (back to the closed form) on the same test against the SOPDT in use.
+   SOPDT where it fits).  That is a candidate, not yet the planning model: the step test
+   becomes the first held-out record, and a class is planned on only once a transient's
+   record confirms it (2).  A step response hides what a bang-bang record shows (the
+   third-order plant's three lags and the SOPDT's step responses differ by 0.16 % of the
+   change), and a nonlinear plant's step can favour a class its transients refute (the
+   reactor's noise-free step test chose three lags and a zero, whose first increase
+   overshot 97 % against the SOPDT's 53 %).
+2. **After every transient** from rest (one that started moving is no evidence: the fit
+   assumes a record that starts at rest; :meth:`PlanLearner.learn`'s ``usable``; what
+   the plan did, corrected or abandoned, is in the record's MV) the newest record is
+   fitted the same way, and the candidate is adopted only when it predicts the records
+   kept from before (held out, at most :data:`MAX_HELD` of them) no worse than the
+   planning model in use, within :data:`HELD_OUT_SLACK` (relative): a fit that explains
+   its own record but not the others would make the next transient worse.  A candidate
+   that is the SOPDT drops the planning model (back to the closed form) on the same test
+   against the SOPDT in use.  The model in use is refuted, and the candidate taken
+   whatever the held-out figures, when it misses the newest record (which it did not see)
+   by more than :data:`REFUTED` of the change while the candidate predicts the held-out
+   records within that.
+3. A record not uniformly sampled is not classified (the class fit's exact response is
+   fast only on a uniform grid): the decision says so and keeps the model in use.
 
 Prediction error: the model's exact response to a record's MV from the record's rest
 point (:func:`controller.classes.response`; rest PV the mean of the first
-:data:`REST_SAMPLES`), RMS over the record, relative to the record's PV change; the
-figure of a set of records is the largest.
+:data:`REST_SAMPLES`), relative to the record's PV change; the figure of a set of
+records is the RMS over all their samples (pooled, so no one record decides alone).
+
+One learner serves one direction of change: with per-direction models, keep one each.
 
 Pure: no I/O; records are ``(t, m, c, m0)`` (plant time s, MV, PV, rest MV before).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+import math
 
 import numpy as np
 
@@ -36,6 +54,9 @@ __all__ = ["PlanLearner", "PlanDecision", "prediction_error", "MAX_HELD",
 
 #: Records held out for the check (the newest before the candidate's own).
 MAX_HELD = 3
+#: The model in use is refuted by a newest record it misses by more than this fraction of
+#: the change (RMS): a fifth of the 2 % band is a miss the plan could not have made.
+REFUTED = 0.02
 #: A candidate may predict the held-out records this much (relative) worse and still win:
 #: two fits of one exact class differ by rounding, not by what they predict.
 HELD_OUT_SLACK = 0.1
@@ -50,9 +71,9 @@ PREDICTION_FLOOR = 1e-3
 
 
 def prediction_error(model, records) -> float:
-    """Largest relative RMS prediction error of ``model`` over ``records`` (module
+    """Relative RMS prediction error of ``model`` over ``records``, pooled (module
     docstring); 0 for no records, inf for a record without a PV change."""
-    worst = 0.0
+    sq, n = 0.0, 0
     for t, m, c, m0 in records:
         c = np.asarray(c, dtype=float)
         c0 = float(np.mean(c[:REST_SAMPLES]))
@@ -60,8 +81,13 @@ def prediction_error(model, records) -> float:
         if not span > 0:
             return float("inf")
         y = classes.response(model, t, m, m0=m0, c0=c0)
-        worst = max(worst, float(np.sqrt(np.mean((y - c) ** 2))) / span)
-    return worst
+        sq += float(np.sum(((y - c) / span) ** 2))
+        n += c.size
+    return math.sqrt(sq / n) if n else 0.0
+
+
+def _uniform(record) -> bool:
+    return classes.uniform_period(np.asarray(record[0], dtype=float)) is not None
 
 
 @dataclass
@@ -101,21 +127,34 @@ class PlanLearner:
 
     def identified(self, record) -> PlanDecision:
         """The step test's record: choose the class (module docstring, 1)."""
+        if not _uniform(record):
+            return PlanDecision(self.model, False, "step test not uniformly sampled: not "
+                                "classified")
         sel = self._select([record])
         self.records = [record]
-        chosen = None if isinstance(sel.model, SOPDT) else sel.model
-        changed = not same_model(chosen, self.model)
-        self.model = chosen
-        what = "the closed form on the SOPDT" if chosen is None else classes.describe(chosen)
-        return PlanDecision(chosen, changed, f"step test: plan with {what} ({sel.reason})",
+        if sel.model is None:
+            return PlanDecision(self.model, False, f"no class fitted ({sel.reason})")
+        what = ("the SOPDT" if isinstance(sel.model, SOPDT)
+                else classes.describe(sel.model))
+        return PlanDecision(self.model, False, f"step test: {what} fits best "
+                            f"({sel.reason}); held out until a transient confirms a class",
                             _table(sel))
 
-    def learn(self, record, sopdt: SOPDT) -> PlanDecision:
+    def learn(self, record, sopdt: SOPDT, usable: bool = True) -> PlanDecision:
         """A finished transient's record (module docstring, 2); ``sopdt`` the SOPDT model
-        in use (what the closed form would plan with)."""
+        in use (what the closed form would plan with); ``usable`` False for a transient
+        that started moving (kept, not learnt from)."""
+        if not usable:
+            return PlanDecision(self.model, False, "kept: the transient did not start at "
+                                "rest (no evidence)")
+        if not _uniform(record):
+            return PlanDecision(self.model, False, "kept: the record is not uniformly "
+                                "sampled (not classified)")
         held = self.records[-MAX_HELD:]
-        self.records.append(record)
+        self.records = held + [record]
         sel = self._select([record])
+        if sel.model is None:
+            return PlanDecision(self.model, False, f"kept: no class fitted ({sel.reason})")
         if not held:
             return self._adopt(sel, "nothing held out", sopdt)
         current = self.model if self.model is not None else sopdt
@@ -123,6 +162,10 @@ class PlanLearner:
         e_new = max(prediction_error(sel.model, held), PREDICTION_FLOOR)
         if e_new <= e_now * (1.0 + HELD_OUT_SLACK):
             return self._adopt(sel, f"held out: {e_new:.3g} against {e_now:.3g}", sopdt)
+        miss = prediction_error(current, [record])
+        if miss > REFUTED and e_new <= REFUTED:
+            return self._adopt(sel, f"the model in use missed this record by {miss:.3g} "
+                               f"of the change (held out: {e_new:.3g})", sopdt)
         return PlanDecision(self.model, False, f"kept: the fit ({classes.describe(sel.model)})"
                             f" predicts the held-out records worse ({e_new:.3g} against "
                             f"{e_now:.3g})", _table(sel))

@@ -30,14 +30,59 @@ def _short(text: str, n: int = _REASON_MAX) -> str:
     return text if len(text) <= n else text[:n - 3] + "..."
 
 
-#: The fields of the fast finish's, the guard's and the adaptation's events
-#: (controller.modes: ``corrected``, ``abandoned``, ``adapted``, ``adapt_refused``).
-_FINISH = {
+def _started(ev: dict) -> dict:
+    out = dict(r0=ev["r0"], r=ev["r"], m0=ev["m0"], model=ev["model"],
+               plan=plain(ev["plan"]), t_start=ev["t"],
+               direction="up" if ev["r"] >= ev["r0"] else "down",
+               warnings=[_short(w, 500) for w in ev.get("warnings", [])][:16],
+               start=ev.get("start", "rest"))
+    if ev.get("plan_model") is not None:
+        out["plan_model"] = plain(ev["plan_model"])
+    return out
+
+
+def _switched(ev: dict) -> dict:
+    out = {"to": ev["to"], "planned": ev["planned"]}
+    if "segment" in ev:                     # a bang of an N-segment plan
+        out.update(segment=ev["segment"], mv=ev["mv"])
+    return out
+
+
+def _done(ev: dict) -> dict:
+    tr = ev["transient"]
+    t, _, pv = tr.record()
+    return dict(r0=tr.r0, r=tr.r, m0=tr.m_ref, direction=tr.direction, start=tr.start,
+                t_start=tr.t_start, samples=len(tr.t), plan=plain(tr.plan_dict()),
+                model=tr.model.to_dict(),
+                metrics=plain(summary(t, pv, tr.r0, tr.r, t_change=tr.t_start)))
+
+
+def _own(ev: dict) -> dict:
+    """The service's own kinds: every field, a reason shortened."""
+    out = {k: v for k, v in ev.items() if k not in ("kind", "t")}
+    if "reason" in out:
+        out["reason"] = _short(out["reason"])
+    return out
+
+
+#: The fields of each mode-logic event kind (controller.modes); the fast finish's, the
+#: guard's and the adaptation's are ``corrected``, ``abandoned``, ``adapted`` and
+#: ``adapt_refused``.  A kind not here is the service's own (:func:`_own`).
+_FIELDS = {
+    "transient_started": _started,
     "corrected": lambda ev: {"miss": ev["miss"], "plan": plain(ev["plan"])},
     "abandoned": lambda ev: {"to": "REGULATING", "pv": ev["pv"],
                              "reason": _short(ev["reason"])},
     "adapted": lambda ev: {"model": ev["model"]},
     "adapt_refused": lambda ev: {"reason": _short(ev["reason"])},
+    "switched": _switched,
+    "handoff": lambda ev: {"to": "REGULATING", "planned": ev["planned"], "pv": ev["pv"]},
+    "replanned": lambda ev: {"r": ev["r"], "plan": plain(ev["plan"])},
+    "setpoint_refused": lambda ev: {"r": ev["r"], "reason": _short(ev["reason"])},
+    "transient_done": _done,
+    "step_test_done": lambda ev: {"dm": ev["dm"], "m0": ev["m0"], "c0": ev["c0"],
+                                  "settled": ev["settled"],
+                                  "samples": len(ev["record"][0])},
 }
 
 
@@ -46,40 +91,7 @@ def event_message(ev: dict, file: str | None = None) -> dict:
     included).  ``file``: the MCAP file recording the transient, when there is one."""
     kind = ev["kind"]
     msg = {"kind": kind, "t": ev.get("t")}
-    if kind == "transient_started":
-        msg.update(r0=ev["r0"], r=ev["r"], m0=ev["m0"], model=ev["model"],
-                   plan=plain(ev["plan"]), t_start=ev["t"],
-                   direction="up" if ev["r"] >= ev["r0"] else "down",
-                   warnings=[_short(w, 500) for w in ev.get("warnings", [])][:16],
-                   start=ev.get("start", "rest"))
-        if ev.get("plan_model") is not None:
-            msg["plan_model"] = plain(ev["plan_model"])
-    elif kind in _FINISH:
-        msg.update(_FINISH[kind](ev))
-    elif kind == "switched":
-        msg.update(to=ev["to"], planned=ev["planned"])
-        if "segment" in ev:                 # a bang of an N-segment plan
-            msg.update(segment=ev["segment"], mv=ev["mv"])
-    elif kind == "handoff":
-        msg.update(to="REGULATING", planned=ev["planned"], pv=ev["pv"])
-    elif kind == "replanned":
-        msg.update(r=ev["r"], plan=plain(ev["plan"]))
-    elif kind == "setpoint_refused":
-        msg.update(r=ev["r"], reason=_short(ev["reason"]))
-    elif kind == "transient_done":
-        tr = ev["transient"]
-        t, _, pv = tr.record()
-        msg.update(r0=tr.r0, r=tr.r, m0=tr.m_ref, direction=tr.direction, start=tr.start,
-                   t_start=tr.t_start, samples=len(tr.t), plan=plain(tr.plan_dict()),
-                   model=tr.model.to_dict(),
-                   metrics=plain(summary(t, pv, tr.r0, tr.r, t_change=tr.t_start)))
-    elif kind == "step_test_done":
-        msg.update(dm=ev["dm"], m0=ev["m0"], c0=ev["c0"], settled=ev["settled"],
-                   samples=len(ev["record"][0]))
-    else:                                   # the service's own kinds
-        msg.update({k: v for k, v in ev.items() if k not in ("kind", "t")})
-        if "reason" in msg:
-            msg["reason"] = _short(msg["reason"])
+    msg.update(_FIELDS.get(kind, _own)(ev))
     if file is not None:
         msg["file"] = str(file)
     return msg
@@ -87,12 +99,12 @@ def event_message(ev: dict, file: str | None = None) -> dict:
 
 def event_line(msg: dict) -> str:
     """One readable log line for a ``transient_event`` message."""
-    parts = [msg["kind"], *_change_parts(msg), *_detail_parts(msg)]
+    parts = [msg["kind"], *_change_parts(msg), *_plan_parts(msg), *_detail_parts(msg)]
     return ": ".join(parts[:1]) + (": " + "; ".join(parts[1:]) if parts[1:] else "")
 
 
 def _change_parts(msg: dict) -> list[str]:
-    """The change, switch, plan and model of an event line."""
+    """The change, switch and predicted miss of an event line."""
     parts = []
     if "r0" in msg and "r" in msg:
         parts.append(f"{msg['r0']:.6g} -> {msg['r']:.6g}")
@@ -106,6 +118,12 @@ def _change_parts(msg: dict) -> list[str]:
         parts.append("from a moving process")
     if "miss" in msg:
         parts.append(f"predicted miss {msg['miss']:+.4g}")
+    return parts
+
+
+def _plan_parts(msg: dict) -> list[str]:
+    """The plan, segment and models of an event line."""
+    parts = []
     plan = msg.get("plan")
     if plan and msg["kind"] in ("transient_started", "replanned", "corrected"):
         parts.append(f"t2 {plan['t2']:.4g} t4 {plan['t4']:.4g} t5 {plan['t5']:.4g} s after "

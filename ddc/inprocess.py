@@ -422,14 +422,19 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
     plant.reset(m0)
     ctl = _controller(model0, plant, dt, m0, tau_c, switch_timing, per_direction,
                       rel_rms_limit, step_test)
-    ctl.plan_learner = None
+    ctl.plan_learners = None
     if plan_classes:
         from controller.planlearn import PlanLearner
-        ctl.plan_learner = PlanLearner()
+        # One learner per direction with per-direction models (a nonlinear plant's two
+        # directions are two processes), else one for both.
+        one = PlanLearner()
+        ctl.plan_learners = ({"up": PlanLearner(), "down": PlanLearner()} if per_direction
+                             else {"up": one, "down": one})
         if step_test is not None:
             t_, m_, c_ = step_test["record"]
-            pd = ctl.plan_learner.identified((t_, m_, c_, step_test["m0"]))
-            _use_plan_model(ctl, pd.model, retune)
+            for d, lr in _distinct(ctl.plan_learners):
+                pd = lr.identified((t_, m_, c_, step_test["m0"]))
+                _use_plan_model(ctl, pd.model, retune, d if per_direction else None)
     rows: list[CampaignRow] = []
     todo = list(setpoints)
     return _campaign(ctl, plant, todo, dt, rest, per_direction, max_samples, on_row,
@@ -453,13 +458,42 @@ def _controller(model0, plant, dt, m0, tau_c, switch_timing, per_direction,
     return ctl
 
 
-def _use_plan_model(ctl: TimeOptimalController, model, retune: bool) -> None:
-    """Plan on ``model`` (None: the closed form) and, with ``retune``, re-tune the PID
-    (:meth:`~controller.modes.TimeOptimalController.pid_model`: from the planning
-    model's half-rule SOPDT when it has one)."""
-    ctl.set_plan_model(model)
+def _distinct(learners: dict):
+    """``(direction, learner)`` once per distinct learner."""
+    seen = []
+    for d, lr in learners.items():
+        if all(lr is not x for x in seen):
+            seen.append(lr)
+            yield d, lr
+
+
+def _use_plan_model(ctl: TimeOptimalController, model, retune: bool,
+                    direction: str | None = None) -> None:
+    """Plan on ``model`` (None: the closed form) for ``direction`` (None: both) and, with
+    ``retune``, re-tune the PID (:meth:`~controller.modes.TimeOptimalController.
+    pid_model`: from the planning model's half-rule SOPDT when it has one)."""
+    ctl.set_plan_model(model, direction)
     if retune:
         ctl.retune_pid()
+
+
+def _plan_learning(ctl: TimeOptimalController, tr, rec, per_direction: bool,
+                   retune: bool) -> dict | None:
+    """The plan learner's step on a finished transient (adopting its decision), as a
+    plain dict; a failure of the fit is said in the dict, never raised (the service does
+    the same)."""
+    learners = getattr(ctl, "plan_learners", None)
+    if learners is None:
+        return None
+    usable = tr.start == "rest"
+    try:
+        pd = learners[tr.direction].learn((*rec, tr.m_ref), ctl.model_for(tr.r0, tr.r),
+                                          usable=usable)
+    except (ValueError, TypeError, ArithmeticError, np.linalg.LinAlgError) as e:
+        return {"plan_model": None, "changed": False,
+                "reason": f"plan learning failed: {type(e).__name__}: {e}"}
+    _use_plan_model(ctl, pd.model, retune, tr.direction if per_direction else None)
+    return pd.to_dict()
 
 
 def _campaign(ctl, plant, todo, dt, rest, per_direction, max_samples, on_row,
@@ -570,11 +604,7 @@ def _learn(ctl: TimeOptimalController, tr, per_direction: bool,
             ctl.retune_pid()
     row_fit = {**fit.to_dict(), "adoption": d.reason,
                "adopted_model": d.model.to_dict() if d.adopt else None}
-    plan_fit = None
-    if getattr(ctl, "plan_learner", None) is not None:
-        pd = ctl.plan_learner.learn((*rec, tr.m_ref), ctl.model_for(tr.r0, tr.r))
-        _use_plan_model(ctl, pd.model, retune)
-        plan_fit = pd.to_dict()
+    plan_fit = _plan_learning(ctl, tr, rec, per_direction, retune)
     from controller import classes
     return CampaignRow(tr.r0, tr.r, tr.model, tr.plan_dict(),
                        summary(rec[0], rec[2], tr.r0, tr.r, t_change=tr.t_start),

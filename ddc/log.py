@@ -304,30 +304,40 @@ def follow_line(m) -> str | None:
         extra = f"  mv {fmt(msg['mv_applied'])}" if "mv_applied" in msg else ""
         return f"{ts}  pv {fmt(msg['pv'])}{extra}"
     if m.kind == "transient_event":
-        parts = [f"{ts}  event {msg['kind']}"]
-        if "r0" in msg or "r" in msg:
-            parts.append(f"{fmt(msg.get('r0'))} -> {fmt(msg.get('r'))}")
-        if "to" in msg:
-            parts.append(f"to {msg['to']}")
-        plan = msg.get("plan") or {}
-        if plan:
-            parts.append(" ".join(f"{k} {fmt(plan.get(k))}" for k in ("t2", "t4", "t5")))
-        if "reason" in msg:
-            parts.append(msg["reason"])
-        return "  ".join(parts)
+        return _follow_event(ts, msg)
     if m.kind == "setpoint":
         return f"{ts}  setpoint {fmt(msg['r'])}"
     if m.kind == "fit_result":
         return f"{ts}  fit {msg['verdict']}: {_model_text(msg)}"
     if m.kind == "model_update":
-        line = f"{ts}  model {msg['source']} ({msg['direction']}): {_model_text(msg['model'])}"
-        if "plan_model" in msg:             # version 2: the planning model too
-            from controller.wire import plan_model_text
-            pm = msg["plan_model"]
-            line += "  planning on " + ("the SOPDT (closed form)" if pm is None
-                                        else plan_model_text(pm))
-        return line
+        return _follow_model_update(ts, msg)
     return None
+
+
+def _follow_event(ts: str, msg: dict) -> str:
+    """:func:`follow_line` of a ``transient_event`` (``ts``: its time, printed)."""
+    parts = [f"{ts}  event {msg['kind']}"]
+    if "r0" in msg or "r" in msg:
+        parts.append(f"{fmt(msg.get('r0'))} -> {fmt(msg.get('r'))}")
+    if "to" in msg:
+        parts.append(f"to {msg['to']}")
+    plan = msg.get("plan") or {}
+    if plan:
+        parts.append(" ".join(f"{k} {fmt(plan.get(k))}" for k in ("t2", "t4", "t5")))
+    if "reason" in msg:
+        parts.append(msg["reason"])
+    return "  ".join(parts)
+
+
+def _follow_model_update(ts: str, msg: dict) -> str:
+    """:func:`follow_line` of a ``model_update`` (``ts``: its time, printed)."""
+    line = f"{ts}  model {msg['source']} ({msg['direction']}): {_model_text(msg['model'])}"
+    if "plan_model" in msg:             # version 2: the planning model too
+        from controller.wire import plan_model_text
+        pm = msg["plan_model"]
+        line += "  planning on " + ("the SOPDT (closed form)" if pm is None
+                                    else plan_model_text(pm))
+    return line
 
 
 def run_follow(args) -> int:

@@ -94,17 +94,24 @@ def _one_loop(args) -> sitefile.SiteSpec:
         loop["model"] = {"Kp": m.Kp, "T": m.T, "b": m.b, "d": m.d, "a": m.a}
     if args.per_direction:
         loop["per_direction"] = True
-    if args.plan_classes:
+    if getattr(args, "plan_classes", False):      # callers building their own args
         loop["plan_classes"] = True
-    if args.noise:
-        loop["noise"] = args.noise
-    if args.load:
-        loop["load"] = [str(spec) for spec in args.load]
-    if args.noise or args.load or args.seed is not None:
-        loop["seed"] = 1 if args.seed is None else args.seed
+    loop.update(_disturbances(args))
     site = {"clock": "realtime" if args.speed else "lockstep", "speed": args.speed or 1.0,
             "processes": "per-loop"}
     return sitefile.from_dict({"site": site, "loop": [loop]}, "the command line")
+
+
+def _disturbances(args) -> dict:
+    """The single-loop flags' noise, loads and their seed, as site-file loop keys."""
+    out = {}
+    if args.noise:
+        out["noise"] = args.noise
+    if args.load:
+        out["load"] = [str(spec) for spec in args.load]
+    if args.noise or args.load or args.seed is not None:
+        out["seed"] = 1 if args.seed is None else args.seed
+    return out
 
 
 def _load(args) -> sitefile.SiteSpec:

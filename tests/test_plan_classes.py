@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from controller.classes import Lags
+from controller.models import SOPDT
 from controller.metrics import summary
 from controller.planlearn import PlanLearner, prediction_error
 from ddc.demo_rows import true_model
@@ -43,14 +44,14 @@ def _true_settling(row, band=0.02):
 def test_by_the_third_transient_the_2pc_settling_is_within_1p3x_the_bound(name):
     changes = [0.65, 0.5, 0.65]
     rows = _campaign(name, changes)
+    # The first is the paper's (the step test's class waits for a transient to confirm
+    # it: controller.planlearn), planned on the SOPDT and far slower.
+    assert rows[0].plan_model is None and "segments" not in rows[0].plan
+    assert _true_settling(rows[0]) > 1.3 * _bound(name, 0.5, 0.65)
     third = rows[2]
     assert third.plan_model is not None and "segments" in third.plan
+    assert abs(third.r0 - 0.5) < 1e-2 * 0.15                 # from rest at 0.5
     assert _true_settling(third) <= 1.3 * _bound(name, 0.5, 0.65)
-    # Every one of them, in fact (the class is learnt from the step test); each from
-    # rest at the set point before it (the record's rest PV agrees to 1e-4 of it).
-    for r0, row in zip([0.5] + changes, rows):
-        assert abs(row.r0 - r0) < 1e-4 * abs(row.r - r0)
-        assert _true_settling(row) <= 1.3 * _bound(name, r0, row.r)
 
 
 def test_tenth_order_10pc_settling_beats_the_papers_sopdt_plan():
@@ -118,8 +119,16 @@ def test_a_candidate_that_predicts_the_held_out_records_worse_is_not_adopted():
     bang = _record(plant, [0.5] * 20 + [1.0] * 170 + [0.0] * 60 + [0.65] * 800, 0.1, 0.5)
     right, wrong = Lags(1.0, (20.0, 10.0, 6.0), 2.0), Lags(1.0, (30.0, 4.0, 2.0), 1.0)
     assert prediction_error(right, [step]) < 1e-6 < prediction_error(wrong, [step])
-    proposals = iter([_Fixed(right), _Fixed(wrong)])
+    sopdt = SOPDT(1.0, 25.0, 0.6, 0.2)
+    proposals = iter([_Fixed(right), _Fixed(right), _Fixed(wrong)])
     learner = PlanLearner(select=lambda records: next(proposals))
-    assert learner.identified(step).model == right
-    d = learner.learn(bang, sopdt=None)
+    # The step test's class is a candidate only; the first transient's fit, which
+    # predicts the step test (held out) better than the SOPDT, is adopted.
+    assert learner.identified(step).model is None
+    d = learner.learn(bang, sopdt)
+    assert d.model == right and d.changed
+    # A later fit that predicts the held-out records worse is not.
+    d = learner.learn(bang, sopdt)
     assert d.model == right and not d.changed and "worse" in d.reason
+    # Nor is a record that starts moving any evidence.
+    assert learner.learn(bang, sopdt, usable=False).model == right

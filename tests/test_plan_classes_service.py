@@ -39,25 +39,26 @@ SOPDT0 = SOPDT(1.0, 16.1, 1.0, 0.366)
 R0, R = 0.5, 0.65
 
 
-def in_process_settling(sopdt: SOPDT, plan_model, duration: float = 150.0) -> float:
-    """2 % settling (s from the change) of R0 -> R on a fresh catalog plant at rest,
+def in_process_settling(sopdt: SOPDT, plan_model, duration: float = 150.0,
+                        r0: float = R0, r: float = R) -> float:
+    """2 % settling (s from the change) of r0 -> r on a fresh catalog plant at rest,
     with the mode logic the service runs (its default tuning and switch timing) on
     ``sopdt`` and ``plan_model`` (None: the closed form)."""
     plant = make_plant(PLANT)
     dt = plant.scenario.dt
-    m0 = plant.steady_mv(R0)
+    m0 = plant.steady_mv(r0)
     plant.reset(m0)
     ctl = TimeOptimalController(sopdt, plant.mv_min, plant.mv_max, dt=dt, mv0=m0,
-                                setpoint=R0, preroll=PREROLL, plan_model=plan_model)
+                                setpoint=r0, preroll=PREROLL, plan_model=plan_model)
     n = PREROLL + int(round(duration / dt)) + 1
     t = (np.arange(n) - PREROLL) * dt
     pv = np.empty(n)
     for i in range(n):
         pv[i] = plant.pv
         if i == PREROLL:
-            ctl.request_setpoint(R)
+            ctl.request_setpoint(r)
         plant.step(dt, ctl.on_sample(float(t[i]), pv[i]))
-    return summary(t, pv, R0, R, t_change=0.0)["settling_2"]
+    return summary(t, pv, r0, r, t_change=0.0)["settling_2"]
 
 
 def record_settling(path, started) -> float:
@@ -80,34 +81,42 @@ def test_identify_with_plan_classes_plans_the_change_on_three_lags_and_settles_a
     start_plant3(services, router, loop)
     ctl = start_controller(services, router, loop, tmp_path, "--identify", "--plan-classes")
     ident = bus.wait_n("model_update", 1, timeout=60)[0]
-    assert ident["source"] == "identify" and ident["version"] == 2
-    pm = ident["plan_model"]
-    assert pm["kind"] == "lags" and len(pm["taus"]) == 3
-    assert pm["taus"] == pytest.approx(TAUS, rel=0.05)
-    assert pm["dead"] == pytest.approx(DEAD, abs=0.2)
-    # The way back to the pre-test PV is refitted, and its record classified again: the
-    # same three lags (to SAME_REL), which is no news, or a v2 update with the new ones.
+    # The step test's class is a candidate only (controller.planlearn): the loop plans
+    # on the SOPDT until a transient's record confirms a class.
+    assert ident["source"] == "identify" and ident.get("plan_model") is None
+    # The way back to the pre-test PV starts moving: no evidence of a class.
     back = bus.wait_n("fit_result", 1, timeout=60, source="refit")[0]
     bus.wait_status(lambda s: s["mode"] == "REGULATING" and s["t"] >= back["t"] + 40.0,
                     timeout=30)
-    plan_back = [m for m in bus.get("model_update") if "plan_model" in m][-1]
-    assert plan_back["version"] == 2 and plan_back["plan_model"]["kind"] == "lags"
+    # A first change from rest, on the closed form; its record confirms three lags.
+    bus.setpoint(0.6)
+    first = bus.wait_n("transient_event", 2, timeout=30, kind="transient_started")[-1]
+    assert "segments" not in first["plan"] and "plan_model" not in first
+    fit1 = bus.wait_n("fit_result", 2, timeout=60, source="refit")[-1]
+    plan_back = bus.wait_n("model_update", 1, timeout=60, fit_seq=fit1["seq"])[-1]
+    assert plan_back["version"] == 2
+    pm = plan_back["plan_model"]
+    assert pm["kind"] == "lags" and len(pm["taus"]) == 3
+    assert pm["taus"] == pytest.approx(TAUS, rel=0.05)
+    assert pm["dead"] == pytest.approx(DEAD, abs=0.2)
+    bus.wait_status(lambda s: s["mode"] == "REGULATING" and s["t"] >= fit1["t"] + 40.0,
+                    timeout=30)
 
     bus.setpoint(R)
-    started = bus.wait_n("transient_event", 2, timeout=30, kind="transient_started")[-1]
+    started = bus.wait_n("transient_event", 3, timeout=30, kind="transient_started")[-1]
     assert started["r"] == R and started["start"] == "rest"
     # The model in force: the last one published, or one no further from it than a
     # decision worth publishing (controller.planlearn.same_model).
     assert same_model(classes.from_dict(started["plan_model"]),
                       classes.from_dict(plan_back["plan_model"]))
     assert len(started["plan"]["segments"]) == 4        # bang, bang, bang, final MV
-    done = bus.wait_n("transient_event", 2, timeout=60, kind="transient_done")[-1]
+    done = bus.wait_n("transient_event", 3, timeout=60, kind="transient_done")[-1]
     got = record_settling(done["file"], started)
     ref = in_process_settling(SOPDT.from_dict(started["model"]),
-                              classes.from_dict(started["plan_model"]))
+                              classes.from_dict(started["plan_model"]), r0=0.6)
     assert got <= 1.1 * ref, (got, ref)
     # The closed form on the same SOPDT is far slower here: the segments are the gain.
-    assert in_process_settling(SOPDT.from_dict(started["model"]), None) > 1.5 * got
+    assert in_process_settling(SOPDT.from_dict(started["model"]), None, r0=0.6) > 1.5 * got
     switched = [e for e in bus.events("switched") if e["t"] > started["t"]]
     assert [e.get("segment") for e in switched].count(2) == 1      # the third bang
     assert services.stop(ctl) == 0
@@ -182,17 +191,21 @@ def test_plan_decisions_go_into_the_records_files_and_survive_a_plant_restart(tm
     from ddc.log import follow_line
 
     # Every decision is news here (a refit of the exact class moves its figures only in
-    # the sixth digit, which is otherwise not published): the way back's goes out.
+    # the sixth digit, which is otherwise not published).
     monkeypatch.setattr(planlearn, "same_model", lambda a, b, rel=0.0: False)
     r = Rig3(tmp_path, plan_classes=True)
     r.until(lambda: r.svc.ident.phase is Phase.FITTING)
     r.worker.run_all()
     (ident,) = r.msgs("/model")
-    assert ident["version"] == 2 and ident["plan_model"]["kind"] == "lags"
-    assert r.svc.ctl.plan_models == {"up": classes.from_dict(ident["plan_model"]),
-                                     "down": classes.from_dict(ident["plan_model"])}
-    r.until(lambda: r.events("transient_done"))            # the way back
-    (done,) = r.events("transient_done")
+    # The step test's class waits for a transient to confirm it.
+    assert ident["version"] == 2 and ident["plan_model"] is None
+    assert r.svc.ctl.plan_models == {"up": None, "down": None}
+    r.until(lambda: r.events("transient_done"))            # the way back (moving)
+    r.worker.run_all()
+    r.step(300)
+    r.setpoint(R, 1)                                         # from rest: evidence
+    r.until(lambda: len(r.events("transient_done")) == 2)
+    done = r.events("transient_done")[-1]
     r.worker.run_all()
     fit, plan = r.msgs("/fit")[-1], r.msgs("/model")[-1]
     assert fit["source"] == "refit" and plan["fit_seq"] == fit["seq"]
@@ -211,7 +224,7 @@ def test_plan_decisions_go_into_the_records_files_and_survive_a_plant_restart(tm
     r.step(3)
     assert r.svc.ctl.plan_models["up"] == classes.from_dict(plan["plan_model"])
     r.step(300)
-    r.setpoint(R, 1)
+    r.setpoint(R0, 2)
     r.step(2)
     started = r.events("transient_started")[-1]
     assert len(started["plan"]["segments"]) == 4
