@@ -82,6 +82,9 @@ def add_parser(sub) -> None:
                    help="minimum time to rest at r (default) or into the band and staying")
     p.add_argument("--band", type=finite, default=0.02,
                    help="band half-width, fraction of the change (default 0.02)")
+    p.add_argument("--rate", type=positive, metavar="MV_PER_S",
+                   help="MV rate limit, MV units per s (the plan is then the LP's grid "
+                        "sequence, not bang-bang)")
     p.add_argument("--dt", type=positive, help="LP grid period, s (default: time scale/200)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=run)
@@ -229,7 +232,7 @@ def run(args) -> int:
     model, x0, u_hist = _start(model, args, "offset" in d and args.model is not None)
     dt = _dt(model) if args.dt is None else args.dt
     res = minimum_time(model, x0, u_hist, r, K, k, dt, objective=args.objective,
-                       band=args.band)
+                       band=args.band, rate=args.rate)
     try:                                     # the PV now, with the MV of the last instant
         last = u_hist if isinstance(u_hist, (int, float)) else u_hist[-1][1]
         y0 = float(output_at(model, x0, u_hist, [(0.0, last)], [0.0])[0])
@@ -238,7 +241,7 @@ def run(args) -> int:
     out = {"status": res.status, "switches": [{"t": t, "mv": m} for t, m in res.switches],
            "mf": res.mf, "t_rest": res.t_rest, "t_band": res.t_band, "model": d,
            "reason": res.reason, "objective": args.objective, "r0": y0, "r": r, "K": K,
-           "k": k, "dt": dt, "polished": res.polished}
+           "k": k, "dt": dt, "polished": res.polished, "rate": args.rate}
     if args.json:
         print_json(out)
     else:

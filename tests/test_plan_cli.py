@@ -180,3 +180,18 @@ def test_twenty_random_sopdt_models_plan_as_ddc_times(capsys):
         t, _ = times(res)
         assert t[1:] == pytest.approx([ref["t2"], ref["t4"]], rel=1e-3), (model, r0, r)
         assert res["t_rest"] == pytest.approx(ref["t5"], rel=1e-3)
+
+
+def test_a_rate_limit_is_respected_and_still_ends_at_rest(capsys):
+    """``--rate``: no MV move faster than the limit (from the MV at rest, into mf), and
+    the plant simulated under the sequence is at rest at r at t_rest; slower than the
+    bang-bang plan."""
+    code, free = plan("--plant", "third-order", capsys=capsys)
+    code, res = plan("--plant", "third-order", "--rate", "0.2", capsys=capsys)
+    assert code == 0 and res["status"] == "ok" and not res["polished"]
+    t, mv = times(res)
+    # Each entry is the MV from one sample on: a move of at most rate x dt per sample.
+    assert np.all(np.abs(np.diff([0.5] + mv)) <= 0.2 * res["dt"] * (1 + 1e-6))
+    plant = simulate("third-order", res["switches"], res["t_rest"])
+    assert plant.pv == pytest.approx(0.65, abs=1e-5)
+    assert res["t_rest"] > free["t_rest"]
