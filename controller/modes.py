@@ -1235,6 +1235,9 @@ class TimeOptimalController:
                "models": {d: m.to_dict() for d, m in self.models.items()},
                "counters": dict(self.counters), "plan": None,
                "estimate": self._estimate_snapshot()}
+        if any(self.plan_models.values()):
+            out["plan_models"] = {d: None if m is None else classes.to_dict(m)
+                                  for d, m in self.plan_models.items()}
         if tr is not None:
             out["plan"] = tr.plan_dict()
             if self.mode in ON_PLAN and self.t is not None:

@@ -173,6 +173,8 @@ def status_message(st: dict, *, condition: str, identifying: bool, models_known:
         msg["time_left"] = st["time_left"]
     if st.get("estimate") is not None:
         msg["estimate"] = plain(st["estimate"])
+    if st.get("plan_models") is not None:
+        msg["plan_models"] = plain(st["plan_models"])
     counters = dict(st["counters"])
     counters.update(extra.pop("counters", {}))
     msg["counters"] = counters

@@ -148,6 +148,9 @@ def _print_controller(c: dict) -> None:
     if model:
         print(f"model       Kp {fmt(model.get('Kp'))}  T {fmt(model.get('T'), 's')}  "
               f"b {fmt(model.get('b'))}  d {fmt(model.get('d'))}")
+    plan = (c.get("plan_models") or {}).get("up")
+    if plan:
+        print(f"planning    {_plan_text(plan)}  (N-segment plans)")
 
 
 def _supervisor_line(s: dict) -> str:
@@ -207,3 +210,10 @@ def _bad_total(r: dict) -> str:
     if not bad:
         return "-"
     return "?" if None in bad.values() else str(sum(bad.values()))
+
+
+def _plan_text(d: dict) -> str:
+    """A planning model in words; the model classes (numpy) are imported only when a
+    status carries one, so ``ddc status`` starts as fast as before."""
+    from controller.wire import plan_model_text
+    return plan_model_text(d)

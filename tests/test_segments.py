@@ -179,3 +179,24 @@ def test_a_bad_plan_model_is_refused():
     with pytest.raises(ValueError, match="plan model"):
         TimeOptimalController(SOPDT(1.0, 20.0, 0.5, 0.1), 0.0, 1.0, dt=0.1,
                               plan_model=bad)
+
+
+def test_the_status_carries_the_planning_model_and_validates_on_the_wire():
+    from controller import wire
+    from schemas import codec
+
+    plant = make_plant("third-order")
+    dt = plant.scenario.dt
+    ctl = _controller(plant, dt)
+    rows, events = _run(plant, ctl, 10.0, 0.65, 40.0, dt)
+    st = ctl.status()
+    assert st["plan_models"]["up"]["kind"] == "lags" and st["plan"]["segments"]
+    msg = wire.status_message(st, condition="OK", identifying=False, models_known=True,
+                              extra={})
+    back = codec.decode("controller_status",
+                        codec.encode("controller_status", {"loop": "L", "seq": 1, **msg}), "L")
+    assert back["plan_models"] == st["plan_models"]
+    # Without a planning model the status is as it was (no key).
+    plain = TimeOptimalController(SOPDT(1.0, 20.0, 0.5, 0.1), 0.0, 1.0, dt=dt)
+    plain.on_sample(0.0, 0.5)
+    assert "plan_models" not in plain.status()
