@@ -100,7 +100,7 @@ from .pid import PID
 from .plan import plan_from_state
 from . import classes
 from .mintime import output_at
-from .segments import mean_mv, plan_segments, rest_start, state_after
+from .segments import mean_mv, plan_segments, rest_start, state_after, time_scale
 from .refit import refit_joint
 from .switching import DEGENERATE, INVALID, SwitchingResult, switching_times
 from .tuning import DEFAULT_TAU_C, closed_loop_tc, pid_from_model, simc
@@ -174,6 +174,8 @@ RECHECK_BAND = 0.5
 #: against the plan's 53 %; at 0.5 the Eq 8 plant from half its gain is still caught
 #: (first IAE 1.04x the PID alone's, 1.73x without the guard).
 GUARD_FRACTION = 0.5
+#: Samples a planning model's open-loop track (modes._Track) is kept for.
+TRACK_SAMPLES = 20000
 #: Instants the guard's prediction of an N-segment plan is made at (to t5), interpolated
 #: between: its error is far below GUARD_FRACTION of the change.
 GUARD_POINTS = 400
@@ -309,6 +311,27 @@ class Transient:
         """Time-average (MV units) over ``[t, t + h]`` of the planned MV
         (:meth:`schedule`)."""
         return mean_mv(self.schedule(), t, h)
+
+
+class _Track:
+    """The MV applied since the last change from rest (plant time s, MV units), from
+    which a planning model's state is rebuilt for a change asked for while the process
+    moves, or a re-plan: the model driven open loop from that rest point.  Kept for at
+    most :data:`TRACK_SAMPLES` samples (beyond, the process has long been at rest)."""
+
+    def __init__(self, t0: float, c_ref: float, m_ref: float) -> None:
+        self.t0, self.c_ref, self.m_ref = t0, c_ref, m_ref
+        self.mv: list = []
+
+    def add(self, t: float, mv: float) -> bool:
+        """The MV sent at ``t``; False when the track is full (drop it)."""
+        self.mv.append((t - self.t0, mv))
+        return len(self.mv) <= TRACK_SAMPLES
+
+    def state(self, lin, t: float):
+        """``(x0, u_hist)`` of ``lin`` (linear about this rest point) at plant time
+        ``t``."""
+        return state_after(lin, self.m_ref, self.mv, t - self.t0)
 
 
 class TimeOptimalController:
@@ -463,6 +486,9 @@ class TimeOptimalController:
             raise ValueError(f"objective must be one of {OBJECTIVES}, not {objective!r}")
 
     # ------------------------------------------------------------------ inputs
+    #: The MV since the last change from rest (:class:`_Track`), None before one.
+    _track: _Track | None = None
+
     def model_for(self, r0: float, r: float) -> SOPDT:
         return self.models[UP if r >= r0 else DOWN]
 
@@ -636,6 +662,8 @@ class TimeOptimalController:
             self._start(t, r)
         self.mv = self._advance(t, pv)
         self._recent.append((t, self.mv, pv))
+        if self._track is not None and not self._track.add(t, self.mv):
+            self._track = None
         self._note_rest(t, pv)
         self._record(t, pv)
         return self.mv
@@ -800,45 +828,52 @@ class TimeOptimalController:
         transient's rest point and model), otherwise from the rest point with the model
         of the change's direction."""
         if self._on_plan():
-            tr = self.transient
-            if tr.lin is not None:
-                x0, hist = state_after(tr.lin, tr.m_ref, self._applied(tr),
-                                       self.t - tr.t_start)
-                res = plan_segments(tr.lin, x0, hist, r, self.mv_max, self.mv_min,
-                                    objective=self.objective, band=self.settle_band)
-                return _Plan(res, True, tr.c_ref, tr.m_ref, tr.model, self.est,
-                             plan_model=tr.plan_model, lin=tr.lin)
-            if self.est is not None:
-                res = plan_with_disturbance(self.est, r, self.mv_max, self.mv_min)
-            else:
-                mf = tr.m_ref + (r - tr.c_ref) / tr.model.Kp
-                res = plan_from_state(tr.model, tr.state, mf, self.mv_max, self.mv_min)
-            return _Plan(res, True, tr.c_ref, tr.m_ref, tr.model, self.est)
+            return self._replan_of(r)
         c_ref, m_ref = self._rest_point()
         model = self.model_for(c_ref, r)
         res = switching_times(model, c_ref, r, self.mv_max, self.mv_min, m0=m_ref)
-        est, start = None, REST
-        if self.est is not None and res.status not in (DEGENERATE, INVALID):
-            if self._at_rest(r, c_ref):
-                # Anchored at the rest point: a linear model is planned with about where
-                # the process is now (a nonlinear plant's next rest point is nearer this
-                # one than the last anchor), and the running estimate's disturbance,
-                # still converging after the last transient, does not enter the plan.
-                est = self._fresh_estimator(model)
-            else:
-                # Moving: from where the process is, under whatever load.
-                est, start = self.est, MOVING
-                if est.model != model.normalized():
-                    est = self._fresh_estimator(model)
-            pm = self.plan_models[UP if r >= c_ref else DOWN]
-            if start == REST and pm is not None:
-                return self._plan_segments(r, c_ref, m_ref, model, est, pm)
-            res = plan_with_disturbance(est, r, self.mv_max, self.mv_min)
-        elif self.est is None and res.status not in (DEGENERATE, INVALID):
-            pm = self.plan_models[UP if r >= c_ref else DOWN]
+        pm = self.plan_models[UP if r >= c_ref else DOWN]
+        if res.status in (DEGENERATE, INVALID):
+            return _Plan(res, False, c_ref, m_ref, model)
+        if self.est is None:
             if pm is not None:
                 return self._plan_segments(r, c_ref, m_ref, model, None, pm)
+            return _Plan(res, False, c_ref, m_ref, model)
+        est, start = None, REST
+        if self._at_rest(r, c_ref) and not self._model_moving(pm, r, c_ref):
+            # Anchored at the rest point: a linear model is planned with about where
+            # the process is now (a nonlinear plant's next rest point is nearer this
+            # one than the last anchor), and the running estimate's disturbance,
+            # still converging after the last transient, does not enter the plan.
+            est = self._fresh_estimator(model)
+        else:
+            # Moving: from where the process is, under whatever load.
+            est, start = self.est, MOVING
+            if est.model != model.normalized():
+                est = self._fresh_estimator(model)
+        if start == REST and pm is not None:
+            return self._plan_segments(r, c_ref, m_ref, model, est, pm)
+        if pm is not None and self._track is not None:
+            return self._plan_moving(r, c_ref, m_ref, model, est, pm)
+        res = plan_with_disturbance(est, r, self.mv_max, self.mv_min)
         return _Plan(res, False, c_ref, m_ref, model, est, start)
+
+    def _replan_of(self, r: float) -> _Plan:
+        """A re-plan of the running transient to ``r``: from the planning model's state
+        (its track), the estimate, or the model run open loop (``estimate=False``)."""
+        tr = self.transient
+        if tr.lin is not None:
+            x0, hist = self._track.state(tr.lin, self.t)
+            res = plan_segments(tr.lin, x0, hist, r, self.mv_max, self.mv_min,
+                                objective=self.objective, band=self.settle_band)
+            return _Plan(res, True, tr.c_ref, tr.m_ref, tr.model, self.est,
+                         plan_model=tr.plan_model, lin=tr.lin)
+        if self.est is not None:
+            res = plan_with_disturbance(self.est, r, self.mv_max, self.mv_min)
+        else:
+            mf = tr.m_ref + (r - tr.c_ref) / tr.model.Kp
+            res = plan_from_state(tr.model, tr.state, mf, self.mv_max, self.mv_min)
+        return _Plan(res, True, tr.c_ref, tr.m_ref, tr.model, self.est)
 
     def _plan_segments(self, r, c_ref, m_ref, model, est, pm) -> _Plan:
         """A change from rest at ``(c_ref, m_ref)`` planned on the planning model ``pm``
@@ -849,11 +884,30 @@ class TimeOptimalController:
                             objective=self.objective, band=self.settle_band)
         return _Plan(res, False, c_ref, m_ref, model, est, REST, plan_model=pm, lin=lin)
 
-    @staticmethod
-    def _applied(tr: Transient) -> list:
-        """The MV applied since the change, ``[(t, mv), ...]`` (s from ``t_start``):
-        each sample's MV held to the next."""
-        return [(ti - tr.t_start, mi) for ti, mi in zip(tr.t, tr.mv) if ti >= tr.t_start]
+    def _model_moving(self, pm, r: float, c_ref: float) -> bool:
+        """With a planning model and its track (:class:`_Track`): whether the model's PV,
+        with the MV now held, will still move by more than the rest test allows
+        (:meth:`_at_rest`'s band) over the model's time scale.  The PV alone cannot see
+        a move still inside the dead time and the lags (an operator's MANUAL step)."""
+        tk = self._track
+        if pm is None or tk is None:
+            return False
+        lin = classes.linear(pm, tk.c_ref, tk.m_ref)
+        x0, hist = tk.state(lin, self.t)
+        grid = np.linspace(0.0, time_scale(lin), 48)
+        y = output_at(lin, x0, hist, [(0.0, self.mv)], grid)
+        return float(np.ptp(y)) > REST_BAND * self.settle_band * abs(r - c_ref)
+
+    def _plan_moving(self, r, c_ref, m_ref, model, est, pm) -> _Plan:
+        """A change asked for while the process moves, planned on the planning model
+        ``pm`` from its state: the model driven open loop by the MV applied since the
+        last change from rest (:class:`_Track`), linear about that rest point."""
+        tk = self._track
+        lin = classes.linear(pm, tk.c_ref, tk.m_ref)
+        x0, hist = tk.state(lin, self.t)
+        res = plan_segments(lin, x0, hist, r, self.mv_max, self.mv_min,
+                            objective=self.objective, band=self.settle_band)
+        return _Plan(res, False, c_ref, m_ref, model, est, MOVING, plan_model=pm, lin=lin)
 
     def _at_rest(self, r: float, c_ref: float) -> bool:
         """Whether the process is at rest for a change to ``r``: over the rest point's
@@ -919,6 +973,8 @@ class TimeOptimalController:
                        plan_model=plan.plan_model, lin=plan.lin)
         tr.follow(t, res)
         tr.keep_plan()
+        if start == REST:                     # the rest point a planning model starts at
+            self._track = _Track(t, c_ref, m_ref)
         for s in self._recent:                # the pre-roll opens the record
             tr.t.append(s[0]), tr.mv.append(s[1]), tr.pv.append(s[2])
         self.transient = tr

@@ -30,7 +30,7 @@ from .mintime import LinearModel, _advance, minimum_time
 from .switching import INFEASIBLE, INVALID, OK, SwitchingResult
 
 __all__ = ["GRID_STEPS", "plan_segments", "rest_start", "state_after", "mean_mv",
-           "mv_at"]
+           "time_scale", "mv_at"]
 
 #: LP grid: the planning model's time scale (sum of its lags and dead time) over this.
 GRID_STEPS = 200

@@ -200,3 +200,35 @@ def test_the_status_carries_the_planning_model_and_validates_on_the_wire():
     plain = TimeOptimalController(SOPDT(1.0, 20.0, 0.5, 0.1), 0.0, 1.0, dt=dt)
     plain.on_sample(0.0, 0.5)
     assert "plan_models" not in plain.status()
+
+
+def test_a_change_asked_for_while_the_process_moves_is_planned_from_the_models_state():
+    """After an operator's MANUAL move the PV still moves when the next change is asked
+    for: it is planned on the planning model from the state the MV since the last change
+    from rest left (start "moving", N segments), and the true plant is at rest at the new
+    set point at t5."""
+    plant = make_plant("third-order")
+    dt = plant.scenario.dt
+    ctl = _controller(plant, dt)
+    t, y, events, manual = 0.0, plant.pv, [], None
+    while t < 200.0:
+        if abs(t - 10.0) < dt / 2:
+            ctl.request_setpoint(0.65)
+        if abs(t - 100.0) < dt / 2:
+            ctl.set_manual(0.8)                     # a move by hand, 5 s long
+        if abs(t - 105.0) < dt / 2:
+            ctl.set_auto(0.65)
+            ctl.request_setpoint(0.6)
+        mv = ctl.on_sample(t, y)
+        events += ctl.pop_events()
+        if manual is None and any(e["kind"] == "transient_started" and e["r"] == 0.6
+                                  for e in events):
+            manual = next(e for e in events if e["kind"] == "transient_started"
+                          and e["r"] == 0.6)
+        y = plant.step(dt, mv)
+        t += dt
+        if manual is not None and t >= manual["t"] + manual["plan"]["t5"] + 1.0:
+            break
+    assert manual["start"] == "moving" and "segments" in manual["plan"]
+    at_t5 = manual["t"] + manual["plan"]["t5"]
+    assert t >= at_t5 and abs(plant.pv - 0.6) < 2e-3 * 0.05
