@@ -88,9 +88,10 @@ def add_parser(sub) -> None:
                    help="--in-process: the refit's residual limit as a fraction of the "
                         "excursion (default: the plant's, 0.05 for the reactor, else 0.02)")
     p.add_argument("--plan-classes", action="store_true", default=None,
-                   help="--in-process: plan on the model class that fits best (lag chains, "
-                        "Strejc's equal lags, underdamped) with the numerical planner, "
-                        "re-chosen after every transient (default on for linear plants)")
+                   help="plan on the model class that fits best (lag chains, Strejc's "
+                        "equal lags, underdamped) with the numerical planner, re-chosen "
+                        "after every transient (in process: default on for linear plants; "
+                        "services: off unless given, ddc-controller --plan-classes)")
     p.add_argument("--sopdt-only", dest="plan_classes", action="store_false",
                    help="--in-process: plan every change on the SOPDT model (the paper's)")
     p.add_argument("--json", action="store_true",
@@ -112,9 +113,6 @@ def run(args) -> int:
         if args.rel_rms_limit is not None:
             raise CliError("--rel-rms-limit needs --in-process (the services take the "
                            "plant's default; a site file sets rel_rms_limit per loop)")
-        if args.plan_classes:
-            raise CliError("--plan-classes needs --in-process (the services plan on the "
-                           "SOPDT model)")
         mode = demo_services
     if args.per_direction is None:
         args.per_direction = plant_defaults(args.plant)["per_direction"]

@@ -148,7 +148,8 @@ def _up_args(args, state: str, loop: str, runs: Path, optimizer: bool) -> argpar
     return argparse.Namespace(
         state=state, config=None, users=None, acl_per_loop=False, plant=args.plant, loop=loop, lockstep=True, speed=None, dt=args.dt,
         model=args.model, identify=args.model is None,
-        per_direction=bool(args.per_direction), plan_classes=False,
+        per_direction=bool(args.per_direction),
+        plan_classes=bool(getattr(args, "plan_classes", None)),
         noise=args.noise, seed=args.seed, load=list(args.load), runs=str(runs), port=None,
         timeout=60.0,
         supervisor_args=(f"--optimizer reactor --price-schedule {REACTOR_PRICES}"
