@@ -232,3 +232,34 @@ def test_a_change_asked_for_while_the_process_moves_is_planned_from_the_models_s
     assert manual["start"] == "moving" and "segments" in manual["plan"]
     at_t5 = manual["t"] + manual["plan"]["t5"]
     assert t >= at_t5 and abs(plant.pv - 0.6) < 2e-3 * 0.05
+
+
+def test_a_chain_of_two_lags_is_planned_by_the_closed_form():
+    """A planning model that is an SOPDT in disguise (one or two lags) keeps the closed
+    form, the fast path with the fast finish."""
+    ctl = TimeOptimalController(SOPDT(1.0, 20.0, 0.5, 0.1), 0.0, 1.0, dt=0.1,
+                                plan_model=Lags(1.0, (20.0, 10.0), 2.0))
+    assert ctl.plan_models == {"up": None, "down": None}
+
+
+def test_the_half_rule_tunes_from_the_planning_model_and_counts_an_inverse_zero():
+    from controller.classes import half_rule
+
+    h = half_rule(Lags(1.0, (20.0, 10.0, 6.0), 2.0))
+    assert (h.T, h.b * h.T, h.dead_time) == pytest.approx((20.0, 13.0, 5.0))
+    inverse = half_rule(Lags(1.0, (20.0, 10.0, 6.0), 2.0, zero=-8.0))
+    assert inverse.dead_time == pytest.approx(13.0)            # SIMC: |zero| is delay
+    ctl = _controller(make_plant("third-order"), 0.1)
+    assert ctl.pid_model() == h
+
+
+def test_a_replan_switches_through_every_segment_of_the_new_plan_with_events():
+    plant = make_plant("third-order")
+    dt = plant.scenario.dt
+    ctl = _controller(plant, dt)
+    rows, events = _run(plant, ctl, 10.0, 0.65, 150.0, dt, extra={33.5: 0.6})
+    rep = next(e for e in events if e["kind"] == "replanned")
+    after = [e for e in events if e["kind"] == "switched" and e["t"] > rep["t"]]
+    middle = len(rep["plan"]["segments"]) - 3            # bangs between t2 and t4
+    assert [e.get("segment") for e in after].count(None) == 2         # t2 and t4
+    assert len(after) == 2 + middle
