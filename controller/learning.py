@@ -16,17 +16,19 @@ refit and its adoption are unchanged and still tune the PID.  Its fits run in th
 worker too, outside the lock:
 
 * the first step test's record (as read back from its file, with the step's rest MV)
-  is classified in the same job as the identification, before the decision is
-  delivered, so that the class chosen is in force for the way back to the pre-test PV
-  (planned on it when the mode logic sees the process at rest; from a still-moving
-  process it plans with the closed form); the ``model_update`` of the identification
-  carries it (version 2).  An identification then not adopted leaves no planning
-  model, and the next step test's classification starts the learner over;
+  is classified in the same job as the identification: its class is a candidate only
+  (:mod:`controller.planlearn`: the step test becomes the first held-out record), so
+  the identification's ``model_update`` (version 2) carries the planning model in force,
+  null until a transient confirms a class (a model file's, if given).  An
+  identification then not adopted leaves no planning model, and the next step test's
+  classification starts the learner over;
 * every transient's record is classified after its refit was delivered, against the
   SOPDT then in use for its direction (what the closed form would plan with), and the
   decision delivered in turn; a ``model_update`` (version 2) says so at the first
   decision and whenever the planning model changes, into the record's file, which is
-  closed only then.  A record whose file failed or is incomplete teaches nothing.
+  closed only then.  A record whose file failed or is incomplete, or that started
+  moving, teaches nothing.  With ``per_direction`` each direction has its own learner
+  and planning model, and its ``model_update`` is that direction's.
 
 The step back of ``step_return = "step"`` does not take part (its record is the first
 step's in reverse).  While a planning model is in force every ``model_update`` carries
@@ -90,14 +92,17 @@ class Learning:
         #: starts nothing new.
         self.closing = False
         self.last_fit: dict | None = None    #: the status's ``last_fit``
-        #: The planning model in force (None: the closed form on the SOPDT).
-        self.plan_model = plan_model
-        #: The planning-model learner (None without ``plan_classes``); only the worker
-        #: thread touches it.
+        #: The planning model in force per direction (None: the closed form on the SOPDT).
+        self.plan_models = {"up": plan_model, "down": plan_model}
+        #: The planning-model learners by direction, one object for both unless
+        #: ``per_direction`` (None without ``plan_classes``); only the worker thread
+        #: touches them.
         self.plans = None
         if plan_classes:
             from .planlearn import PlanLearner
-            self.plans = PlanLearner(model=plan_model)
+            one = PlanLearner(model=plan_model)
+            self.plans = {"up": one, "down": PlanLearner(model=plan_model)
+                          if per_direction else one}
         self._plan_told = False              # a decision published since the start
         self.counters = dict.fromkeys(
             ("refits", "refits_accepted", "models_adopted", "identifications"), 0)
@@ -126,7 +131,7 @@ class Learning:
             plan = None
             if self.plans is not None and first and res[0] is not None:
                 rec = res[3]
-                plan = self._plan_fit(self.plans.identified,
+                plan = self._plan_fit(self._identify_plans,
                                       (rec["t"], rec["mv"], rec["pv"], float(ev["m0"])))
             return (*res, plan)
         self._run(fit, lambda ctl, res, then: self._identified(ctl, ev, seq, lg, ticket,
@@ -144,6 +149,13 @@ class Learning:
             for step in then:
                 step()
         self.worker.submit(job)
+
+    def _identify_plans(self, record):
+        """The step test's record to every direction's plan learner (worker thread);
+        the first one's decision."""
+        learners = [self.plans["up"]] + ([self.plans["down"]]
+                                         if self.plans["down"] is not self.plans["up"] else [])
+        return [lr.identified(record) for lr in learners][0]
 
     def _plan_fit(self, decide, *args):
         """``decide(*args)`` (a :class:`PlanLearner` step, worker thread): its decision,
@@ -179,45 +191,55 @@ class Learning:
             fit_seq = self.last_fit["seq"]
 
             def step():
-                plan = self._plan_fit(self.plans.learn, record, sopdt, usable)
-                self._deliver(lambda ctl: self._plan_learned(ctl, plan, fit_seq, lg))
+                plan = self._plan_fit(self.plans[tr.direction].learn, record, sopdt,
+                                      usable)
+                self._deliver(lambda ctl: self._plan_learned(ctl, plan, fit_seq, lg,
+                                                             tr.direction))
             then.append(step)
         return []
 
-    def _plan_learned(self, ctl, plan, fit_seq: int, lg) -> list[dict]:
-        """The plan learner's decision ``plan`` on a transient's record (or the text of
-        its failure): in force from the next change, published when it is the first or
-        a change; then the record's file is closed."""
+    def _plan_learned(self, ctl, plan, fit_seq: int, lg, direction: str) -> list[dict]:
+        """The plan learner's decision ``plan`` on a transient's record of ``direction``
+        (or the text of its failure): in force from the next change (of that direction
+        with ``per_direction``), published when it is the first or a change; then the
+        record's file is closed."""
         try:
             if isinstance(plan, str):
                 self._say(f"{plan}; planning model unchanged")
-            elif not self._apply_plan(ctl, plan):
+            elif not self._apply_plan(ctl, plan, direction):
                 pass
             elif plan.changed or not self._plan_told:
-                self._publish_plan(ctl, plan, "refit", fit_seq, lg)
+                self._publish_plan(ctl, plan, "refit", fit_seq, lg, direction)
             else:
                 self._say(f"planning model unchanged: {plan.reason}")
         finally:
             lg.close()
         return []
 
-    def _apply_plan(self, ctl, plan) -> bool:
-        """Plan changes on ``plan.model`` from the next one; False (said) when the mode
-        logic refuses it."""
+    def _apply_plan(self, ctl, plan, direction: str | None = None) -> bool:
+        """Plan changes (of ``direction`` with ``per_direction``, else both) on
+        ``plan.model`` from the next one; False (said) when the mode logic refuses it."""
+        only = direction if self.per_direction else None
         try:
-            ctl.set_plan_model(plan.model)
+            ctl.set_plan_model(plan.model, only)
             ctl.retune_pid()          # from the planning model's half-rule SOPDT
         except ValueError as e:
             self._say(f"planning model refused: {e}")
             return False
-        self.plan_model = plan.model
+        for d in ("up", "down") if only is None else (only,):
+            self.plan_models[d] = plan.model
         return True
 
-    def _publish_plan(self, ctl, plan, source: str, fit_seq: int | None, lg) -> None:
-        """A ``model_update`` (version 2) per distinct SOPDT in use, with the planning
-        model of ``plan``."""
+    def _publish_plan(self, ctl, plan, source: str, fit_seq: int | None, lg,
+                      direction: str | None = None) -> None:
+        """A ``model_update`` (version 2) with the planning model of ``plan``: for the
+        direction it is for with ``per_direction``, else per distinct SOPDT in use."""
         up, down = ctl.models["up"], ctl.models["down"]
-        for d, m in ([("both", up)] if up == down else [("up", up), ("down", down)]):
+        if self.per_direction and direction is not None:
+            pairs = [(direction, ctl.models[direction])]
+        else:
+            pairs = [("both", up)] if up == down else [("up", up), ("down", down)]
+        for d, m in pairs:
             self.publish_model(m, d, source, plan.reason, ctl.t, fit_seq, lg,
                                plan_model=plan.model, adopted=False)
 
@@ -296,8 +318,9 @@ class Learning:
         SOPDT ``model`` is newly adopted (counted in ``models_adopted`` unless from
         the configuration); False for a planning model's own announcement."""
         self.counters["models_adopted"] += adopted and source != "config"
-        if plan_model is wire.NO_PLAN and self.plan_model is not None:
-            plan_model = self.plan_model
+        in_force = self.plan_models["down" if direction == "down" else "up"]
+        if plan_model is wire.NO_PLAN and in_force is not None:
+            plan_model = in_force
         if plan_model is not wire.NO_PLAN:
             self._plan_told = True
         self.outbox.send("model_update", wire.model_message(

@@ -296,3 +296,22 @@ def test_the_site_key_and_ddc_up_flag_reach_the_controller():
     args = build_parser("up").parse_args(["up", "--plant", PLANT, "--plan-classes"])
     (lp,) = _load(args).loops                              # checked as ddc up checks it
     assert "--plan-classes" in lp.args["controller"]
+
+
+def test_per_direction_each_direction_learns_its_own_planning_model(tmp_path):
+    """With --per-direction a change up teaches the up direction only: the down one
+    keeps the closed form until a change down confirms a class of its own."""
+    r = Rig3(tmp_path, plan_classes=True, per_direction=True)
+    learning = r.svc.learning
+    assert learning.plans["up"] is not learning.plans["down"]
+    r.until(lambda: r.svc.ident.phase is Phase.FITTING)
+    r.worker.run_all()
+    r.until(lambda: r.events("transient_done"))            # the way back (moving)
+    r.worker.run_all()
+    r.step(300)
+    r.setpoint(R, 1)                                         # up, from rest
+    r.until(lambda: len(r.events("transient_done")) == 2)
+    r.worker.run_all()
+    assert r.svc.ctl.plan_models["up"] is not None and r.svc.ctl.plan_models["down"] is None
+    plan = r.msgs("/model")[-1]
+    assert plan["direction"] == "up" and plan["plan_model"]["kind"] == "lags"
