@@ -175,7 +175,11 @@ RECHECK_BAND = 0.5
 #: (first IAE 1.04x the PID alone's, 1.73x without the guard).
 GUARD_FRACTION = 0.5
 #: Samples a planning model's open-loop track (modes._Track) is kept for.
-TRACK_SAMPLES = 20000
+TRACK_SAMPLES = 5000
+#: A moving start is planned on the SOPDT and the estimate instead when the planning
+#: model's open-loop PV differs from the estimate by more than this fraction of the
+#: change (a load since the track's rest point).
+TRACK_MISMATCH = 0.05
 #: Instants the guard's prediction of an N-segment plan is made at (to t5), interpolated
 #: between: its error is far below GUARD_FRACTION of the change.
 GUARD_POINTS = 400
@@ -552,13 +556,12 @@ class TimeOptimalController:
         reduction: a process the SOPDT fits poorly is tuned from the model that fits it;
         with two direction models, the one whose tuning has the smaller controller gain,
         as :meth:`tuning_model`), else :meth:`tuning_model`."""
-        halves = [classes.half_rule(self.plan_models[d]) for d in (UP, DOWN)
-                  if self.plan_models[d] is not None]
-        halves = [h for h in halves if h is not None]
-        if not halves:
+        if not any(self.plan_models.values()):
             return self.tuning_model()
-        return min(halves, key=lambda m: abs(simc(m, self.tau_c, dt=self.dt)
-                                             .to_parallel().Kc))
+        each = [(classes.half_rule(self.plan_models[d]) if self.plan_models[d] is not None
+                 else None) or self.models[d] for d in (UP, DOWN)]
+        return min(each, key=lambda m: abs(simc(m, self.tau_c, dt=self.dt)
+                                           .to_parallel().Kc))
 
     def retune_pid(self, model: SOPDT | None = None) -> None:
         """Re-tune the PID by SIMC (with :attr:`tau_c`) from ``model`` (default
@@ -663,7 +666,7 @@ class TimeOptimalController:
         self.mv = self._advance(t, pv)
         self._recent.append((t, self.mv, pv))
         if self._track is not None and not self._track.add(t, self.mv):
-            self._track = None
+            self._renew_track()
         self._note_rest(t, pv)
         self._record(t, pv)
         return self.mv
@@ -840,7 +843,8 @@ class TimeOptimalController:
                 return self._plan_segments(r, c_ref, m_ref, model, None, pm)
             return _Plan(res, False, c_ref, m_ref, model)
         est, start = None, REST
-        if self._at_rest(r, c_ref) and not self._model_moving(pm, r, c_ref):
+        if self._at_rest(r, c_ref) and not self._model_moving(
+                pm, REST_BAND * self.settle_band * abs(r - c_ref)):
             # Anchored at the rest point: a linear model is planned with about where
             # the process is now (a nonlinear plant's next rest point is nearer this
             # one than the last anchor), and the running estimate's disturbance,
@@ -862,7 +866,7 @@ class TimeOptimalController:
         """A re-plan of the running transient to ``r``: from the planning model's state
         (its track), the estimate, or the model run open loop (``estimate=False``)."""
         tr = self.transient
-        if tr.lin is not None:
+        if tr.lin is not None and self._track is not None:
             x0, hist = self._track.state(tr.lin, self.t)
             res = plan_segments(tr.lin, x0, hist, r, self.mv_max, self.mv_min,
                                 objective=self.objective, band=self.settle_band)
@@ -884,10 +888,29 @@ class TimeOptimalController:
                             objective=self.objective, band=self.settle_band)
         return _Plan(res, False, c_ref, m_ref, model, est, REST, plan_model=pm, lin=lin)
 
-    def _model_moving(self, pm, r: float, c_ref: float) -> bool:
+    def _renew_track(self) -> None:
+        """The track is full (:data:`TRACK_SAMPLES`): kept whole while an N-segment
+        transient runs on it; else started again at the rest point when the PV and the
+        planning model say the process is at rest (so a later MANUAL move is still
+        seen), or dropped."""
+        tr = self.transient
+        if tr is not None and tr.lin is not None:
+            return
+        pm = self.plan_models[UP] or self.plan_models[DOWN]
+        c_ref, m_ref = self._rest_point()
+        # Still enough to anchor at: 0.1 % of the PV's range over the MV's.
+        tol = (1e-3 * abs(classes.gain(pm)) * (self.mv_max - self.mv_min)
+               if pm is not None else 0.0)
+        if (pm is not None and self.mode in (REGULATING, MANUAL)
+                and not self._model_moving(pm, tol)):
+            self._track = _Track(self.t, c_ref, m_ref)
+        else:
+            self._track = None
+
+    def _model_moving(self, pm, tol: float) -> bool:
         """With a planning model and its track (:class:`_Track`): whether the model's PV,
-        with the MV now held, will still move by more than the rest test allows
-        (:meth:`_at_rest`'s band) over the model's time scale.  The PV alone cannot see
+        with the MV now held, will still move by more than ``tol`` (PV units; the rest
+        test's band, :meth:`_at_rest`) over the model's time scale.  The PV alone cannot see
         a move still inside the dead time and the lags (an operator's MANUAL step)."""
         tk = self._track
         if pm is None or tk is None:
@@ -896,7 +919,9 @@ class TimeOptimalController:
         x0, hist = tk.state(lin, self.t)
         grid = np.linspace(0.0, time_scale(lin), 48)
         y = output_at(lin, x0, hist, [(0.0, self.mv)], grid)
-        return float(np.ptp(y)) > REST_BAND * self.settle_band * abs(r - c_ref)
+        # The PID's MV walks on the noise, and the model follows it: not a motion.
+        floor = CORRECTION_SIGMAS * (self.noise_sd() or 0.0)
+        return float(np.ptp(y)) > max(tol, floor)
 
     def _plan_moving(self, r, c_ref, m_ref, model, est, pm) -> _Plan:
         """A change asked for while the process moves, planned on the planning model
@@ -905,6 +930,12 @@ class TimeOptimalController:
         tk = self._track
         lin = classes.linear(pm, tk.c_ref, tk.m_ref)
         x0, hist = tk.state(lin, self.t)
+        y_now = float(output_at(lin, x0, hist, [(0.0, self.mv)], [0.0])[0])
+        if abs(y_now - est.pv_hat) > TRACK_MISMATCH * abs(r - c_ref):
+            # A load since the anchor (the open-loop model knows none): the estimate's
+            # plan on the SOPDT, which carries the disturbance, is the better one.
+            return _Plan(plan_with_disturbance(est, r, self.mv_max, self.mv_min), False,
+                         c_ref, m_ref, model, est, MOVING)
         res = plan_segments(lin, x0, hist, r, self.mv_max, self.mv_min,
                             objective=self.objective, band=self.settle_band)
         return _Plan(res, False, c_ref, m_ref, model, est, MOVING, plan_model=pm, lin=lin)
@@ -1113,13 +1144,6 @@ class TimeOptimalController:
         # plan stays in Transient.plan.
         tr.t2, tr.t4, tr.t5 = min(tr.t2, t), min(tr.t4, t), t
         tr.abandoned = True
-        if tr.lin is not None and self.est is not None:
-            # The SOPDT estimator did not follow the richer plan: start it afresh where
-            # the process is (the PID must not measure its error).
-            est = DisturbanceEstimator(tr.model, pv, self.mv, noise_sd=self._noise_scale(pv))
-            est.update(t, pv, self.mv)
-            self._use_estimator(est)
-            y = self._pid_pv(pv)
         self.pid.set_auto(t, y, tr.r, self.mv)
         self._emit("abandoned", pv=pv, reason="the PV ran ahead of the plan's "
                    f"prediction by more than {GUARD_FRACTION:.0%} of the change: "

@@ -171,7 +171,8 @@ class PlanLearner:
                             f"{e_now:.3g})", _table(sel))
 
     def _adopt(self, sel, why: str, sopdt: SOPDT) -> PlanDecision:
-        chosen = None if isinstance(sel.model, SOPDT) else sel.model
+        # An SOPDT, or a chain of one or two lags (an SOPDT too), is the closed form's.
+        chosen = None if classes.as_sopdt(sel.model) is not None else sel.model
         changed = not same_model(chosen, self.model)
         self.model = chosen
         what = "the closed form on the SOPDT" if chosen is None else classes.describe(chosen)

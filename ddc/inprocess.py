@@ -489,10 +489,10 @@ def _plan_learning(ctl: TimeOptimalController, tr, rec, per_direction: bool,
     try:
         pd = learners[tr.direction].learn((*rec, tr.m_ref), ctl.model_for(tr.r0, tr.r),
                                           usable=usable)
+        _use_plan_model(ctl, pd.model, retune, tr.direction if per_direction else None)
     except (ValueError, TypeError, ArithmeticError, np.linalg.LinAlgError) as e:
         return {"plan_model": None, "changed": False,
                 "reason": f"plan learning failed: {type(e).__name__}: {e}"}
-    _use_plan_model(ctl, pd.model, retune, tr.direction if per_direction else None)
     return pd.to_dict()
 
 
