@@ -20,24 +20,19 @@ import time
 import numpy as np
 
 from controller import classes, classfit, models, refit
+from ddc import inprocess
 from plant_sim.catalog import make_plant
 
-PREROLL = 20
 
 
 def step_test(name: str, duration: float | None = None):
+    """The catalogue plant's step test (5 % of the MV span from rest at r0), with the
+    product's pre-roll (:func:`ddc.inprocess.step_test`)."""
     plant = make_plant(name)
     sc = plant.scenario
     m0 = plant.steady_mv(sc.r0)
-    plant.reset(m0)
-    n = PREROLL + int(round((duration or sc.duration) / sc.dt)) + 1
-    t = (np.arange(n) - PREROLL) * sc.dt
-    m = np.where(t < 0, m0, m0 + 0.05 * (plant.mv_max - plant.mv_min))
-    c = np.empty(n)
-    y = plant.pv
-    for i in range(n):
-        c[i] = y
-        y = plant.step(sc.dt, m[i])
+    t, m, c = inprocess.step_test(plant, m0, 0.05 * (plant.mv_max - plant.mv_min), sc.dt,
+                                  duration or sc.duration)
     return t, m, c, m0
 
 

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._lti import powers
 from .mintime import LinearModel
 from .models import SOPDT
 from .models import response as _sopdt_response
@@ -490,6 +491,10 @@ _TAYLOR = 18
 def expm_small(M: np.ndarray) -> np.ndarray:
     """Matrix exponential of a small matrix by scaling and squaring of its Taylor series.
 
+    Not the planner's :func:`controller._lti.expm` (Pade): the two agree to ~1e-12, but
+    the fitter's ties between exact fits of a noise-free record (Strejc's three lags
+    against three free ones on the triple-lag plant) fall on that round-off.
+
     Only matrix products: for the few-state models here it agrees with
     :func:`scipy.linalg.expm` to ~1e-12 relative (tested; a stiff matrix whose norm
     needs 16 squarings loses a little more) and, needing no LAPACK call, it
@@ -524,7 +529,7 @@ def pulse(model, h: float, n: int) -> np.ndarray:
     E2, G2 = _hold(lm.A, lm.B, h - eps)
     E1, G1 = _hold(lm.A, lm.B, eps) if eps else (np.eye(lm.order), np.zeros(lm.order))
     Phi, Gam1 = E2 @ E1, E2 @ G1
-    rows = _powers(lm.C, Phi, max(n - N - 1, 0))    # C Phi^k, k < n - N - 1
+    rows = powers(Phi, lm.C, max(n - N - 1, 0), rows=True)   # C Phi^k, k < n - N - 1
     g = np.zeros(n)
     a, b = rows @ G2, rows @ Gam1                   # through Gamma2 one step on, Gamma1 two
     g[N + 1:N + 1 + a.size] += a[: max(n - N - 1, 0)]
@@ -534,18 +539,6 @@ def pulse(model, h: float, n: int) -> np.ndarray:
     if k_d < n:
         g[k_d] += lm.D
     return g
-
-
-def _powers(C: np.ndarray, Phi: np.ndarray, n: int) -> np.ndarray:
-    """Rows ``C Phi^k`` for ``k < n`` by doubling: O(log n) products."""
-    rows = np.empty((max(n, 1), C.size))
-    rows[0] = C
-    P, m = Phi, 1
-    while m < n:
-        k = min(m, n - m)
-        rows[m:m + k] = rows[:k] @ P
-        P, m = P @ P, m + k
-    return rows[:n]
 
 
 def _response_exact(lm: LinearModel, s: np.ndarray, v: np.ndarray) -> np.ndarray:

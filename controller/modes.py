@@ -100,7 +100,7 @@ from .pid import PID
 from .plan import plan_from_state
 from . import classes
 from .mintime import output_at
-from .segments import mean_mv, plan_segments, rest_start, state_after, time_scale
+from .segments import mean_mv, mv_at, plan_segments, rest_start, state_after
 from .refit import refit_joint
 from .switching import DEGENERATE, INVALID, SwitchingResult, switching_times
 from .tuning import DEFAULT_TAU_C, closed_loop_tc, pid_from_model, simc
@@ -326,6 +326,7 @@ class _Track:
     def __init__(self, t0: float, c_ref: float, m_ref: float) -> None:
         self.t0, self.c_ref, self.m_ref = t0, c_ref, m_ref
         self.mv: list = []
+        self._memo: tuple | None = None
 
     def add(self, t: float, mv: float) -> bool:
         """The MV sent at ``t``; False when the track is full (drop it)."""
@@ -336,6 +337,16 @@ class _Track:
         """``(x0, u_hist)`` of ``lin`` (linear about this rest point) at plant time
         ``t``."""
         return state_after(lin, self.m_ref, self.mv, t - self.t0)
+
+    def on(self, pm, t: float):
+        """``(lin, x0, u_hist)``: planning model ``pm`` linear about this rest point and
+        its state at ``t`` (made once per model and sample: the rest test and a moving
+        start's plan both ask, and the rebuild walks the whole track)."""
+        key = (id(pm), t, len(self.mv))
+        if self._memo is None or self._memo[0] != key:
+            lin = classes.linear(pm, self.c_ref, self.m_ref)
+            self._memo = (key, (lin, *self.state(lin, t)))
+        return self._memo[1]
 
 
 class TimeOptimalController:
@@ -915,9 +926,8 @@ class TimeOptimalController:
         tk = self._track
         if pm is None or tk is None:
             return False
-        lin = classes.linear(pm, tk.c_ref, tk.m_ref)
-        x0, hist = tk.state(lin, self.t)
-        grid = np.linspace(0.0, time_scale(lin), 48)
+        lin, x0, hist = tk.on(pm, self.t)
+        grid = np.linspace(0.0, classes.time_scale(lin), 48)
         y = output_at(lin, x0, hist, [(0.0, self.mv)], grid)
         # The PID's MV walks on the noise, and the model follows it: not a motion.
         floor = CORRECTION_SIGMAS * (self.noise_sd() or 0.0)
@@ -927,9 +937,7 @@ class TimeOptimalController:
         """A change asked for while the process moves, planned on the planning model
         ``pm`` from its state: the model driven open loop by the MV applied since the
         last change from rest (:class:`_Track`), linear about that rest point."""
-        tk = self._track
-        lin = classes.linear(pm, tk.c_ref, tk.m_ref)
-        x0, hist = tk.state(lin, self.t)
+        lin, x0, hist = self._track.on(pm, self.t)
         y_now = float(output_at(lin, x0, hist, [(0.0, self.mv)], [0.0])[0])
         if abs(y_now - est.pv_hat) > TRACK_MISMATCH * abs(r - c_ref):
             # A load since the anchor (the open-loop model knows none): the estimate's
@@ -1245,7 +1253,7 @@ class TimeOptimalController:
         contains the switch."""
         if tr.segments is not None:
             ts = tr.next_switch(t, eps)
-            u = next(v for tv, v in reversed(tr.segments) if tv <= t + eps)
+            u = mv_at(tr.segments, t, eps)
         else:
             u, ts = ((tr.first_bound, tr.t2) if self.mode == BANG1
                      else (tr.second_bound, tr.t4))

@@ -26,19 +26,15 @@ import math
 
 import numpy as np
 
+from .classes import time_scale
 from .mintime import LinearModel, _advance, minimum_time
 from .switching import INFEASIBLE, INVALID, OK, SwitchingResult
 
 __all__ = ["GRID_STEPS", "plan_segments", "rest_start", "state_after", "mean_mv",
-           "time_scale", "mv_at"]
+           "mv_at"]
 
 #: LP grid: the planning model's time scale (sum of its lags and dead time) over this.
 GRID_STEPS = 200
-
-
-def time_scale(lin: LinearModel) -> float:
-    """Sum of ``1/|Re lambda|`` over the eigenvalues of ``A`` plus the dead time, s."""
-    return float(np.sum(1.0 / np.abs(np.linalg.eigvals(lin.A).real))) + lin.dead
 
 
 def rest_start(lin: LinearModel, m_ref: float) -> tuple[np.ndarray, float]:

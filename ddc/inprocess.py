@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from controller import classes
 from controller.identify import step_estimate
 from controller.metrics import summary
 from controller.models import SOPDT
@@ -605,7 +606,6 @@ def _learn(ctl: TimeOptimalController, tr, per_direction: bool,
     row_fit = {**fit.to_dict(), "adoption": d.reason,
                "adopted_model": d.model.to_dict() if d.adopt else None}
     plan_fit = _plan_learning(ctl, tr, rec, per_direction, retune)
-    from controller import classes
     return CampaignRow(tr.r0, tr.r, tr.model, tr.plan_dict(),
                        summary(rec[0], rec[2], tr.r0, tr.r, t_change=tr.t_start),
                        row_fit, d.adopt, rec, start=tr.start,

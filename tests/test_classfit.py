@@ -9,10 +9,10 @@ import pytest
 from controller import classes, classfit
 from controller.classfit import fit_class, select_class
 from controller.models import SOPDT
+from ddc import inprocess
+from ddc.inprocess import PREROLL
 from plant_sim.catalog import make_plant
 from plant_sim.noise import Disturbed
-
-PREROLL = 20
 
 
 def step_test(name, noise=0.0, seed=1, dm=0.05, m0=None, duration=None):
@@ -23,15 +23,8 @@ def step_test(name, noise=0.0, seed=1, dm=0.05, m0=None, duration=None):
         plant = Disturbed(plant, noise, seed)
     sc = plant.scenario
     m0 = plant.steady_mv(sc.r0) if m0 is None else m0
-    plant.reset(m0)
-    n = PREROLL + int(round((duration or sc.duration) / sc.dt)) + 1
-    t = (np.arange(n) - PREROLL) * sc.dt
-    m = np.where(t < 0, m0, m0 + dm * (plant.mv_max - plant.mv_min))
-    c = np.empty(n)
-    y = plant.pv
-    for i in range(n):
-        c[i] = y
-        y = plant.step(sc.dt, m[i])
+    t, m, c = inprocess.step_test(plant, m0, dm * (plant.mv_max - plant.mv_min), sc.dt,
+                                  duration or sc.duration)
     return t, m, c, m0
 
 
