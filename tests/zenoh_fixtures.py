@@ -79,17 +79,23 @@ class Services:
 
     def close(self) -> None:
         for p, log in self.procs:
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGTERM)
-                    p.wait(5)
-                except (subprocess.TimeoutExpired, ProcessLookupError):
-                    try:
-                        os.killpg(p.pid, signal.SIGKILL)
-                    except ProcessLookupError:
-                        pass
-                    p.wait(5)
+            end_group(p)
             log.close()
+
+
+def end_group(p: subprocess.Popen) -> None:
+    """End ``p``'s process group if ``p`` still runs: SIGTERM, SIGKILL after 5 s."""
+    if p.poll() is not None:
+        return
+    try:
+        os.killpg(p.pid, signal.SIGTERM)
+        p.wait(5)
+    except (subprocess.TimeoutExpired, ProcessLookupError):
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        p.wait(5)
 
 
 def process_alive(pid: int) -> bool:
