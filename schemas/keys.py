@@ -14,7 +14,8 @@ One loop (one plant, its controller, its supervisor) owns the subtree ``ddc/<loo
     ddc/<loop>/plant/describe       queryable: reply plant_description
     ddc/<loop>/supervisor/request   queryable: query setpoint_request, reply setpoint_reply
     ddc/<loop>/alive/<service>      liveliness token while <service> runs
-    ddc/_site/alive/router          liveliness token while the router runs
+    ddc/_site/alive/<router>        liveliness token while a router runs (router,
+                                    router-2, ... with several)
 
 A loop or service name is 1-64 characters from ``[A-Za-z0-9_-]``, so it can never
 contain a Zenoh wildcard (``*``, ``$*``, ``**``) or a separator.
@@ -136,9 +137,10 @@ def alive_all(loop: str) -> str:
     return _key(loop, "alive/*")
 
 
-def router_alive() -> str:
-    """Liveliness token of the site's router (under ``ddc/_site``: no loop's name)."""
-    return f"{ROOT}/_site/alive/router"
+def router_alive(name: str = "router") -> str:
+    """Liveliness token of the site's router ``name`` (``router``, ``router-2``, ...;
+    under ``ddc/_site``: no loop's name)."""
+    return f"{ROOT}/_site/alive/{check_service(name)}"
 
 
 def site_all() -> str:
