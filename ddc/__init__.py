@@ -34,6 +34,8 @@ COMMANDS = {
     "setpoint": ("setpoint", "request a new set point through the supervisor"),
     "watch": ("watch", "live view: PV, SP, MV, mode, countdown, trend"),
     "down": ("down", "stop every service of the site"),
+    "restart": ("restart", "stop one service of the site and start it again with its "
+                           "recorded command line"),
     **{name: ("plant", text) for name, (text, _) in FOREGROUND.items()},
     "log": ("log", "transient MCAP files: list, show, plot, follow, recover"),
 }

@@ -7,8 +7,10 @@ from .sitecmd import add_state_arg, site_of
 
 def add_parser(sub) -> None:
     p = sub.add_parser("down", help="stop every service of the site",
-                       description="SIGTERM to every service (the router last), SIGKILL after "
-                       "the timeout; removes the pid files. No orphans, no stale pid files.")
+                       description="SIGTERM to every process: the watchdog (ddc up "
+                       "--supervise) first, so it restarts nothing being stopped, the "
+                       "routers last; SIGKILL after the timeout; removes the pid files. No "
+                       "orphans, no stale pid files.")
     add_state_arg(p)
     p.add_argument("--timeout", type=positive, default=10.0, help="seconds before SIGKILL")
     p.set_defaults(run=run)

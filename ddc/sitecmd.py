@@ -4,7 +4,7 @@ from __future__ import annotations
 from schemas import keys
 from runtime.acl import read_auth_file
 from runtime.session import Settings, open_session
-from ddc.state import Site, default_state
+from ddc.state import WATCHDOG, Site, default_state, is_router
 
 from .common import CliError
 
@@ -18,11 +18,55 @@ def site_of(args) -> Site:
     return Site(args.state or default_state())
 
 
-def site_info(site: Site) -> dict:
+def site_info(site: Site, router: bool = True) -> dict:
+    """The site's info (``site.json``); CliError when no site is up (no info, or none
+    of its processes runs) or, with ``router``, when none of its routers runs."""
     info = site.info()
-    if not info or not site.running().get("router"):
+    running = site.running()
+    if not info or not set(running) & set(processes(info)):
         raise CliError(f"no site is up in {site.dir} (start one with `ddc up`)", code=1)
+    if router and not any(is_router(n) for n in running):
+        raise CliError(f"the site's router is not running in {site.dir} (`ddc status` "
+                       "shows what runs; `ddc restart router` starts it again)", code=1)
     return info
+
+
+def processes(info: dict) -> dict[str, list[str]]:
+    """Process name -> recorded argv (after ``python``) of every process of the site:
+    the routers, the services and the watchdog (``ddc up --supervise``)."""
+    out = dict(info.get("commands") or {})
+    if info.get("watchdog"):
+        out[WATCHDOG] = info["watchdog"]
+    return out
+
+
+def hosted_loops(info: dict, argv: list[str]) -> list[str]:
+    """The loops a service process with command line ``argv`` hosts: its ``--loop``, the
+    loops of its ``--group`` in the site file, else every loop of the site."""
+    def value(opt):
+        return argv[argv.index(opt) + 1] if opt in argv[:-1] else None
+    loop, group, site_file = value("--loop"), value("--group"), value("--site")
+    if loop:
+        return [loop]
+    if group and site_file:
+        from runtime import sitefile
+        try:
+            return [lp.name for lp in sitefile.load(site_file).select(group)]
+        except sitefile.SiteError:
+            pass                                    # the frozen copy is gone: say all
+    return loops_of(info)
+
+
+def tokens_of(info: dict, name: str) -> list[str]:
+    """The liveliness tokens process ``name`` declares while it runs (a router its
+    ``ddc/_site/alive/NAME``, a service one per loop it hosts; the watchdog none)."""
+    if is_router(name):
+        return [keys.router_alive() if name == "router" else keys.router_alive(name)]
+    argv = processes(info).get(name)
+    role = name.partition("-")[0]               # SERVICE, SERVICE-GROUP, SERVICE-LOOP
+    if argv is None or role not in keys.SERVICES:
+        return []
+    return [keys.alive(lp, role) for lp in hosted_loops(info, argv)]
 
 
 def connect(info: dict):
@@ -45,14 +89,27 @@ def alive_by_loop(session, loops, timeout: float = 1.0) -> dict[str, set[str]]:
     """``{loop: services whose liveliness tokens are present now}`` for every loop of
     ``loops`` (one query per loop, all in flight at once: per-loop keys are what an
     access-controlled router lets an operator read)."""
-    pending = [(lp, session.liveliness().get(keys.alive_all(lp), timeout=timeout))
-               for lp in loops]
-    out: dict[str, set[str]] = {}
-    for lp, replies in pending:
-        got = out.setdefault(lp, set())
+    out: dict[str, set[str]] = {lp: set() for lp in loops}
+    for key in _tokens(session, [keys.alive_all(lp) for lp in loops], timeout):
+        _, lp, _, service = key.split("/", 3)
+        out.setdefault(lp, set()).add(service)
+    return out
+
+
+def present_tokens(session, loops, timeout: float = 1.0) -> set[str]:
+    """Every liveliness token present now: the site's (routers) and those of ``loops``."""
+    return _tokens(session, [keys.site_all(), *(keys.alive_all(lp) for lp in loops)], timeout)
+
+
+def _tokens(session, exprs: list[str], timeout: float) -> set[str]:
+    """The keys of the liveliness tokens matching any of ``exprs`` (the queries all in
+    flight at once)."""
+    pending = [session.liveliness().get(e, timeout=timeout) for e in exprs]
+    out = set()
+    for replies in pending:
         for reply in replies:
             try:
-                got.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+                out.add(str(reply.ok.key_expr))
             except Exception:
                 continue
     return out

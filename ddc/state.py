@@ -3,8 +3,11 @@
 ``--state DIR`` (default ``$DDC_STATE``, else ``~/.local/state/ddc``) holds::
 
     site.json            loop, plant, router endpoint, services and their command lines
-    pids/<service>.pid   one per running service
-    logs/<service>.log   each service's stdout and stderr
+    pids/<process>.pid   one per running process (routers, services, the watchdog)
+    logs/<process>.log   each process's stdout and stderr
+    locks/<process>.lock held while a process is stopped or started again, so ``ddc
+                         restart`` and the watchdog (``ddc up --supervise``) never both
+                         start one
     runs/                transient MCAP files (unless --runs says otherwise)
 
 so two sites (or two test runs) with different state directories never touch each other.
@@ -12,6 +15,7 @@ so two sites (or two test runs) with different state directories never touch eac
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import signal
@@ -20,7 +24,15 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["default_state", "Site"]
+__all__ = ["default_state", "Site", "WATCHDOG", "is_router"]
+
+#: The process name of the site's watchdog (``ddc up --supervise``, :mod:`ddc.watchdog`).
+WATCHDOG = "watchdog"
+
+
+def is_router(name: str) -> bool:
+    """Whether process ``name`` is one of the site's routers (``router``, ``router-2``...)."""
+    return name.startswith("router")
 
 
 def default_state() -> Path:
@@ -67,17 +79,46 @@ class Site:
         tmp.write_text(json.dumps(info, indent=1))
         os.replace(tmp, self.info_path)
 
+    def pid(self, name: str) -> int | None:
+        """The pid in process ``name``'s pid file (running or not), None without one."""
+        try:
+            return int((self.pids / f"{name}.pid").read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def is_running(self, name: str) -> bool:
+        """Whether process ``name``'s pid file names a live process of ours."""
+        pid = self.pid(name)
+        return pid is not None and _alive(pid) and self._is_ours(pid, name)
+
     def running(self) -> dict[str, int]:
-        """``{service: pid}`` of services whose pid file names a live process of ours."""
-        out = {}
-        for f in sorted(self.pids.glob("*.pid")) if self.pids.exists() else []:
+        """``{process: pid}`` of processes whose pid file names a live process of ours."""
+        names = sorted(f.stem for f in self.pids.glob("*.pid")) if self.pids.exists() else []
+        return {n: self.pid(n) for n in names if self.is_running(n)}
+
+    @contextlib.contextmanager
+    def lock(self, name: str, wait: bool = True):
+        """Hold process ``name``'s lock file while stopping or starting it (yields False,
+        holding nothing, when ``wait`` is False and another holds it)."""
+        d = self.dir / "locks"
+        d.mkdir(parents=True, exist_ok=True)
+        with open(d / f"{name}.lock", "a") as f:
             try:
-                pid = int(f.read_text().split()[0])
-            except (OSError, ValueError, IndexError):
-                continue
-            if _alive(pid) and self._is_ours(pid, f.stem):
-                out[f.stem] = pid
-        return out
+                fcntl.flock(f, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+            except BlockingIOError:
+                yield False
+                return
+            try:
+                yield True
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+    def stop(self, name: str, timeout: float = 10.0) -> list[str]:
+        """Stop process ``name`` if it runs (SIGTERM, SIGKILL after ``timeout`` s) and
+        remove its pid file; a note if it had to be killed."""
+        notes = _stop({name: self.pid(name)}, timeout) if self.is_running(name) else []
+        (self.pids / f"{name}.pid").unlink(missing_ok=True)
+        return notes
 
     def _is_ours(self, pid: int, service: str) -> bool:
         # A recycled pid would not carry our state directory on its command line.
@@ -106,13 +147,15 @@ class Site:
             return []
 
     def stop_all(self, timeout: float = 10.0) -> list[str]:
-        """SIGTERM every running service (services first, the router last), then SIGKILL
-        what is still there after ``timeout`` s; remove every pid file.  Returns notes on
-        services that had to be killed."""
-        notes = []
+        """SIGTERM every running process -- the watchdog first (it would start again what
+        is being stopped), then the services, the routers last -- then SIGKILL what is
+        still there after ``timeout`` s; remove every pid file.  Returns notes on
+        processes that had to be killed."""
+        # The rest is looked at once the watchdog is gone: it may have started one more.
+        notes = self.stop(WATCHDOG, timeout)
         running = self.running()
-        order = sorted(running, key=lambda s: (s == "router", s))
-        for group in ([s for s in order if s != "router"], [s for s in order if s == "router"]):
+        routers = [s for s in running if is_router(s)]
+        for group in ([s for s in running if s not in routers], routers):
             notes += _stop({s: running[s] for s in group}, timeout)
         for f in self.pids.glob("*.pid") if self.pids.exists() else []:
             f.unlink(missing_ok=True)

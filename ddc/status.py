@@ -1,11 +1,24 @@
 """``ddc status``: every process and every loop of the site: services alive, PV, SP, MV,
 mode, condition and model.
 
+Every process of the site (routers, services, the watchdog of ``ddc up --supervise``)
+is alive or down: alive when the pid of its pid file is a running process of ours and,
+where a router answers, every liveliness token it declares is present.  With every
+router down the processes are still listed by pid, and the liveliness and loop status
+are said to be unavailable, and why.
+
 ``--json``: for a site of one loop (or with ``--loop``) one object ``{loop, plant,
-endpoint, alive, controller_status, plant_status, supervisor_status, processes}``; for a
-site of several loops ``{site, endpoint, processes, loops: [{loop, plant, alive,
-controller_status, plant_status, supervisor_status}, ...]}``.  Exit 0 when every process runs and every service of every loop
-shown is alive, else 1.
+endpoint, alive, controller_status, plant_status, supervisor_status, processes,
+process_status, down, liveliness}``; for a site of several loops ``{site, endpoint,
+processes, process_status, down, liveliness, loops: [{loop, plant, alive,
+controller_status, plant_status, supervisor_status}, ...]}``.  ``processes`` is
+``{name: pid}`` of those running; ``process_status`` ``{name: {pid, running,
+tokens_missing, alive, why}}``; ``down`` the names of those not alive; ``liveliness``
+"ok" or why no router answered.
+
+Exit codes: 0 every process alive and every service of every loop shown alive; 1
+anything down (named on the ``down:`` line), or no site (no site info, or none of its
+processes runs); 2 unusable arguments.
 """
 from __future__ import annotations
 
@@ -13,8 +26,10 @@ import threading
 
 from schemas import codec, keys
 
-from .common import fmt, print_json
-from .sitecmd import add_state_arg, alive_by_loop, connect, loops_of, pick_loop, site_info, site_of
+from .common import CliError, fmt, print_json
+from .sitecmd import (add_state_arg, connect, loops_of, pick_loop, present_tokens, processes,
+                      site_info, site_of, tokens_of)
+from .state import WATCHDOG, is_router
 
 SERVICES = ("plant", "controller", "supervisor", "recorder")
 KINDS = {"controller_status": keys.controller_status, "plant_status": keys.plant_status,
@@ -64,46 +79,80 @@ def latest_status(session, loops: list[str], wait: float) -> dict[str, dict]:
         return {lp: dict(v) for lp, v in got.items()}
 
 
-def collect(info: dict, loops: list[str], wait: float) -> list[dict]:
-    """One object per loop: its services alive and its latest status messages."""
-    session = connect(info)
+def collect(info: dict, loops: list[str], wait: float) -> tuple[list[dict], set | None, str | None]:
+    """One object per loop (its services alive and its latest status messages), the
+    liveliness tokens present (None when no router answers) and why not (None if it
+    did)."""
     try:
-        alive = alive_by_loop(session, loops)
-        st = latest_status(session, loops, wait)
-    finally:
-        session.close()
+        session = connect(info)
+    except CliError as e:
+        tokens, st, why = None, {}, str(e)
+    else:
+        try:
+            tokens, st, why = present_tokens(session, loops), latest_status(session, loops, wait), None
+        finally:
+            session.close()
     plants = info.get("plants") or {}
     return [{"loop": lp, "plant": plants.get(lp, info.get("plant")),
-             "alive": sorted(alive.get(lp, ())), **st[lp]} for lp in loops]
+             "alive": sorted(k.rsplit("/", 1)[-1] for k in tokens or ()
+                             if k.startswith(keys.alive_all(lp)[:-1])), **st.get(lp, {})}
+            for lp in loops], tokens, why
 
 
 def _expected(info: dict) -> set[str]:
     return set(info.get("services") or SERVICES)
 
 
+def process_states(site, info: dict, tokens: set | None) -> dict[str, dict]:
+    """``{process: {pid, running, tokens_missing, alive, why}}`` for every process of the
+    site: alive when its pid runs and (where a router answered) every liveliness token
+    it declares is present."""
+    out = {}
+    for name in sorted(processes(info), key=_order):
+        pid, running = site.pid(name), site.is_running(name)
+        missing = [] if tokens is None else [k for k in tokens_of(info, name) if k not in tokens]
+        why = (None if running and not missing else
+               "no pid file" if pid is None else f"pid {pid} not running" if not running
+               else f"no liveliness token {', '.join(missing[:3])}"
+                    + (" ..." if len(missing) > 3 else ""))
+        out[name] = {"pid": pid, "running": running, "tokens_missing": missing,
+                     "alive": why is None, "why": why}
+    return out
+
+
+def _order(name: str) -> tuple:
+    """Routers first, then the services, the watchdog last."""
+    return (not is_router(name), name == WATCHDOG, name)
+
+
 def run(args) -> int:
     site = site_of(args)
-    info = site_info(site)
+    info = site_info(site, router=False)
     loops = [pick_loop(info, args.loop)] if args.loop else loops_of(info)
-    running = site.running()
-    expected_procs = set(info.get("commands") or ("router", *SERVICES))
-    rows = collect(info, loops, args.wait)
+    rows, tokens, why = collect(info, loops, args.wait)
+    procs = process_states(site, info, tokens)
+    down = [n for n, p in procs.items() if not p["alive"]]
     want = _expected(info)
-    ok = expected_procs <= set(running) and all(want <= set(r["alive"]) for r in rows)
+    ok = not down and tokens is not None and all(want <= set(r["alive"]) for r in rows)
     if args.json:
+        head = {"endpoint": info["endpoint"], "processes": site.running(),
+                "process_status": procs, "down": down, "liveliness": why or "ok"}
         if len(rows) == 1:
-            print_json({**rows[0], "endpoint": info["endpoint"], "processes": running})
+            print_json({**rows[0], **head})
         else:
-            print_json({"site": info.get("site"), "endpoint": info["endpoint"],
-                        "processes": running, "loops": rows})
+            print_json({"site": info.get("site"), **head, "loops": rows})
         return 0 if ok else 1
     name = info.get("site") or "site"
     print(f"{name} in {site.dir}: {len(loops_of(info))} loop(s), router {info['endpoint']}, "
           f"up since {info.get('started', '?')}")
-    for proc in sorted(expected_procs, key=lambda p: (p != "router", p)):
-        state = f"pid {running[proc]}" if proc in running else "NOT RUNNING"
-        print(f"  {proc:<20} {state}")
-    if len(rows) == 1:
+    for proc, p in procs.items():
+        state = "alive" if p["alive"] else f"DOWN ({p['why']})"
+        print(f"  {proc:<20} {'pid ' + str(p['pid']) if p['pid'] else '':<10} {state}")
+    if down:
+        print(f"down: {', '.join(down)}")
+    if tokens is None:
+        print(f"liveliness and loop status unavailable: {why}")
+    elif len(rows) == 1:
         _one(rows[0], want, args.wait)
     else:
         _table(rows, want, args.wait)

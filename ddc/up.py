@@ -73,6 +73,10 @@ def add_parser(sub) -> None:
                    help="with --users and a per-loop site: the plant, controller and "
                         "supervisor of loop L are the users plant-L, controller-L, "
                         "supervisor-L, so one loop's processes cannot write another's keys")
+    p.add_argument("--supervise", action="store_true",
+                   help="also start the watchdog: a process that dies is started again "
+                        "with its recorded command line, with back-off (site key "
+                        "supervise; python -m ddc.watchdog, log logs/watchdog.log)")
     p.add_argument("--supervisor-args", default=None,
                    help="extra arguments for the supervisor, quoted (single loop only)")
     p.set_defaults(run=run)
@@ -275,6 +279,9 @@ def run(args) -> int:
     procs = _start_services(site, router, cmds, operator, loops, set(_services(site_spec)),
                             args.timeout)
     _print_started(site, site_spec, endpoint, cmds, procs, runs, requests)
+    if getattr(args, "supervise", False) or site_spec.supervise:
+        from .watchdog import start_watchdog
+        start_watchdog(site, args.timeout)       # stops the site if it cannot start
     return 0
 
 

@@ -8,6 +8,7 @@ Example (deploy/site.example.toml is a complete one)::
     speed = 1.0                    # realtime: simulated s per wall s
     processes = "shared"           # or "per-loop" (below)
     record = true                  # run the continuous recorder (default true)
+    supervise = false              # ddc up also starts the watchdog (ddc up --supervise)
     # connect = "tcp/127.0.0.1:7447"   # the router; ddc up picks a free loopback port
 
     [defaults]                     # any loop key: every loop starts from these
@@ -195,6 +196,7 @@ class SiteSpec:
     record: bool
     connect: str | None
     loops: list[LoopSpec]
+    supervise: bool = False             # ddc up starts the watchdog (ddc.watchdog)
 
     def loop(self, name: str) -> LoopSpec:
         for lp in self.loops:
@@ -271,13 +273,13 @@ def from_dict(doc: dict, path: str = "<site>") -> SiteSpec:
         seen.add(spec.name)
         specs.append(spec)
     return SiteSpec(path, head["name"], head["clock"], head["speed"], head["processes"],
-                    head["record"], head["connect"], specs)
+                    head["record"], head["connect"], specs, supervise=head["supervise"])
 
 
 def _site_table(site: dict, path: str) -> dict:
     """The checked keys of ``[site]`` with their defaults (SiteError naming the bad one)."""
     where = f"{path} [site]"
-    extra = set(site) - {"name", "clock", "speed", "processes", "record", "connect"}
+    extra = set(site) - {"name", "clock", "speed", "processes", "record", "connect", "supervise"}
     if extra:
         raise SiteError(f"{where}: unknown key(s) {', '.join(sorted(extra))}")
     clock = site.get("clock", "lockstep")
@@ -293,6 +295,9 @@ def _site_table(site: dict, path: str) -> dict:
     record = site.get("record", True)
     if not isinstance(record, bool):
         raise SiteError(f"{where}: record must be true or false")
+    supervise = site.get("supervise", False)
+    if not isinstance(supervise, bool):
+        raise SiteError(f"{where}: supervise must be true or false")
     connect = site.get("connect")
     if connect is not None:
         try:
@@ -303,7 +308,7 @@ def _site_table(site: dict, path: str) -> dict:
     if not isinstance(name, str) or not name.strip():
         raise SiteError(f"{where}: name must be a non-empty string")
     return {"name": name, "clock": clock, "speed": float(speed), "processes": processes,
-            "record": record, "connect": connect}
+            "record": record, "connect": connect, "supervise": supervise}
 
 
 def _table(v, where: str) -> dict:
