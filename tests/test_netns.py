@@ -23,7 +23,10 @@ LOOP = "L"
 PORT = 7447                        # each namespace has its own ports: nothing else listens
 MODEL = {"Kp": 12.09, "T": 151.8, "b": 0.5336, "d": 0.1627, "a": 0.0}   # the issue's
 SPEED = 20.0
-MV_TIMEOUT = 1.0                   # plant, wall s: well inside the 2 s outage
+# The plant's MV timeout and the controller's PV timeout, wall s: half the 2 s outage,
+# so that the test is not on the edge of either (the defaults are about 2 s).
+TIMEOUTS = {"plant": ["--mv-timeout", "1"], "controller": ["--pv-timeout", "1"],
+            "supervisor": []}
 
 
 def _site_commands(runs, requests, endpoint: str) -> dict[str, list[str]]:
@@ -52,10 +55,10 @@ def netsite(tmp_path_factory):
                     tmp / "router.log")
         to = {role: f"tcp/{ra[role]}:{PORT}" for role in ("plant", "control")}
         plant = _site_commands(tmp / "runs", tmp / "requests", to["plant"])["plant"]
-        hosts.start("plant", plant + ["--mv-timeout", str(MV_TIMEOUT)], tmp / "plant.log")
+        hosts.start("plant", plant + TIMEOUTS["plant"], tmp / "plant.log")
         control = _site_commands(tmp / "runs", tmp / "requests", to["control"])
         for service in ("controller", "supervisor"):
-            hosts.start("control", control[service], tmp / f"{service}.log")
+            hosts.start("control", control[service] + TIMEOUTS[service], tmp / f"{service}.log")
         probe = Probe(hosts, "control", to["control"], LOOP, tmp / "probe.log")
         yield hosts, probe, tmp
     finally:
