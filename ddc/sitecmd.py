@@ -61,7 +61,7 @@ def tokens_of(info: dict, name: str) -> list[str]:
     """The liveliness tokens process ``name`` declares while it runs (a router its
     ``ddc/_site/alive/NAME``, a service one per loop it hosts; the watchdog none)."""
     if is_router(name):
-        return [keys.router_alive() if name == "router" else keys.router_alive(name)]
+        return [keys.router_alive(name)]
     argv = processes(info).get(name)
     role = name.partition("-")[0]               # SERVICE, SERVICE-GROUP, SERVICE-LOOP
     if argv is None or role not in keys.SERVICES:

@@ -8,9 +8,9 @@ router down the processes are still listed by pid, and the liveliness and loop s
 are said to be unavailable, and why.
 
 ``--json``: for a site of one loop (or with ``--loop``) one object ``{loop, plant,
-endpoint, alive, controller_status, plant_status, supervisor_status, processes,
-process_status, down, liveliness}``; for a site of several loops ``{site, endpoint,
-processes, process_status, down, liveliness, loops: [{loop, plant, alive,
+endpoint, endpoints, alive, controller_status, plant_status, supervisor_status,
+processes, process_status, down, liveliness}``; for a site of several loops ``{site,
+endpoint, endpoints, processes, process_status, down, liveliness, loops: [{loop, plant, alive,
 controller_status, plant_status, supervisor_status}, ...]}``.  ``processes`` is
 ``{name: pid}`` of those running; ``process_status`` ``{name: {pid, running,
 tokens_missing, alive, why}}``; ``down`` the names of those not alive; ``liveliness``
@@ -135,28 +135,41 @@ def run(args) -> int:
     want = _expected(info)
     ok = not down and tokens is not None and all(want <= set(r["alive"]) for r in rows)
     if args.json:
-        head = {"endpoint": info["endpoint"], "processes": site.running(),
-                "process_status": procs, "down": down, "liveliness": why or "ok"}
+        head = {"endpoint": info["endpoint"], "endpoints": _endpoints(info),
+                "processes": site.running(), "process_status": procs, "down": down,
+                "liveliness": why or "ok"}
         if len(rows) == 1:
             print_json({**rows[0], **head})
         else:
             print_json({"site": info.get("site"), **head, "loops": rows})
         return 0 if ok else 1
-    name = info.get("site") or "site"
-    print(f"{name} in {site.dir}: {len(loops_of(info))} loop(s), router {info['endpoint']}, "
+    _print_processes(site, info, procs, down)
+    if tokens is None:
+        print(f"liveliness and loop status unavailable: {why}")
+        shown = [f"{r['loop']} ({r['plant']})" for r in rows[:10]]
+        print(f"loops: {', '.join(shown)}" + (" ..." if len(rows) > 10 else ""))
+    elif len(rows) == 1:
+        _one(rows[0], want, args.wait)
+    else:
+        _table(rows, want, args.wait)
+    return 0 if ok else 1
+
+
+def _endpoints(info: dict) -> list[str]:
+    return list(info.get("endpoints") or [info["endpoint"]])
+
+
+def _print_processes(site, info: dict, procs: dict[str, dict], down: list[str]) -> None:
+    """The site's head line, one line per process (alive, or DOWN and why), the down."""
+    eps = _endpoints(info)
+    print(f"{info.get('site') or 'site'} in {site.dir}: {len(loops_of(info))} loop(s), "
+          f"router{'s' if len(eps) > 1 else ''} {', '.join(eps)}, "
           f"up since {info.get('started', '?')}")
     for proc, p in procs.items():
         state = "alive" if p["alive"] else f"DOWN ({p['why']})"
         print(f"  {proc:<20} {'pid ' + str(p['pid']) if p['pid'] else '':<10} {state}")
     if down:
         print(f"down: {', '.join(down)}")
-    if tokens is None:
-        print(f"liveliness and loop status unavailable: {why}")
-    elif len(rows) == 1:
-        _one(rows[0], want, args.wait)
-    else:
-        _table(rows, want, args.wait)
-    return 0 if ok else 1
 
 
 def _count(x) -> int:

@@ -1,8 +1,8 @@
 """``python -m plant_sim``: run one simulated plant as a Zenoh service.
 
     python -m plant_sim --plant NAME --loop NAME [--mode lockstep|realtime] [--speed N]
-        [--dt S] [--mv-timeout S] [--failsafe MV] [--noise SD] [--load SPEC ...]
-        [--seed N] [--r0 PV]
+        [--dt S] [--mv-timeout S] [--on-timeout fallback|hold|failsafe] [--failsafe MV]
+        [--noise SD] [--load SPEC ...] [--seed N] [--r0 PV]
         [--duration S] [--status-period S] [--listen ENDPOINTS] [--connect ENDPOINTS]
         [--zmode peer|client] [--config FILE]
     python -m plant_sim --site FILE [--group NAME | --loops A,B] [zenoh options]
@@ -11,6 +11,15 @@
 ``step:N:OFFSET:SIZE`` steps the load ``OFFSET`` s after the N-th set point the plant
 sees on the loop's set-point key (N >= 1; ``OFFSET >= 0``: a service cannot know a set
 point before it comes), ``walk:SD`` is a random walk seeded by ``--seed``.
+
+MV timeout (:mod:`plant_sim.mv_watchdog`), on in every clock mode: after
+``--mv-timeout S`` wall s without a valid MV (default: realtime ``max(0.5, 3 dt /
+speed)``, lockstep 2) the plant goes to what ``--on-timeout`` says: ``fallback`` (the
+default) the latest fallback MV the controller sent (its planned final MV in a
+transient, the PID's steady output in regulation; none received yet: hold), ``hold``
+the last MV, ``failsafe`` the ``--failsafe MV`` (given alone, ``--failsafe`` implies
+``--on-timeout failsafe``).  In lockstep nothing can be applied: simulated time stands
+still, and the plant says in its status and log that it waits for an MV.
 
 ``--site`` serves several loops of a site file (:mod:`runtime.sitefile`) in this one
 process on one Zenoh session, their realtime ticks phased evenly over the period.
@@ -85,10 +94,19 @@ def build_parser() -> Parser:
                    help="realtime: simulated s per wall s (default 1)")
     p.add_argument("--dt", type=positive, help="sample period, simulated s "
                    "(default: the plant's scenario dt)")
-    p.add_argument("--mv-timeout", type=positive, default=2.0, metavar="S",
-                   help="wall s without a valid MV before hold / fail-safe (default 2)")
+    p.add_argument("--mv-timeout", type=positive, metavar="S",
+                   help="wall s without a valid MV before the --on-timeout policy applies "
+                        "(default: realtime max(0.5, 3 dt / speed); lockstep 2, where "
+                        "simulated time stands still and the plant says it waits)")
+    # The values of plant_sim.mv_watchdog.OnTimeout, spelled out (as --mode's).
+    p.add_argument("--on-timeout", choices=("fallback", "hold", "failsafe"),
+                   help="MV on an MV timeout: fallback (default: the controller's latest "
+                        "fallback MV, its planned final MV or the PID's steady output; "
+                        "hold until one is received), hold (the last MV) or failsafe "
+                        "(--failsafe MV; the default when --failsafe is given)")
     p.add_argument("--failsafe", type=finite, metavar="MV",
-                   help="MV to go to on an MV timeout (default: hold the last MV)")
+                   help="the fail-safe MV of --on-timeout failsafe (alone, it implies "
+                        "that policy)")
     p.add_argument("--noise", type=nonnegative, default=0.0, metavar="SD",
                    help="measurement noise standard deviation, PV units")
     p.add_argument("--seed", type=_seed,
@@ -142,10 +160,21 @@ def _option_words(act, key: str, value, path: str) -> list[str]:
     return [option, str(value)]
 
 
+def _check_policy(args) -> None:
+    """``--on-timeout`` and ``--failsafe`` go together (Usage if not): in words of the
+    command line, before the config's own check."""
+    if args.on_timeout == "failsafe" and args.failsafe is None:
+        raise Usage("--on-timeout failsafe needs --failsafe MV")
+    if args.failsafe is not None and args.on_timeout not in (None, "failsafe"):
+        raise Usage(f"--failsafe MV is the MV of --on-timeout failsafe only "
+                    f"(got --on-timeout {args.on_timeout})")
+
+
 def _build_plant(args, overrides: dict):
     from plant_sim.catalog import make_plant
     from plant_sim.noise import Disturbed
 
+    _check_policy(args)
     try:
         plant = make_plant(args.plant, **overrides)
     except KeyError as e:
@@ -222,6 +251,7 @@ def prepare_loop(args, overrides: dict):
         cfg = PlantServiceConfig(loop=args.loop, mode=args.mode,
                                  dt=args.dt or plant.scenario.dt, speed=args.speed,
                                  mv_timeout=args.mv_timeout, failsafe=args.failsafe,
+                                 on_timeout=args.on_timeout,
                                  duration=args.duration,
                                  status_period=args.status_period)
     except ValueError as e:
@@ -245,7 +275,8 @@ def _serve(plants, zsettings, stop) -> int:
             services.append(PlantService(plant, zs, cfg, mv0, noise_sd=args.noise,
                                          seed=args.seed))
             say(f"{plant.name} on loop {cfg.loop} ({cfg.mode}, dt {cfg.dt:g} s"
-                f"{'' if cfg.lockstep else f', speed {cfg.speed:g}'})")
+                f"{'' if cfg.lockstep else f', speed {cfg.speed:g}'}), on an MV timeout "
+                f"of {cfg.mv_timeout:g} s: {cfg.on_timeout}")
         # Everything built so far lives for the whole run: out of the collector's way, so
         # its passes over the young objects of each sample stay short (latency).
         gc.freeze()

@@ -132,7 +132,8 @@ class PlantLoop:
         self.noise_sd, self.seed = float(noise_sd), seed
         self.samples = Samples(plant, now)
         self.watchdog = MvWatchdog(mv0, float(plant.mv_min), float(plant.mv_max),
-                                   cfg.mv_timeout, cfg.failsafe, cfg.lockstep)
+                                   cfg.mv_timeout, cfg.failsafe, cfg.lockstep,
+                                   cfg.on_timeout)
         self.commands = Commands(rejections)
         self.deadlines = Deadlines(float(cfg.dt) / cfg.speed)
         self.pacer = pacer
@@ -182,18 +183,20 @@ class PlantLoop:
 
     def take(self, msg: dict, now: float) -> tuple | None:
         """A valid ``mv_command`` arrived at ``now``; lockstep: the sample its step
-        produced, when it answered the pending one."""
+        produced, when it answered the pending one.  Its ``fallback``, when it has one,
+        is the MV of policy fallback from now on (a command not taken brings none)."""
         seq, mv = msg["seq"], msg["mv"]
         c, latest = self.commands, self.samples.seq
         if self.done:
             c.ignore()
         elif self._lockstep:
             if c.take_lockstep(seq, latest):
-                if self.watchdog.valid(mv, now):
+                if self.watchdog.valid(mv, now, msg.get("fallback"), msg.get("mode")):
                     self.pacer.soon()
                 return self.step(mv, now)
         elif c.take_realtime(seq, latest, now, self.samples.sent):
-            if self.watchdog.valid(mv, now):    # in force from the next tick
+            # In force from the next tick.
+            if self.watchdog.valid(mv, now, msg.get("fallback"), msg.get("mode")):
                 self.pacer.soon()
         return None
 
@@ -215,10 +218,13 @@ class PlantLoop:
         """A payload that is not a valid ``mv_command`` arrived at ``now``."""
         self.commands.reject(category, reason, now)
 
-    def watch(self, now: float) -> None:
-        """Apply the MV timeout at ``now``."""
-        if self.watchdog.check(now):
-            self.pacer.soon()
+    def watch(self, now: float) -> str | None:
+        """Apply the MV timeout at ``now``; when it fired, the log line saying which MV
+        the plant went to and why (lockstep: that it waits)."""
+        if not self.watchdog.check(now):
+            return None
+        self.pacer.soon()
+        return f"loop {self.cfg.loop}: {self.watchdog.describe_timeout()}"
 
     @property
     def awaiting_answer(self) -> bool:
@@ -231,6 +237,16 @@ class PlantLoop:
         """The sample to (re-)send at ``now`` while :attr:`awaiting_answer`, if any
         (``matching``: whether a subscriber matches the PV publisher)."""
         return self.samples.offer(now, matching, self.cfg.resend_period)
+
+    def overdue(self, now: float) -> tuple | None:
+        """Lockstep and running: the pending sample again when no answer came for
+        ``resend_period`` s (the sample or its answer was lost on the way, as when the
+        router it went through died), else None; the answer to the first is stale."""
+        s = self.samples
+        if (self._lockstep and not self.finished and not self.awaiting_answer
+                and now - s.sent >= self.cfg.resend_period):
+            return s.again(now)
+        return None
 
     def stop(self, finished: bool = False) -> None:
         """Take no more commands and report ``stopped``; ``finished``: nothing more is due
@@ -257,7 +273,8 @@ class PlantLoop:
         msg = {"loop": cfg.loop, "seq": self.status_seq, "t": s.t,
                "plant": self.plant.name, "mode": cfg.mode,
                "condition": w.condition.value, "mv": w.mv, "mv_source": w.source.value,
-               "pv": s.pv,
+               "on_timeout": w.on_timeout.value, "fallback": w.fallback,
+               "waiting_for_mv": w.waiting_for_mv, "pv": s.pv,
                "last_mv_age": None if w.last_valid is None
                else max(0.0, now - w.last_valid),
                "wall_time": max(0.0, now - self.start_wall),
@@ -295,6 +312,7 @@ class PlantLoop:
                 "dt": float(cfg.dt), "mode": cfg.mode,
                 "speed": None if cfg.lockstep else float(cfg.speed),
                 "mv_timeout": float(cfg.mv_timeout), "failsafe": cfg.failsafe,
+                "on_timeout": cfg.on_timeout,
                 "noise_sd": self.noise_sd, "seed": self.seed, "t": s.t, "seq": s.seq,
                 "condition": w.condition.value,
                 "state": plain(np.asarray(p.state, dtype=float).ravel()),

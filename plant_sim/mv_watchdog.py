@@ -1,15 +1,30 @@
 """The MV in force and what happens when MVs stop: the plant's MV-timeout policy.
 
-When no valid MV arrives for ``mv_timeout`` s of wall time the plant holds the last MV,
-or takes ``failsafe`` when one is configured, and says so in its condition
-(``mv_timeout``) until the next valid MV.  No clock of its own: every time is passed in
+When no valid MV arrives for ``mv_timeout`` s of wall time the plant is in condition
+``mv_timeout`` until the next valid MV, and its policy (``on_timeout``) says which MV it
+goes to:
+
+``fallback`` (the default)
+    The latest ``fallback`` the controller sent with its commands: during a transient
+    the planned final MV (the steady state for the new set point), in regulation the
+    PID's steady output.  Bang-bang makes the last MV the worst choice (it is an
+    extreme); the fallback is where the process was going.  Before any fallback has
+    been received the plant holds the last MV (source ``hold``).
+``hold``
+    The last MV.
+``failsafe``
+    A configured fixed MV.
+
+Every MV is clipped at the plant's limits.  In lockstep nothing is applied while MVs
+stop: simulated time stands still (a stall) until an MV answers the pending sample;
+the policy's MV is reported only.  No clock of its own: every time is passed in
 (monotonic wall s).
 """
 from __future__ import annotations
 
 from enum import StrEnum
 
-__all__ = ["Condition", "MvSource", "MvWatchdog"]
+__all__ = ["Condition", "MvSource", "OnTimeout", "MvWatchdog", "timeout_policy"]
 
 
 class Condition(StrEnum):
@@ -28,10 +43,45 @@ class MvSource(StrEnum):
     CONTROLLER = "controller"
     HOLD = "hold"                #: the last MV, held after a timeout
     FAILSAFE = "failsafe"        #: the configured fail-safe MV, after a timeout
+    FALLBACK = "fallback"        #: the controller's latest fallback MV, after a timeout
+
+
+class OnTimeout(StrEnum):
+    """The MV-timeout policy (the wire value of ``on_timeout``)."""
+
+    FALLBACK = "fallback"        #: the latest fallback received (none yet: hold)
+    HOLD = "hold"                #: the last MV
+    FAILSAFE = "failsafe"        #: the configured fail-safe MV
+
+
+def timeout_policy(on_timeout: str | None, failsafe: float | None) -> OnTimeout:
+    """The policy of ``on_timeout`` (None: ``failsafe`` when a fail-safe MV is given,
+    as before the policy existed, else ``fallback``).
+
+    Raises ValueError for an unknown policy, ``failsafe`` without a fail-safe MV, or a
+    fail-safe MV with another policy (it would never be used).
+    """
+    if on_timeout is None:
+        return OnTimeout.FALLBACK if failsafe is None else OnTimeout.FAILSAFE
+    if on_timeout not in tuple(OnTimeout):
+        raise ValueError(f"on_timeout must be one of {', '.join(OnTimeout)} "
+                         f"(got {on_timeout!r})")
+    p = OnTimeout(on_timeout)
+    if p == OnTimeout.FAILSAFE and failsafe is None:
+        raise ValueError("on_timeout failsafe needs a fail-safe MV (--failsafe MV)")
+    if p != OnTimeout.FAILSAFE and failsafe is not None:
+        raise ValueError(f"a fail-safe MV is used only by on_timeout failsafe "
+                         f"(got on_timeout {p})")
+    return p
+
+
+#: What the fallback is, by the controller mode that sent it (the log line's words).
+_FALLBACK_IS = {m: "the controller's planned final MV" for m in ("BANG1", "BANG2", "HOLD")}
+_FALLBACK_IS["REGULATING"] = "the PID's steady output"
 
 
 class MvWatchdog:
-    """The MV in force, where it came from, and the timeout / fail-safe policy.
+    """The MV in force, where it came from, and the MV-timeout policy.
 
     Parameters
     ----------
@@ -42,9 +92,11 @@ class MvWatchdog:
     timeout : float
         Wall time without a valid MV that is a timeout, s.
     failsafe : float or None
-        MV to go to on a timeout (MV units, clipped); None holds the last MV.
+        The fail-safe MV of policy ``failsafe`` (MV units, clipped).
     lockstep : bool
         Whether a timeout stalls simulated time (counted in :attr:`stalls` too).
+    on_timeout : str or None
+        The policy (an :class:`OnTimeout` value); None: :func:`timeout_policy`'s default.
 
     Attributes
     ----------
@@ -53,8 +105,11 @@ class MvWatchdog:
         The MV in force (after clipping), MV units.
     source : MvSource
     command : float
-        The MV a realtime step applies next: the latest valid command, or the fail-safe
+        The MV a realtime step applies next: the latest valid command, or the policy's
         MV after a timeout, MV units (clipped by the plant).
+    on_timeout : OnTimeout
+    fallback : float or None
+        The latest fallback MV received, as received (MV units); None before one.
     last_valid : float or None
         Wall time of the last valid MV, monotonic s; None before the first.
     timeouts, stalls : int
@@ -62,25 +117,45 @@ class MvWatchdog:
     """
 
     def __init__(self, mv0: float, mv_min: float, mv_max: float, timeout: float,
-                 failsafe: float | None, lockstep: bool) -> None:
+                 failsafe: float | None, lockstep: bool,
+                 on_timeout: str | None = None) -> None:
         self._lo, self._hi = mv_min, mv_max
         self._timeout, self._failsafe, self._lockstep = timeout, failsafe, lockstep
+        self.on_timeout = timeout_policy(on_timeout, failsafe)
         self.mv = self.clip(float(mv0))
         self.command = self.mv
         self.source = MvSource.INITIAL
         self.condition = Condition.WAITING
+        self.fallback: float | None = None
+        self._fallback_mode: str | None = None
         self.last_valid: float | None = None
         self.timeouts = self.stalls = 0
+
+    @property
+    def timeout(self) -> float:
+        """Wall time without a valid MV that is a timeout, s."""
+        return self._timeout
+
+    @property
+    def waiting_for_mv(self) -> bool:
+        """Lockstep in a timeout: simulated time stands still until an MV answers the
+        pending sample."""
+        return self._lockstep and self.condition == Condition.MV_TIMEOUT
 
     def clip(self, mv: float) -> float:
         """``mv`` saturated at the MV limits."""
         return min(max(mv, self._lo), self._hi)
 
-    def valid(self, mv: float, now: float) -> bool:
-        """A valid MV command ``mv`` arrived at ``now``; whether the condition changed
-        (back to running: worth a status at once)."""
+    def valid(self, mv: float, now: float, fallback: float | None = None,
+              mode: str | None = None) -> bool:
+        """A valid MV command ``mv`` arrived at ``now`` (with ``fallback``, the MV to go
+        to if commands stop, None: the latest one received stays; ``mode``, the
+        controller mode that sent it, names the fallback in the log); whether the
+        condition changed (back to running: worth a status at once)."""
         self.last_valid = now
         self.command = mv
+        if fallback is not None:
+            self.fallback, self._fallback_mode = fallback, mode
         self.source = MvSource.CONTROLLER
         if self.condition == Condition.RUNNING:
             return False
@@ -102,12 +177,37 @@ class MvWatchdog:
         self.timeouts += 1
         if self._lockstep:
             self.stalls += 1
-        if self._failsafe is not None:
-            self.source = MvSource.FAILSAFE
-            self.mv = self.command = self.clip(self._failsafe)
-        else:
+        target = self._target()
+        if target is None:
             self.source = MvSource.HOLD
+        else:
+            self.source, mv = target
+            self.mv = self.command = self.clip(mv)
         return True
+
+    def _target(self) -> tuple[MvSource, float] | None:
+        """(source, MV) the policy goes to; None holds the last MV."""
+        if self.on_timeout == OnTimeout.FAILSAFE:
+            return MvSource.FAILSAFE, self._failsafe
+        if self.on_timeout == OnTimeout.FALLBACK and self.fallback is not None:
+            return MvSource.FALLBACK, self.fallback
+        return None
+
+    def describe_timeout(self) -> str:
+        """What the latest timeout did, in words (the service's log line)."""
+        head = f"MV timeout after {self._timeout:g} s"
+        if self._lockstep:
+            return (f"{head}: lockstep, simulated time stands still, waiting for an MV "
+                    f"(policy {self.on_timeout}: MV {self.mv:.6g} reported, nothing "
+                    "applied until an MV answers the pending sample)")
+        if self.source == MvSource.FALLBACK:
+            what = _FALLBACK_IS.get(self._fallback_mode, "the controller's latest fallback")
+            return f"{head}: fallback MV {self.mv:.6g} ({what})"
+        if self.source == MvSource.FAILSAFE:
+            return f"{head}: fail-safe MV {self.mv:.6g} (policy failsafe)"
+        why = ("policy fallback, but no fallback received yet"
+               if self.on_timeout == OnTimeout.FALLBACK else "policy hold")
+        return f"{head}: holding the last MV {self.mv:.6g} ({why})"
 
     def stop(self) -> None:
         """The plant stopped (finished, failed or closing): no MV is taken any more."""

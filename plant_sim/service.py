@@ -15,18 +15,23 @@ Clock modes (one sample period ``dt``, simulated s, per run):
     subscriber's callback, so a round trip is one Zenoh delivery each way and nothing
     else.  Commands for any other seq are ignored (``mv_stale``).  The first sample is
     published when a subscriber matches and re-published (``resent``) every
-    ``resend_period`` until answered, so a late controller still gets it.
+    ``resend_period`` until answered, so a late controller still gets it; so is any
+    sample left unanswered that long (it or its answer lost, as when a router dies).
 ``realtime``
     A wall-clock timer with absolute deadlines ``t0 + k dt / speed`` (no drift), each
     tick applying the latest valid MV received.  A step starting more than one period
     after its deadline is a missed deadline; the largest lateness is reported.
 
-MV timeout (:mod:`plant_sim.mv_watchdog`): when no valid MV arrives for ``mv_timeout`` s
-of wall time the plant holds the last MV, or takes ``failsafe`` when one is configured,
-and says so in its status (``condition: mv_timeout``).  In realtime the held/fail-safe MV
-is applied to the steps that follow; in lockstep simulated time is frozen (a stall: the
-plant keeps re-sending the pending sample and serving its queryable) and the answer to
-the pending sample resumes it.  A payload that is not a valid ``mv_command`` for this
+MV timeout (:mod:`plant_sim.mv_watchdog`), on in every clock mode: when no valid MV
+arrives for ``mv_timeout`` s of wall time (default realtime ``max(0.5, 3 dt / speed)``,
+lockstep 2) the plant goes to the MV of its policy ``on_timeout``: ``fallback`` (the
+default: the latest ``fallback`` the controller sent with its commands, its planned
+final MV or the PID's steady output; the last MV until one is received), ``hold`` or
+``failsafe``; it says so in its status (``condition: mv_timeout``, ``mv_source``) and in
+one log line naming the MV and why.  In realtime that MV is applied to the steps that
+follow; in lockstep simulated time is frozen (a stall: the plant keeps re-sending the
+pending sample and serving its queryable, its status says ``waiting_for_mv``) and the
+answer to the pending sample resumes it.  A payload that is not a valid ``mv_command`` for this
 loop is counted by reason and never applied; an MV beyond the limits is clipped by the
 plant and flagged.
 """
@@ -188,29 +193,37 @@ class PlantService:
     def housekeeping(self, now: float) -> None:
         """MV timeout, lockstep (re-)sends and the status when due, at ``now``."""
         with self._lock:
-            self._watch(now)
+            said = self._watch(now)
             due = self._loop.pacer.due(now)
+        if said:
+            _say(said)
         if due:
             self.publish_status(now)
 
     def tick(self, now: float) -> None:
         """The realtime step due at :attr:`deadline` (``now`` >= it)."""
         with self._lock:
-            self._watch(now)
+            said = self._watch(now)
             try:
                 self._put_pv(self._loop.tick(now))
             except Exception as e:
                 self.fail(f"step failed: {type(e).__name__}: {e}")
             due = self._loop.pacer.due(now)
+        if said:
+            _say(said)
         if due:
             self.publish_status(now)
 
-    def _watch(self, now: float) -> None:
-        # Under the lock.  Matching is asked of Zenoh only while waiting for an answer.
+    def _watch(self, now: float) -> str | None:
+        # Under the lock; the timeout's log line, if it fired, is said after it.
+        # Matching is asked of Zenoh only while waiting for an answer.
         loop = self._loop
-        loop.watch(now)
+        said = loop.watch(now)
         if loop.awaiting_answer:
             self._put_pv(loop.offer(now, _matching(self._pub_pv)))
+        else:
+            self._put_pv(loop.overdue(now))
+        return said
 
     def publish_status(self, now: float | None = None) -> None:
         """Publish the plant status (paced from ``now``, default the time it is built)."""

@@ -133,6 +133,7 @@ LOOP_KEYS = {
     "r0": ("plant", "--r0", _scalar),
     "mv_timeout": ("plant", "--mv-timeout", _scalar),
     "failsafe": ("plant", "--failsafe", _scalar),
+    "on_timeout": ("plant", "--on-timeout", _scalar),
     "model": ("controller", "--model", _model),
     "model_file": ("controller", "--model-file", _scalar),
     "identify": ("controller", "--identify", None),

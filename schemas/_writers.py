@@ -42,6 +42,10 @@ _DUMPS = _orjson.dumps if _orjson_writes_like_json(_orjson) else None
 
 
 def _finite(name: str, x) -> str:
+    # What encode() takes as a number: int and float (numpy.float64 is one), not bool
+    # (an int to Python, not to JSON) and not a string that float() would read.
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        raise WireError(f"{name}: expected number, got {short(x)}")
     x = float(x)
     if not -MAXF <= x <= MAXF:
         raise WireError(f"{name}: {x!r} is not a finite float64 number", "non_finite")
@@ -117,33 +121,55 @@ def mv_command_encoder(loop: str, modes: frozenset):
     """A fast writer of ``mv_command`` payloads for ``loop``; ``modes``: the values the
     schema allows in ``mode``.
 
-    Returns ``write(seq, t, mv, mode=None) -> bytes`` (``t`` s, ``mv`` MV units); the
-    bytes are those ``codec.encode`` writes for the same fields in that order.
+    Returns ``write(seq, t, mv, mode=None, fallback=None) -> bytes`` (``t`` s, ``mv``
+    and ``fallback`` MV units; None omits an optional field); the bytes are those
+    ``codec.encode`` writes for the same fields in that order.
     """
     loop, head = _head(loop)
     dumps = _DUMPS
 
-    def checked(seq, t, mv, mode) -> bytes:
+    def checked(seq, t, mv, mode, fallback) -> bytes:
         s = f'{head}{_seq(seq)},"t":{_time(t)},"mv":{_finite("mv", mv)}'
         if mode is not None:
             if mode not in modes:
                 raise WireError(f"mode: {short(mode)} is not one of {sorted(modes)}")
             s += ',"mode":"' + mode + '"'
+        if fallback is not None:
+            s += ',"fallback":' + _finite("fallback", fallback)
         return (s + "}").encode()
 
     # Over the complexity limit for the reason given at pv_sample_encoder's write().
-    def write(seq, t, mv, mode=None) -> bytes:
+    # Without a fallback the branches are the ones before it existed, behind one test.
+    def write(seq, t, mv, mode=None, fallback=None) -> bytes:
         if (type(seq) is int and 0 <= seq <= _MAX_SEQ and type(t) is float
                 and 0.0 <= t <= MAXF and type(mv) is float and -MAXF <= mv <= MAXF):
-            if (dumps is not None and (t >= 1e-4 or t == 0.0)
-                    and (mv >= 1e-4 or mv <= -1e-4 or mv == 0.0)):
-                if mode is None:
-                    return dumps({"loop": loop, "seq": seq, "t": t, "mv": mv})
-                if isinstance(mode, str) and mode in modes:
-                    return dumps({"loop": loop, "seq": seq, "t": t, "mv": mv, "mode": mode})
-            elif mode is None:
-                return f'{head}{seq},"t":{t!r},"mv":{mv!r}}}'.encode()
-            elif isinstance(mode, str) and mode in modes:
-                return f'{head}{seq},"t":{t!r},"mv":{mv!r},"mode":"{mode}"}}'.encode()
-        return checked(seq, t, mv, mode)
+            if fallback is None:
+                if (dumps is not None and (t >= 1e-4 or t == 0.0)
+                        and (mv >= 1e-4 or mv <= -1e-4 or mv == 0.0)):
+                    if mode is None:
+                        return dumps({"loop": loop, "seq": seq, "t": t, "mv": mv})
+                    if isinstance(mode, str) and mode in modes:
+                        return dumps({"loop": loop, "seq": seq, "t": t, "mv": mv,
+                                      "mode": mode})
+                elif mode is None:
+                    return f'{head}{seq},"t":{t!r},"mv":{mv!r}}}'.encode()
+                elif isinstance(mode, str) and mode in modes:
+                    return f'{head}{seq},"t":{t!r},"mv":{mv!r},"mode":"{mode}"}}'.encode()
+            elif type(fallback) is float and -MAXF <= fallback <= MAXF:
+                if (dumps is not None and (t >= 1e-4 or t == 0.0)
+                        and (mv >= 1e-4 or mv <= -1e-4 or mv == 0.0)
+                        and (fallback >= 1e-4 or fallback <= -1e-4 or fallback == 0.0)):
+                    if mode is None:
+                        return dumps({"loop": loop, "seq": seq, "t": t, "mv": mv,
+                                      "fallback": fallback})
+                    if isinstance(mode, str) and mode in modes:
+                        return dumps({"loop": loop, "seq": seq, "t": t, "mv": mv,
+                                      "mode": mode, "fallback": fallback})
+                elif mode is None:
+                    return (f'{head}{seq},"t":{t!r},"mv":{mv!r},"fallback":{fallback!r}}}'
+                            ).encode()
+                elif isinstance(mode, str) and mode in modes:
+                    return (f'{head}{seq},"t":{t!r},"mv":{mv!r},"mode":"{mode}"'
+                            f',"fallback":{fallback!r}}}').encode()
+        return checked(seq, t, mv, mode, fallback)
     return write

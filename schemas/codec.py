@@ -245,8 +245,9 @@ def pv_sample_encoder(loop: str):
 def mv_command_encoder(loop: str):
     """A fast writer of ``mv_command`` payloads for ``loop``.
 
-    Returns ``write(seq, t, mv, mode=None) -> bytes`` (``t`` s, ``mv`` MV units); the
-    bytes are those :func:`encode` writes for the same fields in that order.
+    Returns ``write(seq, t, mv, mode=None, fallback=None) -> bytes`` (``t`` s, ``mv``
+    and ``fallback`` MV units; None omits an optional field); the bytes are those
+    :func:`encode` writes for the same fields in that order.
 
     Raises
     ------

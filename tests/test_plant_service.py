@@ -77,7 +77,8 @@ def zsession(endpoint):
 
 
 class Controller:
-    """A trivial controller: answers PV samples with ``policy(sample)`` (None: silence).
+    """A trivial controller: answers PV samples with ``policy(sample)`` (None: silence;
+    a tuple: the writer's ``(mv, mode, fallback)``).
 
     Records every PV sample and plant status with its arrival time (monotonic, s).
     ``before_answer(sample, put)`` may send other payloads first (fuzzing).  A sample
@@ -113,8 +114,9 @@ class Controller:
                 return
             if self.before_answer is not None:
                 self.before_answer(m, self.put)
-            self.answered[m["seq"]] = mv
-            self.put(self._write(m["seq"], m["t"], mv))
+            args = mv if isinstance(mv, tuple) else (mv,)
+            self.answered[m["seq"]] = args[0]
+            self.put(self._write(m["seq"], m["t"], *args))
         except Exception as e:            # surfaced by the test, not lost in a thread
             if "session closed" not in str(e):    # a late sample during teardown
                 self.errors.append(repr(e))

@@ -490,7 +490,9 @@ def _hot_corpus(rng, n=1500):
                            ("pv_sample", wpv(seq, t, x, u, bool(rng.integers(0, 2)))),
                            ("pv_sample", wpv(seq, t, x, u, True, True)),
                            ("mv_command", wmv(seq, t, u)),
-                           ("mv_command", wmv(seq, t, u, "BANG1"))):
+                           ("mv_command", wmv(seq, t, u, "BANG1")),
+                           ("mv_command", wmv(seq, t, u, "BANG2", x)),
+                           ("mv_command", wmv(seq, t, u, None, u * 1e-4))):
             out.append((kind, data))
             out.append((kind, mutate_text(data, rng)))
             if rng.random() < 0.3:
@@ -566,6 +568,8 @@ def test_fast_path_without_orjson(monkeypatch, rng):
             assert wpv(*args) == with_orjson[0](*args)
         assert wmv(i, t, x) == with_orjson[1](i, t, x)
         assert wmv(i, t, x, "BANG2") == with_orjson[1](i, t, x, "BANG2")
+        for args in ((i, t, x, None, xs[i - 2]), (i, t, x, "BANG2", xs[i - 2])):
+            assert wmv(*args) == with_orjson[1](*args)
 
 
 # -- round trips -------------------------------------------------------------------------
@@ -614,6 +618,14 @@ def test_fast_writers_match_encode(rng):
         mode = str(rng.choice(["REGULATING", "BANG1", "BANG2", "HOLD", "MANUAL"]))
         assert wmv(seq, t, u, mode) == codec.encode(
             "mv_command", dict(loop="loop_1", seq=seq, t=t, mv=u, mode=mode))
+        fb = float(rng.normal() * 10.0 ** rng.integers(-6, 3))
+        with_fb = dict(loop="loop_1", seq=seq, t=t, mv=u, mode=mode, fallback=fb)
+        assert wmv(seq, t, u, mode, fb) == codec.encode("mv_command", with_fb)
+        assert codec.decode("mv_command", wmv(seq, t, u, mode, fb)) == with_fb
+        del with_fb["mode"]
+        assert wmv(seq, t, u, fallback=fb) == codec.encode("mv_command", with_fb)
+        # numpy scalars take the checked writer, to the same bytes
+        assert wmv(seq, t, u, mode, np.float64(fb)) == wmv(seq, t, u, mode, fb)
     # numpy scalars are written as plain numbers
     assert wmv(1, np.float64(0.5), np.float64(0.25)) == b'{"loop":"loop_1","seq":1,"t":0.5,"mv":0.25}'
 
@@ -645,6 +657,10 @@ def test_fast_writers_match_encode_at_every_magnitude(rng):
         assert wmv(i, t, x) == codec.encode("mv_command", dict(loop="L-2", seq=i, t=t, mv=x))
         assert wmv(i, t, y, "HOLD") == codec.encode(
             "mv_command", dict(loop="L-2", seq=i, t=t, mv=y, mode="HOLD"))
+        assert wmv(i, t, y, "BANG1", x) == codec.encode(
+            "mv_command", dict(loop="L-2", seq=i, t=t, mv=y, mode="BANG1", fallback=x))
+        assert wmv(i, t, y, None, z) == codec.encode(
+            "mv_command", dict(loop="L-2", seq=i, t=t, mv=y, fallback=z))
         m = codec.decode("pv_sample", wpv(i, t, x, y, sat), "L-2")
         assert _same(m, dict(loop="L-2", seq=i, t=t, pv=x, mv_applied=y, saturated=sat))
 
@@ -667,7 +683,9 @@ def test_fast_writer_refuses_what_encode_refuses(call):
 @pytest.mark.parametrize("args", [
     (1, 0.0, math.nan), (1, math.inf, 0.5), (-1, 0.0, 0.5), (1.0, 0.0, 0.5), (True, 0.0, 0.5),
     (2**53, 0.0, 0.5), (1, -1.0, 0.5), (1, -5e-324, 0.5), (1, 0.0, -math.inf, "HOLD"),
-    (1, math.nan, 0.5, "HOLD")])
+    (1, math.nan, 0.5, "HOLD"), (1, 0.0, 0.5, None, math.nan), (1, 0.0, 0.5, "HOLD", math.inf),
+    (1, 0.0, 0.5, None, "0.5"), (1, 0.0, 0.5, "HOLD", True), (1, 0.0, 0.5, "TURBO", 0.5),
+    (1, 0.0, 1e-5, "BANG1", -math.inf)])
 def test_fast_mv_writer_refuses_what_encode_refuses(args):
     with pytest.raises(WireError):
         codec.mv_command_encoder("a")(*args)
