@@ -126,6 +126,7 @@ class _Latest:
 
     def __init__(self, zs) -> None:
         self.msgs: dict[str, dict] = {}
+        self.count = {"controller_status": 0, "plant_status": 0, "supervisor_status": 0}
         self._subs = [zs.declare_subscriber(k(LOOP), self._cb(kind)) for k, kind in (
             (keys.controller_status, "controller_status"), (keys.plant_status, "plant_status"),
             (keys.supervisor_status, "supervisor_status"))]
@@ -133,6 +134,7 @@ class _Latest:
     def _cb(self, kind):
         def cb(sample):
             self.msgs[kind] = codec.decode(kind, sample.payload.to_bytes(), LOOP)
+            self.count[kind] += 1
         return cb
 
     def __getitem__(self, kind: str) -> dict | None:
@@ -153,6 +155,7 @@ def test_a_storm_of_setpoint_requests_is_answered_and_the_last_accepted_wins(sit
                  and (s := latest["supervisor_status"]) and s["condition"] == "ready"
                  and latest["plant_status"], 30, 0.05, "the loop ready")
         before = {k: latest[k] for k in ("controller_status", "plant_status", "supervisor_status")}
+        counted = dict(latest.count)
         start = time.time() + 1.5            # every client's session open by then
         procs = [subprocess.Popen([sys.executable, __file__, endpoint, LOOP, str(i), str(RATE),
                                    str(SECONDS), repr(start)], stdout=subprocess.PIPE,
@@ -163,6 +166,7 @@ def test_a_storm_of_setpoint_requests_is_answered_and_the_last_accepted_wins(sit
             out, err = p.communicate(timeout=60)
             assert p.returncode == 0, err
             results.append(json.loads(out))
+        during = dict(latest.count)          # statuses up to the storm's end (and before)
         # A status of each service made after the storm.
         seqs = {k: latest[k]["seq"] for k in before}
         wait_for(lambda: all(latest[k]["seq"] >= seqs[k] + 2 for k in seqs), 10, 0.05,
@@ -181,6 +185,10 @@ def test_a_storm_of_setpoint_requests_is_answered_and_the_last_accepted_wins(sit
           f"max {1e3 * max(lat):.1f} ms; client pacing behind at most "
           f"{max(res['behind_max'] for res in results) * 1e3:.1f} ms")
     assert sent == CLIENTS * RATE * SECONDS
+    # Every service kept saying how it is (status periods 1 s) through the storm.
+    said = {k: during[k] - counted[k] for k in during}
+    print(f"statuses during the storm: {said}")
+    assert all(n >= 0.5 * SECONDS for n in said.values()), said
     for res in results:                                     # none lost, per client
         assert len(res["replies"]) == res["sent"], (res["client"], res["sent"], len(res["replies"]))
     # The bad ones were answered as what they are; the valid ones accepted (no lock-out).
