@@ -70,19 +70,23 @@ def tokens_of(info: dict, name: str) -> list[str]:
 
 
 def connect(info: dict):
-    """A Zenoh client session to the site's router, as the operator when the site
-    authenticates its clients (``ddc up --users``)."""
+    """A Zenoh client session to the site's routers (every one of ``endpoints``: the
+    session uses the first that answers and fails over to another), as the operator
+    when the site authenticates its clients (``ddc up --users``), with the operator's
+    certificate over TLS (``ddc up --tls``: ``zenoh_config``)."""
     user = password = None
     if info.get("auth_file"):
         try:
             user, password = read_auth_file(info["auth_file"])
         except (OSError, ValueError) as e:
             raise CliError(f"cannot read the operator's credentials: {e}", code=1)
+    eps = list(info.get("endpoints") or [info["endpoint"]])
     try:
-        return open_session(Settings("client", connect=[info["endpoint"]], user=user,
-                                     password=password))
+        return open_session(Settings("client", connect=eps, user=user, password=password,
+                                     config_file=info.get("zenoh_config")))
     except Exception as e:
-        raise CliError(f"cannot reach the site's router at {info['endpoint']}: {e}", code=1)
+        where = "router at" if len(eps) == 1 else "routers at"
+        raise CliError(f"cannot reach the site's {where} {', '.join(eps)}: {e}", code=1)
 
 
 def alive_by_loop(session, loops, timeout: float = 1.0) -> dict[str, set[str]]:

@@ -1,24 +1,27 @@
 """``ddc up``: start a site's services in the background and wait until they are alive.
 
 One loop from flags (``ddc up --plant water-tank``), or a whole site from a TOML site file
-(``ddc up --config site.toml``, :mod:`runtime.sitefile`).  Either way a Zenoh router is
-started first and every service connects to it as a client.  How loops map to processes
+(``ddc up --config site.toml``, :mod:`runtime.sitefile`).  Either way the Zenoh routers
+are started first (one, or ``--routers N`` meshed ones, over TLS with ``--tls``:
+:mod:`ddc.routers`) and every service connects to all of them as a client.  How loops map to processes
 is the site file's ``processes``: ``shared`` (one plant, controller, supervisor and
 recorder process per loop group, each hosting its loops) or ``per-loop``.
 """
 from __future__ import annotations
 
+import argparse
 import os
 import shutil
-import socket
 import time
 from pathlib import Path
 
 from plant_sim.catalog import plant_names
 from runtime import acl, sitefile
+from schemas import keys
 
+from . import routers
 from .common import CliError, model_arg, positive
-from .sitecmd import add_state_arg, alive_by_loop, connect, site_of
+from .sitecmd import add_state_arg, alive_by_loop, connect, present_tokens, site_of
 
 #: The single-loop flags (not allowed beside --config, where the site file says it all).
 _LOOP_FLAGS = ("plant", "loop", "lockstep", "speed", "dt", "model", "identify",
@@ -62,7 +65,18 @@ def add_parser(sub) -> None:
                         "step of SIZE load units OFFSET >= 0 s after the N-th set point the "
                         "plant sees) or walk:SD (load units per sqrt(s))")
     p.add_argument("--runs", metavar="DIR", help="transient MCAP files (default STATE/runs)")
-    p.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one); "
+                   "with --routers N: PORT, PORT+1, ...")
+    p.add_argument("--routers", type=_count, default=None, metavar="N",
+                   help="run N meshed routers (site key routers, default 1): every service "
+                        "and operator command connects to all of them and fails over when "
+                        "one dies")
+    p.add_argument("--tls", action="store_true",
+                   help="routers on tls/127.0.0.1:PORT with mutual TLS (site key tls): "
+                        "certificates made by deploy/zenoh/make-certs.sh in STATE/tls, "
+                        "every client presents its role's")
+    p.add_argument("--tls-dir", metavar="DIR", default=None,
+                   help="with --tls: existing certificates (make-certs.sh DIR) instead")
     p.add_argument("--timeout", type=positive, default=60.0, help="seconds to wait for the services")
     p.add_argument("--users", metavar="FILE",
                    help="user:password lines for the roles plant, controller, supervisor, "
@@ -82,10 +96,15 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _count(text: str) -> int:
+    """A router count, 1-16 (argparse type)."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= 16:
+        raise argparse.ArgumentTypeError(f"expected 1 to 16 routers, got {text!r}")
+    return n
 
 
 def _one_loop(args) -> sitefile.SiteSpec:
@@ -249,36 +268,46 @@ def run(args) -> int:
     if site.running():
         raise CliError(f"a site is already up in {site.dir} ({', '.join(site.running())}); "
                        "`ddc down` first or use another --state", code=1)
-    port = args.port or _free_port()
-    endpoint = site_spec.connect or f"tcp/127.0.0.1:{port}"
+    tls = bool(getattr(args, "tls", False) or getattr(args, "tls_dir", None) or site_spec.tls)
+    eps = routers.endpoints(getattr(args, "routers", None) or site_spec.routers, args.port,
+                            site_spec.connect, tls)
+    endpoint = eps[0]
     runs = args.runs or str(site.dir / "runs")
-    zargs = ["--zmode", "client", "--connect", endpoint]
+    zargs = ["--zmode", "client", "--connect", ",".join(eps)]
     site.dir.mkdir(parents=True, exist_ok=True)
     loops = [lp.name for lp in site_spec.loops]
-    router = ["-m", "runtime.router", "--listen", endpoint]
-    auth = None
+    auth, acl_args, router_auth = None, [], None
     per_loop = _acl_per_loop(args, site_spec)
     if args.users:
         auth = _auth(args.users, site.dir / "auth", loops, per_loop)
-        router += _router_acl_args(args.users, loops, per_loop)
+        dictionary = args.users
+        if len(eps) > 1:            # the routers authenticate to each other as "router"
+            dictionary, router_auth = routers.mesh_users(args.users, site.dir / "auth")
+        acl_args = _router_acl_args(dictionary, loops, per_loop)
+    tls_files = routers.prepare_tls(getattr(args, "tls_dir", None), site.dir) if tls else {}
+    router_cmds = routers.commands(eps, acl_args, router_auth, tls_files.get("router"))
     site_file = _frozen_site_file(args.config, site)
     requests = str(site.dir / "requests")
     cmds = commands(site_spec, site_file, runs, requests, zargs,
                     (args.supervisor_args or "").split())
     if auth:
         _add_auth_files(cmds, auth, loops, per_loop)
-    operator = {"endpoint": endpoint, "auth_file": auth and auth["operator"]}
+    for name, argv in cmds.items() if tls else ():     # each role presents its certificate
+        argv += ["--zenoh-config", tls_files[name.partition("-")[0]]]
+    operator = {"endpoint": endpoint, "endpoints": eps, "auth_file": auth and auth["operator"],
+                "zenoh_config": tls_files.get("operator")}
     site.write_info({"site": site_spec.name, "config": site_file, "loops": loops,
                      "loop": loops[0], "plants": {lp.name: lp.plant for lp in site_spec.loops},
                      "plant": site_spec.loops[0].plant, "processes": site_spec.processes,
-                     "clock": site_spec.clock, "endpoint": endpoint, "runs": runs,
+                     "clock": site_spec.clock, "endpoint": endpoint, "endpoints": eps,
+                     "tls": tls, "zenoh_config": operator["zenoh_config"], "runs": runs,
                      "auth_file": operator["auth_file"],
                      "services": list(_services(site_spec)),
                      "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-                     "commands": {"router": router, **cmds}})
-    procs = _start_services(site, router, cmds, operator, loops, set(_services(site_spec)),
-                            args.timeout)
-    _print_started(site, site_spec, endpoint, cmds, procs, runs, requests)
+                     "commands": {**router_cmds, **cmds}})
+    procs = _start_services(site, router_cmds, cmds, operator, loops,
+                            set(_services(site_spec)), args.timeout)
+    _print_started(site, site_spec, eps, [*router_cmds, *cmds], procs, runs, requests)
     if getattr(args, "supervise", False) or site_spec.supervise:
         from .watchdog import start_watchdog
         start_watchdog(site, args.timeout)       # stops the site if it cannot start
@@ -322,14 +351,14 @@ def _add_auth_files(cmds: dict[str, list[str]], auth: dict[str, str], loops: lis
         argv += ["--auth-file", auth[acl.username(role, loop, per_loop)]]
 
 
-def _start_services(site, router: list[str], cmds: dict[str, list[str]], operator: dict,
-                    loops: list[str], want: set[str], timeout: float) -> dict:
-    """Start the router, then (once it answers) every service process, and wait until
-    every service of every loop is alive; ``{process name: Popen}``.  On any failure
-    everything started is stopped again."""
-    procs = {"router": site.start("router", router)}
+def _start_services(site, router_cmds: dict[str, list[str]], cmds: dict[str, list[str]],
+                    operator: dict, loops: list[str], want: set[str], timeout: float) -> dict:
+    """Start the routers, then (once every one answers) every service process, and wait
+    until every service of every loop is alive; ``{process name: Popen}``.  On any
+    failure everything started is stopped again."""
+    procs = {name: site.start(name, argv) for name, argv in router_cmds.items()}
     try:
-        session = _connect_router(site, procs["router"], operator, timeout)
+        session = _connect_router(site, procs, operator, timeout)
         # The plants own the clock: start them first, the controllers ask them for limits.
         for name, argv in cmds.items():
             procs[name] = site.start(name, argv)
@@ -345,27 +374,37 @@ def _start_services(site, router: list[str], cmds: dict[str, list[str]], operato
     return procs
 
 
-def _connect_router(site, router, operator: dict, timeout: float):
-    """An operator session, retried until the router answers (CliError if it exits or
-    does not answer within ``timeout`` s)."""
+def _connect_router(site, started: dict, operator: dict, timeout: float):
+    """An operator session once every router of ``started`` (``{name: Popen}``) answers
+    (its liveliness token is seen, so the routers are joined too); CliError if one exits
+    or they do not answer within ``timeout`` s."""
     end = time.monotonic() + timeout
+    session = None
     while True:
-        if router.poll() is not None or time.monotonic() > end:
-            raise CliError("the router did not start: " + " | ".join(site.tail("router", 3)), 1)
+        dead = [n for n, p in started.items() if p.poll() is not None]
+        if dead or time.monotonic() > end:
+            names = dead or sorted(started)
+            raise CliError("the router did not start: " + "; ".join(
+                f"{n}: {' | '.join(site.tail(n, 3)) or 'no output'}" for n in names), 1)
         try:
-            return connect(operator)
+            session = session or connect(operator)
         except CliError:
             time.sleep(0.2)
+            continue
+        seen = present_tokens(session, [], timeout=1.0)
+        if all(keys.router_alive(n) in seen for n in started):
+            return session
+        time.sleep(0.1)
 
 
-def _print_started(site, site_spec, endpoint: str, cmds: dict, procs: dict, runs: str,
+def _print_started(site, site_spec, eps: list[str], names: list[str], procs: dict, runs: str,
                    requests: str) -> None:
     loops = [lp.name for lp in site_spec.loops]
     what = (f"loop {loops[0]} on {site_spec.loops[0].plant}" if len(loops) == 1 else
-            f"site {site_spec.name}: {len(loops)} loops in {len(cmds)} service processes "
-            f"({site_spec.processes})")
-    print(f"up: {what}, router {endpoint}, state {site.dir}")
-    for name in ("router", *cmds):
+            f"site {site_spec.name}: {len(loops)} loops in {len(names) - len(eps)} service "
+            f"processes ({site_spec.processes})")
+    print(f"up: {what}, router{'s' if len(eps) > 1 else ''} {', '.join(eps)}, state {site.dir}")
+    for name in names:
         print(f"  {name:<18} pid {procs[name].pid:<8} log {site.logs / (name + '.log')}")
     print(f"  transients -> {runs}; set-point requests -> {requests}")
 

@@ -27,6 +27,12 @@ router (``ingress``): a denied put never leaves it, so no subscriber can see it.
 With ``per_loop=True`` the plant, controller and supervisor of loop ``L`` are the users
 ``plant-L``, ``controller-L`` and ``supervisor-L`` (one plant cannot write another loop's
 PV); the recorder and the operator stay site-wide.
+
+Several meshed routers (``ddc up --routers N``) pass each other's traffic on: what one
+router forwards entered it through its own ACL already.  A router is recognised by the
+others (:func:`router_subjects`) as the user ``router`` when it dials them, by its Zenoh
+id when they dial it (the dialling side learns no user name), and over TLS by its
+certificate's common name ``router`` either way.
 """
 from __future__ import annotations
 
@@ -36,7 +42,7 @@ from schemas import keys
 
 __all__ = ["ROLES", "LOOP_ROLES", "USRPWD", "username", "usernames", "check_loops",
            "acl_config", "parse_users", "read_users", "read_auth_file", "check_credential",
-           "router_auth", "client_auth", "missing_users"]
+           "router_auth", "client_auth", "missing_users", "ROUTER", "router_subjects"]
 
 ROLES = ("plant", "controller", "supervisor", "recorder", "operator")
 #: Roles that are one process per loop, so can have one identity per loop.
@@ -67,6 +73,12 @@ _SITE = keys.site_all()
 _READ_EGRESS = ["put", "declare_subscriber", "declare_queryable", "query", "reply",
                 "liveliness_token"]
 _READ_INGRESS = ["declare_subscriber", "liveliness_query", "declare_liveliness_subscriber"]
+#: The user name (and certificate common name) of a site's routers among themselves.
+ROUTER = "router"
+# What a router relays for another, both ways: everything but deletes, which no
+# identity may send into any router.
+_RELAY = ["put", "declare_subscriber", "declare_queryable", "query", "reply",
+          "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
 
 
 def username(role: str, loop: str | None = None, per_loop: bool = False) -> str:
@@ -96,7 +108,7 @@ def check_loops(loops) -> list[str]:
     return loops
 
 
-def acl_config(loops, per_loop: bool = False) -> dict:
+def acl_config(loops, per_loop: bool = False, routers: list[dict] | None = None) -> dict:
     """The ``access_control`` section of the router's Zenoh configuration for ``loops``.
 
     Parameters
@@ -105,6 +117,10 @@ def acl_config(loops, per_loop: bool = False) -> dict:
         Loop names (:func:`schemas.keys.check_loop`).
     per_loop : bool
         One identity per loop for the plant, controller and supervisor (see the module).
+    routers : list of dict, optional
+        How the site's other routers are recognised (:func:`router_subjects`): each may
+        relay every message type but deletes, both ways, on the site's keys.  None: a
+        router of its own.
 
     Returns
     -------
@@ -139,8 +155,35 @@ def acl_config(loops, per_loop: bool = False) -> dict:
                           "key_exprs": [f(loop) for loop in mine for f in key_fns]})
         subjects.append({"id": user, "usernames": [user]})
         policies.append({"id": user, "rules": ids, "subjects": [user]})
+    if routers:
+        rules.append({"id": "router/relay", "permission": "allow",
+                      "flows": ["ingress", "egress"], "messages": _RELAY, "key_exprs": trees})
+        ids = [f"routers-{i}" for i in range(1, len(routers) + 1)]
+        subjects += [{"id": i, **match} for i, match in zip(ids, routers)]
+        policies.append({"id": "routers", "rules": ["router/relay"], "subjects": ids})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
+
+
+def router_subjects(tls: bool, dialled_ids=()) -> list[dict]:
+    """ACL subjects that match the site's other routers (for :func:`acl_config`).
+
+    Parameters
+    ----------
+    tls : bool
+        The routers link over mutual TLS: a router is its certificate, common name
+        :data:`ROUTER` (only the site's CA can sign one), whichever side dialled.
+    dialled_ids : iterable of str
+        Without TLS: the Zenoh ids of the routers this one dials.  A router that dials
+        this one authenticates as the user :data:`ROUTER`; one this router dials proves
+        nothing to it (usrpwd authenticates the dialling side only), so its id is all
+        there is.  An id can be claimed by any client that holds a site credential
+        while that router is down: across hosts, use TLS.
+    """
+    if tls:
+        return [{"cert_common_names": [ROUTER]}]
+    dialled = list(dialled_ids)
+    return [{"usernames": [ROUTER]}] + ([{"zids": dialled}] if dialled else [])
 
 
 # -- user/password ------------------------------------------------------------------------

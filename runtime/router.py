@@ -12,10 +12,17 @@ plant PV samples, only the controller MV commands).  ``--config FILE`` is a Zeno
 configuration (JSON5 or JSON, as ``zenohd -c``) used as the base; the options given here
 are written over it (``--listen``/``--connect`` only when given, or when the file names
 no endpoints).  ``--print-config`` prints the resulting configuration for ``zenohd -c``.
+
+Several routers (``ddc up --routers N``, deploy/zenoh/README.md): each has a ``--name``
+(its liveliness token ``ddc/_site/alive/NAME``) and a fixed ``--id``, dials the ones
+before it (``--connect``), and with ``--acl`` and ``--mesh`` lets the others' traffic
+through its ACL (:func:`runtime.acl.router_subjects`): ``--auth-file`` is its own
+``router:PASSWORD`` for the routers it dials, ``--trust-ids`` their Zenoh ids.
 """
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 import threading
@@ -29,6 +36,25 @@ from schemas import keys
 
 PROG = "python -m runtime.router"
 say = logger("router")
+# Zenoh's id syntax: up to 128 bits in lowercase hex, no leading zero.
+_ZID = re.compile(r"[1-9a-f][0-9a-f]{0,31}")
+
+
+def _zids(text: str) -> list[str]:
+    """Comma-separated Zenoh ids (argparse type)."""
+    ids = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [z for z in ids if _ZID.fullmatch(z) is None]
+    if bad or not ids:
+        raise argparse.ArgumentTypeError(f"invalid Zenoh id {(bad or [text])[0]!r}: "
+                                         "1-32 lowercase hex digits, no leading zero")
+    return ids
+
+
+def _name(text: str) -> str:
+    try:
+        return keys.check_service(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _loops(text: str) -> list[str]:
@@ -54,6 +80,21 @@ def build_parser() -> Parser:
                    help="comma-separated loops: enable the site ACL for them (needs --users)")
     p.add_argument("--acl-per-loop", action="store_true",
                    help="one plant/controller/supervisor identity per loop (plant-LOOP, ...)")
+    p.add_argument("--name", type=_name, default="router",
+                   help="this router's name among the site's (liveliness token "
+                        "ddc/_site/alive/NAME; default router)")
+    p.add_argument("--id", type=lambda t: _zids(t)[0], default=None, metavar="ZID",
+                   help="this router's Zenoh id (hex), so that the others can name it "
+                        "(default: a random one)")
+    p.add_argument("--mesh", action="store_true",
+                   help="one of several routers of the site: with --acl, let the other "
+                        "routers relay through this one (they authenticate as the user "
+                        "router, over TLS by a certificate with CN router)")
+    p.add_argument("--trust-ids", type=_zids, default=None, metavar="ZIDS",
+                   help="with --mesh and no TLS: the Zenoh ids of the routers in --connect")
+    p.add_argument("--auth-file", metavar="FILE",
+                   help="this router's own user:password line, for routers it dials that "
+                        "check passwords")
     p.add_argument("--print-config", action="store_true",
                    help="print the whole resulting Zenoh configuration as JSON (for "
                         "zenohd -c) and exit")
@@ -72,7 +113,8 @@ def config_json(settings: Settings) -> str:
     from runtime.session import make_config
 
     cfg = json.loads(str(make_config(settings)))
-    cfg.pop("id", None)
+    if "id" not in settings.extra:
+        cfg.pop("id", None)
     return json.dumps(cfg, indent=2)
 
 
@@ -101,7 +143,7 @@ def settings_from_args(args) -> tuple[Settings, str]:
     base, file_listen, file_connect = _file_config(args.config)
     listen = args.listen or file_listen or [DEFAULT_ENDPOINT]
     connect = file_connect if args.connect is None else args.connect
-    extra, notes = {}, []
+    extra, notes = ({"id": args.id} if args.id else {}), []
     if args.users:
         users = acl.read_users(args.users)       # Zenoh's own error names no line
         if not users:
@@ -114,16 +156,23 @@ def settings_from_args(args) -> tuple[Settings, str]:
             # The ACL names users: without authentication no client is anyone, and the
             # default deny would silently drop everything.
             raise ValueError("--acl needs --users FILE (or a usrpwd dictionary in --config)")
-        extra["access_control"] = acl.acl_config(args.acl, args.acl_per_loop)
-        notes.append(f"ACL for {', '.join(args.acl)}")
+        tls = all(ep.startswith("tls/") for ep in listen)
+        routers = acl.router_subjects(tls, args.trust_ids or ()) if args.mesh else None
+        extra["access_control"] = acl.acl_config(args.acl, args.acl_per_loop, routers)
+        notes.append(f"ACL for {', '.join(args.acl)}" + (" (meshed)" if args.mesh else ""))
         if args.users:
             missing = acl.missing_users(users, args.acl, args.acl_per_loop)
             if missing:
                 notes.append(f"no password for {', '.join(missing)}")
     elif args.acl_per_loop:
         raise ValueError("--acl-per-loop needs --acl LOOPS")
-    return (Settings("router", listen=listen, connect=connect, extra=extra,
-                     config_file=args.config), "; ".join(notes))
+    if args.trust_ids and not args.mesh:
+        raise ValueError("--trust-ids needs --mesh")
+    user = password = None
+    if args.auth_file:
+        user, password = acl.read_auth_file(args.auth_file)
+    return (Settings("router", listen=listen, connect=connect, extra=extra, user=user,
+                     password=password, config_file=args.config), "; ".join(notes))
 
 
 def run(argv=None) -> int:
@@ -146,7 +195,7 @@ def run(argv=None) -> int:
     except SessionError as e:                      # zenoh refuses: port in use, bad endpoint
         raise CliError(str(e), 1) from None
     say(f"listening on {', '.join(settings.listen)}" + (f" ({notes})" if notes else ""))
-    token = session.liveliness().declare_token(keys.router_alive())
+    token = session.liveliness().declare_token(keys.router_alive(args.name))
     stop.wait()
     token.undeclare()
     session.close()

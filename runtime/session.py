@@ -27,7 +27,7 @@ from .acl import check_credential, client_auth, read_auth_file
 
 __all__ = ["DEFAULT_ENDPOINT", "ZMODES", "ARGUMENT_DESTS", "Settings", "check_endpoint",
            "parse_endpoints", "add_arguments", "settings_from_args", "load_config",
-           "make_config", "open_session", "SessionError", "undeclare"]
+           "make_config", "open_session", "SessionError", "undeclare", "tls_config"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ZMODES = ("peer", "client", "router")
@@ -160,6 +160,28 @@ def settings_from_args(args: argparse.Namespace, extra: dict | None = None) -> S
     if config_file is not None:
         load_config(config_file)            # a bad file is a usage error, said now
     return Settings(mode, listen, connect, dict(extra or {}), user, password, config_file)
+
+
+def tls_config(certs: str, name: str, listen: bool = False) -> dict:
+    """A Zenoh configuration (JSON-ready, for a ``--zenoh-config`` file) for mutual TLS
+    with the certificates of ``deploy/zenoh/make-certs.sh`` in directory ``certs``:
+    trust ``ca.pem``, present ``NAME.pem`` (its CN is the identity) when connecting and,
+    with ``listen`` (a router), also when accepting.  Absolute paths: a service may run
+    from any directory."""
+    import os
+
+    def path(f):
+        return os.path.abspath(os.path.join(certs, f))
+    tls = {"root_ca_certificate": path("ca.pem"), "enable_mtls": True,
+           "verify_name_on_connect": True,
+           "connect_certificate": path(f"{name}.pem"),
+           "connect_private_key": path(f"{name}-key.pem")}
+    if listen:
+        tls.update(listen_certificate=path(f"{name}.pem"),
+                   listen_private_key=path(f"{name}-key.pem"),
+                   # a link outlives no certificate: closed when it expires
+                   close_link_on_expiration=True)
+    return {"transport": {"link": {"tls": tls}}}
 
 
 def load_config(path: str):

@@ -10,6 +10,8 @@ Example (deploy/site.example.toml is a complete one)::
     record = true                  # run the continuous recorder (default true)
     supervise = false              # ddc up also starts the watchdog (ddc up --supervise)
     # connect = "tcp/127.0.0.1:7447"   # the router; ddc up picks a free loopback port
+    routers = 1                    # meshed routers (ddc up --routers N): the next ports
+    tls = false                    # routers on tls/ with mutual TLS (ddc up --tls)
 
     [defaults]                     # any loop key: every loop starts from these
     plant = "water-tank"
@@ -198,6 +200,8 @@ class SiteSpec:
     connect: str | None
     loops: list[LoopSpec]
     supervise: bool = False             # ddc up starts the watchdog (ddc.watchdog)
+    routers: int = 1                    # meshed routers ddc up starts
+    tls: bool = False                   # the routers listen on tls/ with mutual TLS
 
     def loop(self, name: str) -> LoopSpec:
         for lp in self.loops:
@@ -274,13 +278,15 @@ def from_dict(doc: dict, path: str = "<site>") -> SiteSpec:
         seen.add(spec.name)
         specs.append(spec)
     return SiteSpec(path, head["name"], head["clock"], head["speed"], head["processes"],
-                    head["record"], head["connect"], specs, supervise=head["supervise"])
+                    head["record"], head["connect"], specs, supervise=head["supervise"],
+                    routers=head["routers"], tls=head["tls"])
 
 
 def _site_table(site: dict, path: str) -> dict:
     """The checked keys of ``[site]`` with their defaults (SiteError naming the bad one)."""
     where = f"{path} [site]"
-    extra = set(site) - {"name", "clock", "speed", "processes", "record", "connect", "supervise"}
+    extra = set(site) - {"name", "clock", "speed", "processes", "record", "connect", "supervise",
+                         "routers", "tls"}
     if extra:
         raise SiteError(f"{where}: unknown key(s) {', '.join(sorted(extra))}")
     clock = site.get("clock", "lockstep")
@@ -299,6 +305,11 @@ def _site_table(site: dict, path: str) -> dict:
     supervise = site.get("supervise", False)
     if not isinstance(supervise, bool):
         raise SiteError(f"{where}: supervise must be true or false")
+    routers, tls = site.get("routers", 1), site.get("tls", False)
+    if not (isinstance(routers, int) and not isinstance(routers, bool) and 1 <= routers <= 16):
+        raise SiteError(f"{where}: routers must be a whole number from 1 to 16 (got {routers!r})")
+    if not isinstance(tls, bool):
+        raise SiteError(f"{where}: tls must be true or false")
     connect = site.get("connect")
     if connect is not None:
         try:
@@ -309,7 +320,8 @@ def _site_table(site: dict, path: str) -> dict:
     if not isinstance(name, str) or not name.strip():
         raise SiteError(f"{where}: name must be a non-empty string")
     return {"name": name, "clock": clock, "speed": float(speed), "processes": processes,
-            "record": record, "connect": connect, "supervise": supervise}
+            "record": record, "connect": connect, "supervise": supervise,
+            "routers": routers, "tls": tls}
 
 
 def _table(v, where: str) -> dict:
