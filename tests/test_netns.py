@@ -123,15 +123,19 @@ def test_a_setpoint_change_across_three_hosts(netsite):
 
 
 def _fallback_on_the_wire() -> bool:
-    """Whether the plant can report a fallback MV source (issue 12 item 1: helper H1's
-    work; the abort across a gap is the coordinator's)."""
+    """Whether the plant reports a fallback MV source and the controller offers one
+    (issue 12 item 1: the plant side is helper H1's, the controller's and the abort
+    across a gap the coordinator's)."""
     import schemas
+    from controller.modes import TimeOptimalController
     with open(f"{schemas.__path__[0]}/plant_status.json") as f:
-        return "fallback" in json.load(f)["properties"]["mv_source"]["enum"]
+        plant = "fallback" in json.load(f)["properties"]["mv_source"]["enum"]
+    return plant and hasattr(TimeOptimalController, "fallback_mv")
 
 
 @pytest.mark.skipif(not _fallback_on_the_wire(),
-                    reason="waits for the plant's fallback MV (mv_source fallback, issue 12 item 1)")
+                    reason="waits for the fallback MV on the wire (plant mv_source fallback "
+                           "and the controller's fallback_mv, issue 12 item 1)")
 def test_the_plant_link_down_for_2_s_mid_transient(netsite):
     """Mid-transient the plant's host loses its link for 2 s of wall time (40 s of plant
     time): the plant, without MV commands for its MV timeout, falls back to the plan's
