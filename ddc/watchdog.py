@@ -86,17 +86,16 @@ class Watchdog:
                 self._restart(name, b)
 
     def _died(self, name: str, b: Backoff) -> None:
-        code = self._exit_code(name)
-        why = (f"exit code {code}" if code is not None
-               else "exit code unknown: not started by the watchdog")
+        pid, code = self.site.pid(name), self._exit_code(name)
+        why = (f"pid {pid}" if pid else "no pid file") + ", " + (
+            f"exit code {code}" if code is not None
+            else "exit code unknown: not started by the watchdog")
         if code == NO_RESTART_CODE:
             self.given_up.add(name)
-            self.say(f"{name} died (pid {self.site.pid(name)}, {why}: a configuration it "
-                     "cannot use); not restarted")
+            self.say(f"{name} died ({why}: a configuration it cannot use); not restarted")
             return
         delay = b.died()
-        self.say(f"{name} died (pid {self.site.pid(name)}, {why}); restart attempt "
-                 f"{b.attempt} in {delay:g} s")
+        self.say(f"{name} died ({why}); restart attempt {b.attempt} in {delay:g} s")
 
     def _restart(self, name: str, b: Backoff) -> None:
         p = self.site.start(name, self.commands[name])

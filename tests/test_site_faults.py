@@ -189,3 +189,32 @@ def test_supervise_restarts_a_killed_controller_and_the_loop_still_changes_set_p
     code, out, err = ddc("down", "--state", str(state))
     assert code == 0 and out.startswith("down: stopped") and "watchdog" in out, out + err
     assert "stopped" in (state / "logs" / "watchdog.log").read_text().splitlines()[-1]
+
+
+def test_the_watchdog_logs_exit_codes_backs_off_and_leaves_exit_2_alone(tmp_path):
+    """The watchdog on a site of two stand-in processes (no Zenoh): one that keeps
+    crashing with exit code 3 is started again after 1 s, then 2 s, each death logged
+    with its code; one that exits 2 (a configuration it cannot use) is not."""
+    state = tmp_path / "state"
+    state.mkdir()
+    (state / "site.json").write_text(json.dumps({"loops": ["L1"], "loop": "L1", "commands": {
+        "crasher": ["-c", "import sys, time; time.sleep(0.2); sys.exit(3)"],
+        "badconf": ["-c", "import sys; sys.exit(2)"]}}))
+    log = state / "watchdog.log"
+    with open(log, "w") as out:
+        dog = subprocess.Popen([*DDC[:1], "-m", "ddc.watchdog", "--state", str(state),
+                                "--poll", "0.1"], stdout=out, stderr=subprocess.STDOUT,
+                               start_new_session=True)
+    try:
+        wait_for(lambda: "restart attempt 3 in 4 s" in log.read_text(), timeout=30,
+                 interval=0.1, what="the third restart's delay")
+    finally:
+        dog.terminate()
+        dog.wait(10)
+    text = log.read_text()
+    assert "crasher died (no pid file, exit code unknown" in text, text   # found dead
+    assert "restart attempt 1 in 1 s" in text and "crasher restarted (attempt 2)" in text
+    assert "crasher died (pid " in text and "exit code 3); restart attempt 2 in 2 s" in text
+    assert "badconf died (pid " in text and "exit code 2: a configuration it cannot use); " \
+        "not restarted" in text, text
+    assert text.count("badconf restarted") == 1 and dog.returncode == 0, text
