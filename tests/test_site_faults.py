@@ -71,6 +71,16 @@ def test_backoff_schedules_one_death_once_and_never_overflows():
         Backoff(clock, first=0.0)
 
 
+
+def test_the_site_file_key_supervise_is_a_flag():
+    from runtime import sitefile
+    text = '[site]\n{}\n[[loop]]\nname = "L1"\nplant = "second-order"\nmodel = "1,2,0.3,0.1"\n'
+    assert sitefile.parse(text.format("supervise = true")).supervise is True
+    assert sitefile.parse(text.format("")).supervise is False
+    with pytest.raises(sitefile.SiteError, match="supervise must be true or false"):
+        sitefile.parse(text.format('supervise = "yes"'))
+
+
 # --- real sites -------------------------------------------------------------------------
 
 @pytest.fixture
