@@ -178,3 +178,96 @@ def test_realtime_kill_9_of_a_router_mid_transient_the_transient_completes(site)
     show = done[0]["show"]
     assert show["aborted"] is None and show["finished"]
     assert show["metrics"]["overshoot_pct"] < 2.0, show["metrics"]
+
+
+# -- the routers' command lines and ACL (no Zenoh) --------------------------------------
+
+def test_n_routers_are_a_full_mesh_with_fixed_ids_and_the_acl_on_each():
+    from ddc import routers
+
+    eps = routers.endpoints(3, 7500, None, tls=False)
+    assert eps == ["tcp/127.0.0.1:7500", "tcp/127.0.0.1:7501", "tcp/127.0.0.1:7502"]
+    acl_args = ["--users", "/x/users.txt", "--acl", "loop1"]
+    cmds = routers.commands(eps, acl_args, "/x/router.auth", None)
+    assert list(cmds) == ["router", "router-2", "router-3"]
+    def options(argv):          # after "-m runtime.router", flags apart
+        words = [x for x in argv[2:] if x != "--mesh"]
+        return dict(zip(words[::2], words[1::2]))
+    opt = {n: options(a) for n, a in cmds.items()}
+    ids = [opt[n]["--id"] for n in cmds]
+    assert len(set(ids)) == 3 and all("--mesh" in a for a in cmds.values())
+    for k, name in enumerate(cmds):
+        o = opt[name]
+        assert o["--name"] == name and o["--listen"] == eps[k]
+        assert o.get("--connect", "") == ",".join(eps[:k])        # dials every one before
+        assert o.get("--trust-ids", "") == ",".join(ids[:k])      # and names them by id
+        assert o["--users"] == "/x/users.txt" and o["--auth-file"] == "/x/router.auth"
+    # Over TLS the certificate names a router: no ids to trust; one router: no mesh.
+    tls = routers.commands(routers.endpoints(2, 7500, None, tls=True), acl_args, None, "/t.json")
+    assert "--trust-ids" not in tls["router-2"] and tls["router"][5] == "tls/127.0.0.1:7500"
+    assert routers.commands(eps[:1], [], None, None) == {
+        "router": ["-m", "runtime.router", "--name", "router", "--listen", eps[0]]}
+    # The site file's connect is the first router's endpoint; its protocol must fit.
+    assert routers.endpoints(2, None, "tcp/10.0.0.5:7447", False) == [
+        "tcp/10.0.0.5:7447", "tcp/10.0.0.5:7448"]
+    with pytest.raises(routers.CliError, match="TLS"):
+        routers.endpoints(2, None, "tcp/10.0.0.5:7447", True)
+
+
+def test_a_meshed_routers_acl_lets_the_other_routers_relay_and_nobody_else():
+    from runtime import acl
+    from runtime.router import build_parser, settings_from_args
+
+    def parse(*argv):
+        return settings_from_args(build_parser().parse_args(
+            ["--users", "deploy/zenoh/users.txt", "--acl", "loop1", *argv]))[0]
+    alone = parse()
+    assert alone.extra["access_control"] == acl.acl_config(["loop1"])   # as before
+    meshed = parse("--mesh", "--connect", "tcp/127.0.0.1:7500", "--trust-ids", "a1b2",
+                   "--id", "c3d4")
+    cfg = meshed.extra["access_control"]
+    assert meshed.extra["id"] == "c3d4" and meshed.connect == ["tcp/127.0.0.1:7500"]
+    subjects = {s["id"]: s for s in cfg["subjects"]}
+    assert subjects["routers-1"] == {"id": "routers-1", "usernames": ["router"]}
+    assert subjects["routers-2"] == {"id": "routers-2", "zids": ["a1b2"]}
+    relay = next(r for r in cfg["rules"] if r["id"] == "router/relay")
+    assert "delete" not in relay["messages"] and set(relay["flows"]) == {"ingress", "egress"}
+    policy = next(p for p in cfg["policies"] if p["id"] == "routers")
+    assert policy == {"id": "routers", "rules": ["router/relay"],
+                      "subjects": ["routers-1", "routers-2"]}
+    # No role's identity is a router: the site's users keep exactly their own rights.
+    assert "router" not in acl.usernames(["loop1"])
+    tls = parse("--mesh", "--listen", "tls/127.0.0.1:7501").extra["access_control"]
+    assert [s for s in tls["subjects"] if s["id"].startswith("routers")] == [
+        {"id": "routers-1", "cert_common_names": ["router"]}]
+    for argv, words in ((["--trust-ids", "a1"], "--mesh"), (["--mesh", "--trust-ids", "0a"], "hex")):
+        code, out, err = _router_cli(*argv)
+        assert code == 2 and words in err and "Traceback" not in err, err
+
+
+def _router_cli(*argv):
+    p = subprocess.run([sys.executable, "-m", "runtime.router", "--users",
+                        "deploy/zenoh/users.txt", "--acl", "loop1", *argv, "--print-config"],
+                       capture_output=True, text=True, timeout=60)
+    return p.returncode, p.stdout, p.stderr
+
+
+@pytest.mark.parametrize("text, words", [
+    ("routers = 0", "routers must be a whole number"),
+    ("routers = 1.5", "routers must be a whole number"),
+    ("tls = 1", "tls must be true or false"),
+])
+def test_site_file_routers_and_tls_keys(text, words):
+    from runtime import sitefile
+
+    body = '\n[[loop]]\nname = "a"\nplant = "water-tank"\n'
+    site = sitefile.parse("[site]\nrouters = 3\ntls = true\n" + body, "s.toml")
+    assert (site.routers, site.tls) == (3, True)
+    assert (sitefile.parse(body).routers, sitefile.parse(body).tls) == (1, False)
+    with pytest.raises(sitefile.SiteError, match=words):
+        sitefile.parse(f"[site]\n{text}\n" + body, "s.toml")
+
+
+def test_ddc_up_refuses_a_bad_router_count_in_one_line(tmp_path):
+    code, out, err = ddc("up", "--state", str(tmp_path / "s"), "--routers", "0")
+    assert code == 2 and "1 to 16 routers" in err and "Traceback" not in err, err
