@@ -69,6 +69,10 @@ class Watchdog:
         for name in self.commands:
             if name not in self.given_up:
                 self._look(name)
+            elif self.site.is_running(name):    # `ddc restart` after the fix: watch again
+                self.given_up.discard(name)
+                self.backoff[name].started()
+                self.say(f"{name} runs again (pid {self.site.pid(name)}): watched again")
 
     def _look(self, name: str) -> None:
         b = self.backoff[name]
