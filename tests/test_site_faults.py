@@ -201,6 +201,19 @@ def test_supervise_restarts_a_killed_controller_and_the_loop_still_changes_set_p
     assert "stopped" in (state / "logs" / "watchdog.log").read_text().splitlines()[-1]
 
 
+def test_with_two_routers_one_killed_status_names_it_and_still_shows_the_loop(site):
+    state = site("--routers", "2")
+    os.kill(pid(state, "router-2"), signal.SIGKILL)
+    wait_for(lambda: status(state)[1]["down"] == ["router-2"], timeout=20, interval=0.2,
+             what="status to see router-2 down")
+    code, st = status(state)                  # the other router answers: loop status too
+    assert code == 1 and st["liveliness"] == "ok" and st["process_status"]["router"]["alive"]
+    assert set(SERVICES) <= set(st["alive"]) and st["controller_status"]["mode"] == "REGULATING"
+    code, out, err = ddc("restart", "--state", str(state), "router-2")
+    assert code == 0 and out.startswith("restart: router-2 alive again"), out + err
+    wait_for(lambda: status(state)[0] == 0, timeout=30, interval=0.3, what="status exit 0")
+
+
 def test_the_watchdog_logs_exit_codes_backs_off_and_leaves_exit_2_alone(tmp_path):
     """The watchdog on a site of two stand-in processes (no Zenoh): one that keeps
     crashing with exit code 3 is started again after 1 s, then 2 s, each death logged
