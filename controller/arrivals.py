@@ -64,6 +64,7 @@ class SampleOrder:
         #: ``(seq, t, mv bytes)`` of the last answer, or None before the first.
         self.last: tuple[int, float, bytes] | None = None
         self._recent: deque = deque(maxlen=self.RECENT)
+        self._fallback: float | None = None    # the last fallback MV we sent
 
     def classify(self, seq: int, t: float, held: float | None, after_gap: bool,
                  mv_now: float | None) -> Arrival:
@@ -85,14 +86,20 @@ class SampleOrder:
         return Arrival.NEXT
 
     def ours(self, held: float, mv_now: float | None) -> bool:
-        """Whether ``held`` is ``mv_now`` or one of the last MVs sent."""
-        mvs = (*(() if mv_now is None else (mv_now,)), *self._recent)
+        """Whether ``held`` is ``mv_now``, one of the last MVs sent or the last fallback
+        MV sent (the plant applies it on its MV timeout: still our loop)."""
+        mvs = (*(() if mv_now is None else (mv_now,)), *self._recent,
+               *(() if self._fallback is None else (self._fallback,)))
         return any(abs(held - mv) <= self.tolerance for mv in mvs)
 
-    def answered(self, seq: int, t: float, mv: float, data: bytes) -> None:
-        """Sample ``seq`` at ``t`` was answered with ``mv`` (encoded: ``data``)."""
+    def answered(self, seq: int, t: float, mv: float, data: bytes,
+                 fallback: float | None = None) -> None:
+        """Sample ``seq`` at ``t`` was answered with ``mv`` (encoded: ``data``), and
+        ``fallback`` as the MV to fall back to."""
         self.last = (seq, t, data)
         self._recent.append(mv)
+        if fallback is not None:
+            self._fallback = fallback
 
     def forget(self) -> None:
         """Start afresh: the next sample is the first."""

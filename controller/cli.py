@@ -1,7 +1,7 @@
 """``python -m controller``: the time-optimal controller of one loop as a Zenoh service.
 
     python -m controller --loop NAME (--model KP,T,B,D[,A] | --model-file FILE.json |
-        --identify) [--per-direction] [--runs DIR] [--pv-timeout S] [--failsafe MV]
+        --identify) [--per-direction] [--runs DIR] [--pv-timeout S] [--failsafe MV] [--no-resume]
         [--step-size FRAC] [--step-direction mid|up|down] [--step-return optimal|step]
         [--mv-limits LO:HI] [--tuning robust|tight|TAU_C] [--switch-timing average|sample]
         [--plan-classes] [--describe-timeout S] [--listen ..] [--connect ..] [--zmode ..]
@@ -138,8 +138,13 @@ def build_parser() -> Parser:
                    help="wall s without a PV sample before the condition is BAD "
                         "(default 2)")
     p.add_argument("--failsafe", type=finite, metavar="MV",
-                   help="on a PV timeout go to MANUAL at this MV (default: hold, "
-                        "and resume bumplessly when samples return)")
+                   help="on a PV timeout go to MANUAL at this MV (default: abort a "
+                        "transient under way and, when samples return, regulate at the "
+                        "set point bumplessly from the MV the plant holds)")
+    p.add_argument("--no-resume", dest="resume", action="store_false",
+                   help="ignore the warm-restart state RUNS/<loop>/controller-state.json "
+                        "(by default a restarted controller resumes with the models it "
+                        "had adopted, no step test, and after a crash its set point)")
     p.add_argument("--step-size", type=fraction, default=0.1, metavar="FRAC",
                    help="--identify: MV step as a fraction of the MV span (default 0.1)")
     p.add_argument("--step-direction", choices=("mid", "up", "down"), default="mid",
@@ -293,7 +298,8 @@ def _config(args, models, plan, plant: dict, zsettings):
                         step_return=args.step_return,
                         rel_rms_limit=args.rel_rms_limit, mv_limits=args.mv_limits,
                         tau_c=args.tuning, switch_timing=args.switch_timing,
-                        plan_classes=args.plan_classes, plan_model=plan)
+                        plan_classes=args.plan_classes, plan_model=plan,
+                        resume=args.resume)
     what = ("identifying the model by a step test" if args.identify else
             f"model {models['up']}" if models["up"] == models["down"] else
             f"models up {models['up']} / down {models['down']}")

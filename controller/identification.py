@@ -234,6 +234,19 @@ class Identification:
         if self.phase is not Phase.KNOWN:
             self.phase = Phase.PREROLL
 
+    def interrupted(self) -> None:
+        """Samples stopped (or the plant fell back) during a step: its record is lost.
+        The first step runs again from a new pre-roll; a step back ends identification
+        with the first step's model."""
+        if self.phase is Phase.STEP:
+            self.generation += 1
+            self.phase = Phase.PREROLL
+            self._say("step test interrupted: it runs again after a new pre-roll at rest")
+        elif self.phase is Phase.STEP_BACK:
+            self.generation += 1
+            self.phase = Phase.KNOWN
+            self._say("step back interrupted: the first step's model stays")
+
     def failsafe(self) -> None:
         """The watchdog put the loop in MANUAL at its fail-safe MV: a step test cannot go
         on from there (module docstring)."""

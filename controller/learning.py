@@ -73,7 +73,8 @@ class Learning:
         Learn a planning model beyond the SOPDT (module docstring).
     plan_model : optional
         The planning model in force from the start (:mod:`controller.classes`; None: the
-        closed form), the learner's starting point with ``plan_classes``.
+        closed form), or ``{"up": ..., "down": ...}`` (a warm restart's), the learner's
+        starting point with ``plan_classes``.
     """
 
     def __init__(self, loop: str, *, ident, outbox, pacer, say, deliver, mv_min: float,
@@ -93,15 +94,17 @@ class Learning:
         self.closing = False
         self.last_fit: dict | None = None    #: the status's ``last_fit``
         #: The planning model in force per direction (None: the closed form on the SOPDT).
-        self.plan_models = {"up": plan_model, "down": plan_model}
+        pms = plan_model if isinstance(plan_model, dict) else {"up": plan_model,
+                                                                "down": plan_model}
+        self.plan_models = {"up": pms["up"], "down": pms["down"]}
         #: The planning-model learners by direction, one object for both unless
         #: ``per_direction`` (None without ``plan_classes``); only the worker thread
         #: touches them.
         self.plans = None
         if plan_classes:
             from .planlearn import PlanLearner
-            one = PlanLearner(model=plan_model)
-            self.plans = {"up": one, "down": PlanLearner(model=plan_model)
+            one = PlanLearner(model=pms["up"])
+            self.plans = {"up": one, "down": PlanLearner(model=pms["down"])
                           if per_direction else one}
         self._plan_told = False              # a decision published since the start
         self.counters = dict.fromkeys(

@@ -193,6 +193,11 @@ UP, DOWN = "up", "down"
 OBJECTIVES = ("band", "rest")
 DEFAULT_OBJECTIVE = "rest"
 REST, MOVING = "rest", "moving"       # how a transient started (Transient.start)
+#: A sample more than this many sample periods after the last is a gap: the plant ran on
+#: without our answers (its MV timeout applied the fallback, or nothing reached it), so a
+#: plan under way no longer describes the process.  A single missed sample (2 periods)
+#: is not one.
+GAP_PERIODS = 3.0
 
 
 def _drift(t: np.ndarray, x: np.ndarray) -> tuple[float, float]:
@@ -466,6 +471,7 @@ class TimeOptimalController:
         self._rest: deque = deque(maxlen=REST_MAX_SAMPLES)
         self._rest_mode: Mode | None = None
         self._events: list[dict] = []
+        self._fallbacks: deque = deque(maxlen=3)   # the last fallback_mv values
         self.counters = {"samples": 0, "rejected_samples": 0, "setpoints_accepted": 0,
                          "setpoints_refused": 0, "replans": 0, "transients": 0}
         self.estimate = bool(estimate)
@@ -503,6 +509,10 @@ class TimeOptimalController:
     # ------------------------------------------------------------------ inputs
     #: The MV since the last change from rest (:class:`_Track`), None before one.
     _track: _Track | None = None
+    #: Samples stopped, or the plant ran on an MV not ours (:meth:`interrupt`): the next
+    #: sample resumes the loop (:meth:`_resume`).
+    _interrupted: bool = False
+    _keep_mv: bool = False
 
     def model_for(self, r0: float, r: float) -> SOPDT:
         return self.models[UP if r >= r0 else DOWN]
@@ -647,10 +657,104 @@ class TimeOptimalController:
         self.pid.set_auto(self.t, self._pid_pv(self.pv), self.setpoint, self.mv)
         self.mode = REGULATING
 
+    # ------------------------------------------------------------------ faults
+    @property
+    def fallback_mv(self) -> float | None:
+        """The MV the plant is to go to if our commands stop (MV units; the wire's
+        ``mv_command.fallback``; None before the first sample).
+
+        On a plan: its final MV ``mf``, the steady state of the new set point, so that a
+        lost link ends the bang-bang instead of holding an extreme.  Regulating: the MV
+        that holds the PV at the set point against the estimated disturbance (the PID's
+        steady output; the PID's output without the estimator), within the limits.
+        Step test: the rest MV before the step.  MANUAL: the operator's MV.
+        """
+        if self.mv is None:
+            return None
+        tr = self.transient
+        if self.mode in ON_PLAN and tr is not None:
+            u = tr.mf
+        elif self.mode == STEP_TEST:
+            u = self._step["m0"]
+        elif self.mode == REGULATING and self.est is not None and self.setpoint is not None:
+            u = self.est.steady_mv(self.setpoint)
+        else:
+            u = self.mv
+        u = float(u)
+        return min(max(u, self.mv_min), self.mv_max) if math.isfinite(u) else self.mv
+
+    def interrupt(self, reason: str) -> None:
+        """Samples stopped, or the plant ran on without our answers (``reason`` says
+        which): a transient or step test under way is aborted (event
+        ``transient_aborted`` with the reason; its record is never refitted), since its
+        plan no longer describes the process.  The next sample resumes the loop
+        (:meth:`_resume`): REGULATING at the set point (a transient's ``r``), bumplessly
+        from the MV the plant holds, the estimator started again there; MANUAL stays
+        MANUAL; an aborted step test leaves MANUAL."""
+        tr = self.transient
+        if self.mode in ON_PLAN or self.mode == STEP_TEST or tr is not None:
+            what = "step_test" if self.mode == STEP_TEST else "transient"
+            extra = {} if tr is None else {"r0": tr.r0, "r": tr.r}
+            self._emit("transient_aborted", reason=reason, record=what, **extra)
+        # An operator's MANUAL MV stands; every other MV was ours to choose.
+        self._keep_mv = self.mode == MANUAL
+        if self.mode in ON_PLAN:
+            self.mode = REGULATING
+        elif self.mode == STEP_TEST:
+            self.mode = MANUAL
+        self.transient = None
+        self._track = None
+        self._interrupted = True
+
+    def _gap(self, t: float, held: float | None) -> str | None:
+        """Why the sample at ``t`` (s) interrupts the loop (:meth:`on_sample`), or
+        None."""
+        ts = [x[0] for x in self._recent][-SPACINGS - 1:]
+        h = statistics.median(b - a for a, b in zip(ts, ts[1:])) if len(ts) >= 2 else self.dt
+        if h > 0 and t - self.t > GAP_PERIODS * h:
+            return (f"PV gap: no sample for {t - self.t:.4g} s of plant time "
+                    f"(> {GAP_PERIODS:g} sample periods)")
+        if held is not None and self.mv is not None and self._fell_back(held):
+            return (f"the plant applied our fallback MV {held:.6g}, not our answers "
+                    f"(its MV timeout ran out)")
+        return None
+
+    def _fell_back(self, held: float) -> bool:
+        """Whether the plant's ``held`` MV (MV units) is one of the last fallback MVs
+        we sent and none of the last few answers.  A realtime plant takes an answer
+        from its next step, and one that came late leaves an older one in force, so an
+        MV merely older than our latest is no sign (at 200 samples/s a worker's fit
+        delayed answers by 3 samples): the fallback's own value is."""
+        tol = 1e-9 * (self.mv_max - self.mv_min)
+        mvs = [self.mv, *(s[1] for s in list(self._recent)[-3:])]
+        if any(abs(held - mv) <= tol for mv in mvs):
+            return False
+        return any(abs(held - u) <= tol for u in self._fallbacks)
+
+    def _resume(self, t: float, pv: float, held: float | None) -> None:
+        """The first sample after :meth:`interrupt`: what came before the interruption
+        is no rest point and no pre-roll, the estimator starts again here, and the PID
+        takes over bumplessly from the MV the plant holds (``held``, else ours)."""
+        self._interrupted = False
+        if held is not None and _finite_number(held) and not self._keep_mv:
+            self.mv = min(max(float(held), self.mv_min), self.mv_max)
+        self._recent.clear()
+        self._rest.clear()
+        self._rest_mode = None
+        self._take_over(t, pv)
+
     # ------------------------------------------------------------------ the sample
-    def on_sample(self, t: float, pv: float) -> float:
+    def on_sample(self, t: float, pv: float, held: float | None = None) -> float:
         """Process the PV sample taken at plant time ``t`` (s); return the MV to hold
         until the next sample.
+
+        ``held`` is the MV the plant says it applied up to this sample (MV units; None:
+        not said).  A sample after a gap (more than :data:`GAP_PERIODS` sample periods
+        since the last), or one the plant took under the fallback MV we sent instead of
+        our answers (its MV timeout ran out), interrupts the loop
+        (:meth:`interrupt`): a transient or step test under way is aborted, and the loop
+        regulates from here, bumplessly from the MV the plant holds.  An MV merely older
+        than our latest answer is no sign (a realtime plant takes answers late).
 
         A non-finite sample, or one not later than the previous, is rejected and
         counted, and the MV is held.
@@ -660,16 +764,7 @@ class TimeOptimalController:
             self.counters["rejected_samples"] += 1
             return self.mv if self.mv is not None else self.pid.output
         self.counters["samples"] += 1
-        if self.t is None:
-            self._first_sample(t, pv)
-        else:
-            if self.est is not None:
-                self._estimate(t, pv)
-            elif self._on_plan():
-                # The model runs beside the plant under the MV held since the last
-                # sample (the paper's loop; the estimator replaces it).
-                tr = self.transient
-                tr.state = propagate(tr.model, tr.state, self.mv, t - self.t)
+        self._take(t, pv, held)
         self.t, self.pv = t, pv
         if self._pending is not None:
             r, self._pending = self._pending, None
@@ -680,14 +775,41 @@ class TimeOptimalController:
             self._renew_track()
         self._note_rest(t, pv)
         self._record(t, pv)
+        self._fallbacks.append(self.fallback_mv)
         return self.mv
 
     # ------------------------------------------------------------------ internals
+    def _take(self, t: float, pv: float, held: float | None) -> None:
+        """Bring the state up to the sample at ``t`` (s): the first sample, the one
+        after an interruption, or the estimate (or the paper's open-loop model) under
+        the MV held since the last."""
+        if self.t is not None and not self._interrupted:
+            why = self._gap(t, held)
+            if why is not None:
+                self.interrupt(why)
+        if self.t is None:
+            self._first_sample(t, pv)
+        elif self._interrupted:
+            self._resume(t, pv, held)
+        elif self.est is not None:
+            self._estimate(t, pv)
+        elif self._on_plan():
+            # The model runs beside the plant under the MV held since the last sample
+            # (the paper's loop; the estimator replaces it).
+            tr = self.transient
+            tr.state = propagate(tr.model, tr.state, self.mv, t - self.t)
+
     def _first_sample(self, t: float, pv: float) -> None:
         """Take over bumplessly: the MV the element holds, the set point where the PV is
         unless one was given, the PID in AUTO from here when REGULATING."""
         self.mv = self.pid.output if self.mv is None else self.mv
         self.setpoint = pv if self.setpoint is None else self.setpoint
+        self._take_over(t, pv)
+
+    def _take_over(self, t: float, pv: float) -> None:
+        """From the sample at ``t`` (s): the estimator started at ``(pv, mv)``, the PID
+        in AUTO at the set point bumplessly from ``mv`` when REGULATING, else tracking
+        ``mv``."""
         self.t, self.pv = t, pv
         if self.estimate:
             self.est = DisturbanceEstimator(self.tuning_model(), pv, self.mv,
@@ -695,6 +817,8 @@ class TimeOptimalController:
             self.est.update(t, pv, self.mv)
         if self.mode == REGULATING:
             self.pid.set_auto(t, self._pid_pv(pv), self.setpoint, self.mv)
+        else:
+            self.pid.set_manual(self.mv)
 
     # ------------------------------------------------------------------ estimation
     def _noise_scale(self, pv: float) -> float:

@@ -58,7 +58,7 @@ from runtime.session import undeclare
 from schemas import codec, keys
 from schemas.codec import WireError
 
-from . import wire
+from . import warmstart, wire
 from .arrivals import Arrival, Condition, SampleOrder, Watchdog
 from .identification import Identification
 from .learning import Learning
@@ -107,6 +107,9 @@ class ServiceConfig:
     :mod:`controller.segments`); ``plan_classes`` learns it from the step test and every
     transient (:class:`controller.learning.Learning`).  The SOPDT ``models`` still tune
     the PID and run the estimator either way.
+    ``resume`` starts from the warm-restart state of a controller that ran before
+    (:mod:`controller.warmstart`: its adopted models, no step test; after a crash its
+    set point too); False ignores it (and it is overwritten).
     """
 
     loop: str
@@ -125,6 +128,7 @@ class ServiceConfig:
     switch_timing: str = DEFAULT_SWITCH_TIMING
     plan_classes: bool = False
     plan_model: object | None = None
+    resume: bool = True
 
 
 class ControllerService:
@@ -154,8 +158,10 @@ class ControllerService:
         self._sp_seq: int | None = None
         self._n = 0
         self._last_mode = None
+        res = self._warm_start(plant)
+        models = res.models or cfg.models
         self.ident = Identification(
-            cfg.identify, dt=self.dt, mv_min=self.mv_min, mv_max=self.mv_max,
+            cfg.identify and res.models is None, dt=self.dt, mv_min=self.mv_min, mv_max=self.mv_max,
             step_size=cfg.step_size, step_direction=cfg.step_direction,
             step_return=cfg.step_return, per_direction=cfg.per_direction, say=self._say)
         self.recorder = Recorder(cfg.runs, self.loop, plant, self._say)
@@ -164,17 +170,21 @@ class ControllerService:
             self.loop, ident=self.ident, outbox=self.outbox, pacer=self.pacer,
             say=self._say, deliver=self._deliver, mv_min=self.mv_min, mv_max=self.mv_max,
             per_direction=cfg.per_direction, rel_rms_limit=cfg.rel_rms_limit,
-            worker=worker, plan_classes=cfg.plan_classes, plan_model=cfg.plan_model)
+            worker=worker, plan_classes=cfg.plan_classes, plan_model=self._plan_start)
         placeholder = SOPDT(1.0, PREROLL * self.dt)   # only until identified
         self.ctl = self._new_controller(
-            cfg.models or {"up": placeholder, "down": placeholder}, self._plant_mv)
+            models or {"up": placeholder, "down": placeholder}, self._plant_mv)
+        if res.note:
+            self._say(res.note)
         self._write_mv = codec.mv_command_encoder(self.loop)
         self._pub = {name: session.declare_publisher(key(self.loop)) for name, key in (
             ("mv", keys.mv), ("event", keys.event), ("fit", keys.fit),
             ("model", keys.model), ("status", keys.controller_status))}
-        if cfg.models is not None:
+        if models is not None:
+            reason = ("resumed from the saved state " + str(self._state_path)
+                      if res.models else "initial model")
             for d, m in self._start_models():
-                self.learning.publish_model(m, d, "config", "initial model", plant["t"])
+                self.learning.publish_model(m, d, "config", reason, plant["t"])
         self._subs = [session.declare_subscriber(keys.pv(self.loop), self._on_pv),
                       session.declare_subscriber(keys.setpoint(self.loop),
                                                  self._on_setpoint)]
@@ -182,16 +192,33 @@ class ControllerService:
 
     # -- helpers ------------------------------------------------------------------------
 
+    def _warm_start(self, plant: dict) -> warmstart.Resume:
+        """What this start takes from a controller that ran before
+        (:mod:`controller.warmstart`), and the bookkeeping to keep its state."""
+        cfg = self.cfg
+        self._state_path = warmstart.state_path(cfg.runs, self.loop)
+        self._identity = warmstart.identity(plant)
+        self._configured = (None if cfg.models is None else
+                            {d: m.to_dict() for d, m in cfg.models.items()})
+        self._saved: dict | None = None          # the state last written
+        doc, why = warmstart.load(self._state_path) if cfg.resume else (None, "")
+        res = warmstart.resume(doc, plant, self._configured)
+        self._plan_start = res.plan_models if res.models else cfg.plan_model
+        self._resume_sp = res.setpoint
+        return res if res.note or not why else warmstart.Resume(note=why)
+
     def _say(self, text: str) -> None:
         t = None if self.ctl is None else self.ctl.t
         self._log(text if t is None else f"t={t:.6g} s: {text}")
 
-    def _new_controller(self, models: dict, mv0: float, old=None) -> TimeOptimalController:
+    def _new_controller(self, models: dict, mv0: float, old=None,
+                        setpoint: float | None = None) -> TimeOptimalController:
         # The planning models go on with the mode logic, as the SOPDT models do.
-        plan = self.cfg.plan_model if old is None else dict(old.plan_models)
+        plan = self._plan_start if old is None else dict(old.plan_models)
         ctl = TimeOptimalController(dict(models), self.mv_min, self.mv_max, dt=self.dt,
                                     preroll=PREROLL, mv0=mv0, tau_c=self.cfg.tau_c,
-                                    switch_timing=self.cfg.switch_timing, plan_model=plan)
+                                    switch_timing=self.cfg.switch_timing, plan_model=plan,
+                                    setpoint=setpoint)
         if old is not None:                 # counters are totals since start
             ctl.counters = old.counters
         self.ident.hold(ctl, mv0)           # the MV still until the step test
@@ -251,7 +278,6 @@ class ControllerService:
             self._say(self.rejections.last)
             self.pacer.soon()
             return
-        self._sp_seq = msg["seq"]
         r, ctl, refusal = msg["r"], self.ctl, self.ident.refusal
         if refusal is not None:
             ctl.counters["setpoints_refused"] += 1
@@ -259,6 +285,9 @@ class ControllerService:
         else:
             res = ctl.request_setpoint(r)
             if res is not None and res.usable:
+                # The high-water mark is the last set point *applied*: a refused one
+                # (out of range, put by anyone) must not block the next valid one.
+                self._sp_seq = msg["seq"]
                 self.recorder.setpoint(data)
                 self._say(f"set point {r:.6g} (seq {msg['seq']}) accepted: {res.status}"
                           + (f", t2 {res.t2:.4g} t4 {res.t4:.4g} t5 {res.t5:.4g} s"
@@ -305,7 +334,7 @@ class ControllerService:
             elif how is Arrival.FOREIGN:
                 self._reinit(held, f"the plant holds MV {held:.6g}, not ours "
                                    f"{self.ctl.mv:.6g}")
-            self._answer(seq, t, msg["pv"], data)
+            self._answer(seq, t, msg["pv"], data, msg.get("mv_applied"))
         if self.watchdog.seen(time.monotonic()):
             self.pacer.soon()
             self._say("PV samples arriving: condition OK")
@@ -313,9 +342,11 @@ class ControllerService:
     def _take_over(self, seq: int, t: float, pv: float, held: float | None) -> None:
         """The first sample: the mode logic afresh at the MV the plant holds."""
         mv0 = self._plant_mv if held is None else held
-        self.ctl = self._new_controller(self.ctl.models, mv0, self.ctl)
+        sp, self._resume_sp = self._resume_sp, None
+        self.ctl = self._new_controller(self.ctl.models, mv0, self.ctl, setpoint=sp)
         self._say(f"first sample seq {seq} t {t:.6g} s: taking over at the MV the "
-                  f"plant holds, {mv0:.6g}, set point = PV {pv:.6g}")
+                  f"plant holds, {mv0:.6g}, " + (f"set point = PV {pv:.6g}" if sp is None
+                  else f"set point {sp:.6g} (restored; PV {pv:.6g})"))
 
     def _described_mv(self) -> float | None:
         """The MV in force from a plant description asked for since the last call
@@ -359,13 +390,15 @@ class ControllerService:
                         "reason": f"{why}; not refitted"})
             self.recorder.abort()
 
-    def _answer(self, seq: int, t: float, pv: float, data: bytes) -> None:
+    def _answer(self, seq: int, t: float, pv: float, data: bytes,
+                held: float | None = None) -> None:
         ctl = self.ctl
-        mv = ctl.on_sample(t, pv)
-        mv_data = self._write_mv(seq, t, mv, ctl.mode)
+        mv = ctl.on_sample(t, pv, held)
+        fallback = ctl.fallback_mv
+        mv_data = self._write_mv(seq, t, mv, ctl.mode, fallback)
         self._put("mv", mv_data)                 # first: the plant waits for it
         self.counters["mv_sent"] += 1
-        self.order.answered(seq, t, mv, mv_data)
+        self.order.answered(seq, t, mv, mv_data, fallback)
         sample = (t, data, mv_data)
         self._handle_events(ctl.pop_events(), sample)
         self.recorder.remember(sample)
@@ -398,6 +431,13 @@ class ControllerService:
                 lg = rec.take()
                 if lg is not None:
                     self._handle_events(self.learning.finished(self.ctl, ev, msg, lg))
+            elif kind == "transient_aborted":
+                # The mode logic's own abort (a gap, the plant's fallback): the record
+                # is closed unfitted; a step test under way starts over.
+                self._emit(ev)
+                rec.abort()
+                if ev.get("record") == "step_test":
+                    self.ident.interrupted()
             elif kind in STARTS:
                 self._abort("superseded by a new transient")
                 rec.open(*((ev["r0"], ev["r"]) if kind == "transient_started"
@@ -427,12 +467,34 @@ class ControllerService:
                  "mv_max": self.mv_max, **self.recorder.units,
                  "last_fit": self.learning.last_fit,
                  "log_file": None if self.recorder.path is None else str(self.recorder.path)}
-        msg = wire.status_message(ctl.status(), condition=self.watchdog.condition,
+        st = ctl.status()
+        msg = wire.status_message(st, condition=self.watchdog.condition,
                                   identifying=self.ident.identifying,
                                   models_known=self.ident.models_known, extra=extra)
         self.outbox.send("controller_status", msg, [self.recorder.file])
         self._last_mode = ctl.mode
         self.pacer.sent(time.monotonic())
+        self._keep_state(st)
+
+    def _keep_state(self, st: dict, stopped: bool = False) -> None:
+        """Write the warm-restart state (:mod:`controller.warmstart`) when what it holds
+        changed (``st``: the mode logic's status): the models once known, the set
+        point.  At most one write per status, so a crash loses at most a status period."""
+        if not self.ident.models_known or st["sp"] is None:
+            return
+        keep = {"models": st["models"], "plan_models": st.get("plan_models"),
+                "setpoint": st["sp"], "configured": self._configured,
+                "plant": self._identity, "stopped": stopped}
+        if keep == self._saved:
+            return
+        try:
+            warmstart.save(self._state_path, {**keep, "t": st["t"],
+                                              "saved": time.strftime("%Y-%m-%dT%H:%M:%S")})
+            self._saved = keep
+        except OSError as e:
+            self.recorder.counters["log_errors"] += 1
+            self._saved = keep                 # said once per change, not every status
+            self._say(f"cannot save the warm-restart state {self._state_path}: {e}")
 
     def _watch(self, now: float) -> None:
         quiet = self.watchdog.check(now)
@@ -441,7 +503,12 @@ class ControllerService:
             self._say(f"no PV sample for {quiet:.3g} s "
                       f"(> {self.cfg.pv_timeout:g} s): condition BAD, no MV sent")
             self.recorder.flush()
-            if self.cfg.failsafe is not None and self.ctl.t is not None:
+            if self.cfg.failsafe is None and self.ctl.t is not None:
+                # The plant applies our fallback MV (or its own policy) meanwhile: the
+                # plan under way is over, whatever happens next.
+                self.ctl.interrupt(f"no PV sample for {quiet:.3g} s (PV timeout)")
+                self._handle_events(self.ctl.pop_events())
+            elif self.cfg.failsafe is not None and self.ctl.t is not None:
                 self._abort("PV timeout: fail-safe")
                 self.ctl.set_manual(self.cfg.failsafe)
                 self._say(f"fail-safe: MANUAL at MV {self.cfg.failsafe:.6g}")
@@ -470,6 +537,7 @@ class ControllerService:
                 self._publish_status()
             except Exception:           # the session may already be closing
                 pass
+            self._keep_state(self.ctl.status(), stopped=True)
         undeclare(self._token, *self._pub.values())
 
 

@@ -80,6 +80,10 @@ _FIELDS = {
     "replanned": lambda ev: {"r": ev["r"], "plan": plain(ev["plan"])},
     "setpoint_refused": lambda ev: {"r": ev["r"], "reason": _short(ev["reason"])},
     "transient_done": _done,
+    # The mode logic's own abort (controller.modes.interrupt): what is aborted is the
+    # service's business (``record``), not the wire's.
+    "transient_aborted": lambda ev: {**{k: ev[k] for k in ("r0", "r") if k in ev},
+                                     "reason": _short(ev["reason"])},
     "step_test_done": lambda ev: {"dm": ev["dm"], "m0": ev["m0"], "c0": ev["c0"],
                                   "settled": ev["settled"],
                                   "samples": len(ev["record"][0])},

@@ -175,7 +175,10 @@ def _list_row(f: Path, runs: Path) -> dict:
     return {"file": rel, "kind": info["kind"], "loop": info["loop"], "time": info["time"],
             "r0": info["r0"], "r": info["r"], "samples": info["samples"],
             "duration": info["duration"],
-            "fit": (info["fit"] or {}).get("verdict"), "state": info["state"]}
+            "fit": (info["fit"] or {}).get("verdict"),
+            # A record a fault cut short is closed whole, but it is no transient.
+            "state": "aborted" if info["aborted"] is not None else info["state"],
+            "aborted": info["aborted"]}
 
 
 def _change(info: dict) -> str:

@@ -22,7 +22,7 @@ from controller.refit import FitResult, refit
 from controller.tuning import pid_from_model
 from plant_sim.catalog import make_plant
 from schemas import codec, keys
-from schemas.mcaplog import read_messages, read_record, recover
+from schemas.mcaplog import read_messages, read_record
 from ddc.inprocess import run_change
 from zenoh_fixtures import ROOT, client, router, services, wait_for  # noqa: F401
 
@@ -250,6 +250,13 @@ def test_malformed_setpoints_and_samples_are_rejected_counted_and_change_nothing
     assert (s["mode"], s["sp"], s["condition"]) == ("REGULATING", before["sp"], "OK")
     assert s["mv"] == before["mv"] and not bus.events("transient_started")
     assert not list(tmp_path.rglob("*.mcap"))
+    # A refused set point is no high-water mark, whatever its seq (issue 12: r = 1e9 put
+    # on the key with an epoch-ms seq made every later one "not above" it).
+    bus.setpoint(1e9, seq=int(time.time() * 1000))
+    bus.wait_status(lambda s: s["counters"]["setpoints_refused"] == 2)
+    bus.setpoint(0.6, seq=11)
+    s = bus.wait_status(lambda s: s["sp"] == pytest.approx(0.6))
+    assert s["counters"]["setpoints_stale"] == 0 and bus.events("transient_started")
     assert services.stop(ctl) == 0                                 # (f) SIGTERM -> 0
     assert "Traceback" not in services.log(ctl)
     assert not bus.errors
@@ -257,7 +264,7 @@ def test_malformed_setpoints_and_samples_are_rejected_counted_and_change_nothing
 
 # -- (c) watchdog -------------------------------------------------------------------------
 
-def test_watchdog_bad_on_lost_samples_resumes_and_the_crashed_file_recovers(
+def test_watchdog_bad_on_lost_samples_aborts_the_transient_and_resumes_bumplessly(
         router, services, client, tmp_path):
     loop, timeout, margin = "Lc", 0.5, 1.0
     bus = Bus(client, loop)
@@ -266,13 +273,12 @@ def test_watchdog_bad_on_lost_samples_resumes_and_the_crashed_file_recovers(
     ctl = start_controller(services, router, loop, tmp_path, "--model", "1,20,0.5,0.1",
                            "--pv-timeout", str(timeout))
     bus.wait_status(lambda s: s["condition"] == "OK" and s["t"] >= 3.0)
-    stamps = {}
+    stamps, act = {}, {"BANG2": signal.SIGSTOP}
 
     def hook(kind, msg):                # act at exact points of the transient
-        if kind == "transient_event" and msg["kind"] == "switched":
-            sig = signal.SIGSTOP if msg["to"] == "BANG2" else signal.SIGKILL
+        if kind == "transient_event" and msg["kind"] == "switched" and msg["to"] in act:
             stamps[msg["to"]] = time.monotonic()
-            os.kill(plant.pid, sig)
+            os.kill(plant.pid, act.pop(msg["to"]))
     bus.hook = hook
     bus.setpoint(0.65)
     wait_for(lambda: "BANG2" in stamps, 20, what="t2")
@@ -289,41 +295,59 @@ def test_watchdog_bad_on_lost_samples_resumes_and_the_crashed_file_recovers(
     answers = wait_for(lambda: (lambda a: a if len(a) == 2 else None)(
         [m for m in bus.get("mv_command") if m["seq"] == pv["seq"]]), 5, what="re-answer")
     assert answers[0] == answers[1]       # a re-sent sample gets the same answer
-    # No samples: BAD within the timeout; back: OK, and the transient goes on.
+    # Every answer on the plan carries the plan's final MV as the fallback.
+    on_plan = [m for m in bus.get("mv_command") if m.get("mode") in ("BANG1", "BANG2")]
+    mf = bus.events("transient_started")[0]["plan"]["mf"]
+    assert on_plan and all(m["fallback"] == pytest.approx(mf) for m in on_plan)
+    # No samples: BAD within the timeout, and the plan under way is over: aborted, its
+    # file closed with the reason, never refitted.
     bad = bus.wait_status(lambda s: s["condition"] == "BAD")
     assert time.monotonic() - sent < timeout + margin
-    assert bad["mode"] in ("BANG2", "HOLD") and bad["log_file"]
-    assert (bad["counters"]["resent_answered"], bad["counters"]["stale_samples"]) == (1, 1)
-    path = bad["log_file"]
+    aborted = bus.wait_n("transient_event", 1, kind="transient_aborted")[0]
+    assert "PV timeout" in aborted["reason"] and aborted["r"] == pytest.approx(0.65)
+    s = bus.wait_status(lambda s: s["counters"]["transients_aborted"] == 1)
+    assert s["mode"] == "REGULATING" and s["sp"] == pytest.approx(0.65)
+    assert (s["counters"]["resent_answered"], s["counters"]["stale_samples"]) == (1, 1)
+    path = aborted["file"]
+    assert "PV timeout" in file_events(path, "transient_aborted")[0]["reason"]
+    listed = json.loads(subprocess.run(
+        [sys.executable, "-m", "ddc", "log", "list", "--runs", str(tmp_path), "--json"],
+        capture_output=True, text=True, check=True).stdout)["transients"]
+    assert [(r["state"], "PV timeout" in r["aborted"]) for r in listed] == [("aborted", True)]
+    rec = read_record(path)                      # readable, every sample up to the stop
+    assert np.array_equal(rec["seq"], np.arange(rec["seq"][0], rec["seq"][-1] + 1))
+    assert rec["seq"][-1] == pv["seq"]
+    # Back: OK, the PID takes over bumplessly from the MV the plant holds (its MV
+    # timeout ran out while it was stopped: our fallback, mf).
+    k = len(bus.get("mv_command"))
     os.kill(plant.pid, signal.SIGCONT)
     bus.wait_status(lambda s: s["condition"] == "OK")
-    # Killed at t4 (HOLD): BAD again within the timeout, the transient still open.
-    bad = bus.wait_status(lambda s: s["condition"] == "BAD" and "HOLD" in stamps)
-    assert time.monotonic() - stamps["HOLD"] < timeout + margin
-    assert bad["log_file"] == path
-    plant.wait(5)
-    c = bad["counters"]
-    assert (c["watchdog_trips"], c["plant_restarts"], c["transients_aborted"]) == (2, 0, 0)
-    rec = read_record(path)          # the file being written, as a crash would leave it
-    assert np.array_equal(rec["seq"], np.arange(rec["seq"][0], rec["seq"][-1] + 1))
-    i2 = np.flatnonzero(rec["mv"] == 0.0)               # the second bound, across the pause
-    assert i2.size > 20 and np.all(np.diff(i2) == 1)
-    assert rec["t"][-1] >= file_events(path, "switched")[-1]["t"]   # up to the kill
-    fixed = tmp_path / "recovered.mcap"
-    n = recover(path, fixed)
-    with open(fixed, "rb") as f:
-        assert make_reader(f).get_summary().statistics.message_count == n > 2 * rec["seq"].size
-    assert np.array_equal(read_record(fixed)["seq"], rec["seq"])
+    first = bus.wait_n("mv_command", k + 1)[k]
+    sample = next(p for p in bus.get("pv_sample") if p["seq"] == first["seq"])
+    assert first["mode"] == "REGULATING"
+    assert first["mv"] == pytest.approx(sample["mv_applied"], abs=1e-9)
+    s = bus.wait_status(lambda s: s["condition"] == "OK" and s["t"] > pv["t"] + 60
+                        and abs(s["pv"] - 0.65) < 0.01)
+    assert s["mode"] == "REGULATING" and s["sp"] == pytest.approx(0.65)
+    assert not bus.events("transient_done")
 
-    # A new plant (its time starts again at 0): re-initialised, bumpless, file closed.
+    # Killed mid-transient: BAD, aborted again; a new plant (its time starts again at 0):
+    # re-initialised, bumpless.
+    act["BANG2"] = signal.SIGKILL
+    bus.setpoint(0.5)
+    wait_for(lambda: not act, 20, what="t2 of the second change")
+    plant.wait(5)
+    s = bus.wait_status(lambda s: s["condition"] == "BAD"
+                        and s["counters"]["transients_aborted"] == 2)
+    assert time.monotonic() - stamps["BANG2"] < timeout + margin
+    assert s["counters"]["watchdog_trips"] == 2 and s["counters"]["plant_restarts"] == 0
     k = len(bus.get("mv_command"))
     start_plant(services, router, loop)
     s = bus.wait_status(lambda s: s["condition"] == "OK" and s["counters"]["plant_restarts"])
     assert s["mode"] == "REGULATING" and s["sp"] == pytest.approx(0.5)
     first = bus.wait_n("mv_command", k + 1)[k]   # taken over at the new plant's rest MV
     assert first["seq"] == 0 and first["mv"] == pytest.approx(0.5, abs=1e-12)
-    assert s["counters"]["transients_aborted"] == 1
-    wait_for(lambda: file_events(path, "transient_aborted"), 5, what="aborted event in file")
+    assert s["counters"]["transients_aborted"] == 2
     assert services.stop(ctl) == 0
     assert "BAD" in services.log(ctl) and not bus.errors
 
@@ -351,7 +375,7 @@ def test_failsafe_goes_to_manual_on_a_pv_timeout_until_the_next_setpoint(
 
 # -- (d) controller killed and restarted --------------------------------------------------
 
-def test_killed_controller_plant_holds_and_a_restarted_one_takes_over_bumplessly(
+def test_killed_controller_plant_falls_back_and_a_restarted_one_resumes_bumplessly(
         router, services, client, tmp_path):
     loop = "Ld"
     bus = Bus(client, loop)
@@ -366,18 +390,65 @@ def test_killed_controller_plant_holds_and_a_restarted_one_takes_over_bumplessly
     bus.hook = hook
     bus.setpoint(0.65)
     assert ctl.wait(10) == -signal.SIGKILL
-    held = bus.wait_n("plant_status", 1, condition="mv_timeout", mv_source="hold")[0]
+    held = bus.wait_n("plant_status", 1, condition="mv_timeout", mv_source="fallback")[0]
     last = bus.get("mv_command")[-1]
-    assert held["mv"] == last["mv"] and 0.5 < held["mv"] < 1.0   # a PID output, not a bound
+    # The regulating PID's steady output (the MV holding r against the estimated load):
+    # neither a bound nor the last MV's noise.
+    assert held["mv"] == pytest.approx(last["fallback"], abs=1e-12)
+    assert abs(held["mv"] - 0.65) < 0.05
     n = len(bus.get("mv_command"))
-    start_controller(*args)
+    ctl = start_controller(*args)
     first = bus.wait_n("mv_command", n + 1)[n]
     assert abs(first["mv"] - held["mv"]) <= 1e-12 and first["t"] >= last["t"]
+    # The warm restart: the adopted model and, after a crash, the set point.
     s = bus.wait_status(lambda s: s["condition"] == "OK" and s["t"] > first["t"] + 1.0)
-    assert s["mode"] == "REGULATING" and s["sp"] == pytest.approx(0.65, abs=0.01)
+    assert s["mode"] == "REGULATING" and s["sp"] == pytest.approx(0.65)
+    assert "resuming with the saved models" in services.log(ctl)
     k = len(bus.get("plant_status"))
     wait_for(lambda: [p for p in bus.get("plant_status")[k:] if p["condition"] == "running"
                       and p["mv_source"] == "controller"], 10, what="plant running again")
+    assert not bus.errors
+
+
+def test_a_controller_killed_mid_transient_resumes_with_its_models_and_no_step_test(
+        router, services, client, tmp_path):
+    loop = "Lk"
+    bus = Bus(client, loop)
+    start_plant(services, router, loop, "--mode", "realtime", "--speed", "20",
+                "--mv-timeout", "0.5", "--status-period", "0.2")
+    args = (services, router, loop, tmp_path, "--identify")
+    ctl = start_controller(*args)
+    # The step test, then the change back to the pre-test PV, refitted.
+    bus.wait_n("fit_result", 1, timeout=90, source="refit")
+    s = bus.wait_status(lambda s: s["mode"] == "REGULATING" and not s["identifying"], 30)
+    adopted = s["models"]
+    armed, kill = {"on": True}, {}
+
+    def hook(kind, msg):
+        if (kind == "transient_event" and msg["kind"] == "switched" and armed["on"]
+                and msg["to"] == "BANG2"):
+            armed["on"] = False
+            kill["status"] = len(bus.get("plant_status"))
+            os.kill(ctl.pid, signal.SIGKILL)
+    bus.hook = hook
+    bus.setpoint(0.65, seq=int(time.time() * 1000))
+    assert ctl.wait(20) == -signal.SIGKILL
+    mf = bus.events("transient_started")[-1]["plan"]["mf"]
+    fell = wait_for(lambda: [p for p in bus.get("plant_status")[kill["status"]:]
+                             if p["condition"] == "mv_timeout"], 5, what="MV timeout")[0]
+    assert fell["mv_source"] == "fallback"
+    assert fell["mv"] == pytest.approx(mf, abs=1e-9)      # the plan's final MV, not a bound
+    n, m = len(bus.get("mv_command")), len(bus.get("transient_event"))
+    ctl = start_controller(*args)
+    first = bus.wait_n("mv_command", n + 1)[n]
+    assert abs(first["mv"] - mf) <= 0.01 * 1.0           # bumpless: 1 % of the MV span
+    resumed = bus.wait_n("model_update", 1, source="config")[0]
+    assert "resumed" in resumed["reason"]
+    s = bus.wait_status(lambda s: s["condition"] == "OK" and s["t"] > first["t"] + 30.0)
+    assert s["models"] == adopted and s["sp"] == pytest.approx(0.65)
+    assert s["mode"] == "REGULATING" and not s["identifying"]
+    bus.wait_status(lambda s: abs(s["pv"] - 0.65) < 0.005 and s["mode"] == "REGULATING")
+    assert "step_test_started" not in [e["kind"] for e in bus.get("transient_event")[m:]]
     assert not bus.errors
 
 

@@ -22,7 +22,7 @@ LAYERS = ("schemas", "runtime", "plant_sim", "controller", "supervisor", "record
 ADAPTERS = {
     "plant_sim": ("__init__", "__main__", "cli", "service"),
     "controller": ("__init__", "__main__", "cli", "service", "learning", "adapt", "outbox",
-                   "recording", "transient_log", "transient_file", "wire"),
+                   "recording", "transient_log", "transient_file", "wire", "warmstart"),
     "supervisor": ("__init__", "__main__", "cli", "service", "options", "requestlog"),
 }
 MATH = {pkg: tuple(sorted(p.stem for p in (ROOT / pkg).glob("*.py") if p.stem not in names))

@@ -1,0 +1,143 @@
+"""A warm restart: what a controller keeps on disk so that, started again after a crash,
+it resumes with what it had learned instead of a new step test.
+
+One JSON file per loop, ``<runs>/<loop>/controller-state.json``, written whole and
+renamed into place (a kill -9 leaves the old file or the new one, never half of one)
+whenever the adopted models or the set point change:
+
+``models``
+    The SOPDT model per direction (``{"up": {...}, "down": {...}}``,
+    :meth:`controller.models.SOPDT.to_dict`).
+``plan_models``
+    The planning model per direction (:func:`controller.classes.to_dict`, or null).
+``setpoint``
+    The set point, PV units.
+``configured``
+    The initial models the controller was configured with (null with ``--identify``):
+    a changed configuration wins over what was learned from the old one.
+``plant``
+    The plant's identity (name, MV limits, units): models are never carried over to
+    another process.
+``t``, ``stopped``
+    The plant time of the last write (s) and whether the controller stopped cleanly.
+    The set point is restored only after a crash (not ``stopped``) of a controller whose
+    plant ran on (its time is not earlier than ``t``): after a clean stop, or with a
+    plant started afresh, the loop takes over where the PV is.
+
+Adapter (file I/O); the decisions are :func:`resume`'s, pure.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from . import classes
+from .models import SOPDT
+
+__all__ = ["STATE_FILE", "VERSION", "Resume", "state_path", "identity", "load", "save",
+           "resume"]
+
+STATE_FILE = "controller-state.json"
+VERSION = 1
+
+
+def state_path(runs, loop: str) -> Path:
+    """Where ``loop``'s warm-restart state lives under the runs directory ``runs``."""
+    return Path(runs) / loop / STATE_FILE
+
+
+def identity(plant: dict) -> dict:
+    """The plant's identity from its description: what must match for a model to be
+    carried over."""
+    return {k: plant.get(k) for k in ("name", "mv_min", "mv_max", "pv_units", "mv_units")}
+
+
+def load(path) -> tuple[dict | None, str]:
+    """``(state, why)``: the saved state, or None and why not (no file, unreadable)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        return None, "no saved state"
+    except (OSError, ValueError) as e:
+        return None, f"saved state {path} unreadable ({type(e).__name__}: {e})"
+    if not isinstance(doc, dict) or doc.get("version") != VERSION:
+        return None, f"saved state {path} is not version {VERSION}"
+    return doc, ""
+
+
+def save(path, state: dict) -> None:
+    """Write ``state`` to ``path`` atomically (a temporary file renamed over it)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump({"version": VERSION, **state}, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+@dataclass(frozen=True)
+class Resume:
+    """What a starting controller takes from a saved state.
+
+    Attributes
+    ----------
+    models : dict or None
+        ``{"up": SOPDT, "down": SOPDT}`` to start with (no step test), or None.
+    plan_models : dict or None
+        ``{"up": model or None, "down": ...}``, or None.
+    setpoint : float or None
+        The set point to regulate at from the first sample, PV units (None: the PV).
+    note : str
+        One line for the log: what was resumed, or why nothing was.
+    """
+
+    models: dict | None = None
+    plan_models: dict | None = None
+    setpoint: float | None = None
+    note: str = ""
+
+
+def _models(doc: dict) -> dict | None:
+    try:
+        return {d: SOPDT.from_dict(doc["models"][d]) for d in ("up", "down")}
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _plan_models(doc: dict) -> dict | None:
+    pms = doc.get("plan_models")
+    if not isinstance(pms, dict):
+        return None
+    try:
+        return {d: None if pms.get(d) is None else classes.from_dict(pms[d])
+                for d in ("up", "down")}
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def resume(doc: dict | None, plant: dict, configured: dict | None) -> Resume:
+    """What to resume from the saved state ``doc`` for the plant described by ``plant``
+    (its ``plant_description``), configured with initial models ``configured``
+    (``{"up": dict, "down": dict}`` as saved, or None with identification)."""
+    if doc is None:
+        return Resume()
+    if doc.get("plant") != identity(plant):
+        return Resume(note="saved models are of another plant: not used")
+    if doc.get("configured") != configured:
+        return Resume(note="the configured initial model changed since the saved models "
+                           "were learned: starting from the configured one")
+    models = _models(doc)
+    if models is None:
+        return Resume(note="saved models unusable: not used")
+    sp = doc.get("setpoint")
+    crashed = not doc.get("stopped", True)
+    same_run = isinstance(doc.get("t"), (int, float)) and plant.get("t", 0.0) >= doc["t"]
+    keep_sp = crashed and same_run and isinstance(sp, (int, float))
+    return Resume(models=models, plan_models=_plan_models(doc),
+                  setpoint=float(sp) if keep_sp else None,
+                  note="resuming with the saved models (no step test)"
+                       + (f" and set point {sp:.6g}" if keep_sp else ""))

@@ -1,0 +1,170 @@
+"""The mode logic across faults: gaps in the samples, a plant that fell back to another
+MV, the fallback MV it is told to use, and the warm-restart decisions."""
+
+import pytest
+
+from controller import warmstart
+from controller.models import SOPDT
+from controller.modes import (BANG1, MANUAL, ON_PLAN, REGULATING, STEP_TEST,
+                              TimeOptimalController)
+from plant_sim.linear import LinearPlant
+
+EQ8 = SOPDT(1.0, 20.0, 0.5, 0.1)
+DT = 0.1
+
+
+def setup(m0=0.5, **kw):
+    plant = LinearPlant.sopdt(EQ8.Kp, EQ8.T, EQ8.b, EQ8.d, EQ8.a)
+    plant.reset(m0)
+    return plant, TimeOptimalController(EQ8, 0.0, 1.0, dt=DT, mv0=m0, **kw)
+
+
+class Loop:
+    """The plant and the mode logic sample by sample; the plant applies what it is told
+    (``apply``: None, the controller's answers), and says what it held."""
+
+    def __init__(self, plant, ctl):
+        self.plant, self.ctl, self.t, self.events = plant, ctl, 0.0, []
+        self.mv = ctl.mv
+
+    def run(self, n, apply=None, report=True, skip=False):
+        out = []
+        for _ in range(n):
+            held = self.mv if apply is None else apply
+            if not skip:
+                mv = self.ctl.on_sample(self.t, self.plant.pv, held if report else None)
+                self.events += self.ctl.pop_events()
+                out.append((self.t, self.plant.pv, mv, self.ctl.mode))
+                self.mv = mv
+            self.plant.step(DT, held)
+            self.t += DT
+        return out
+
+    def kinds(self):
+        return [e["kind"] for e in self.events]
+
+
+def test_the_fallback_is_the_plans_final_mv_on_a_plan_and_the_steady_mv_regulating():
+    loop = Loop(*setup())
+    loop.run(50)
+    assert loop.ctl.fallback_mv == pytest.approx(0.5, abs=1e-6)   # at rest: the rest MV
+    loop.ctl.request_setpoint(0.65)
+    rows = loop.run(5)
+    assert rows[-1][3] == BANG1 and rows[-1][2] == 1.0            # the bound...
+    mf = loop.ctl.transient.mf
+    assert mf == pytest.approx(0.65) and loop.ctl.fallback_mv == mf   # ...falls back to mf
+    loop.run(3000)
+    assert loop.ctl.mode == REGULATING and loop.ctl.transient is None
+    assert loop.ctl.fallback_mv == pytest.approx(0.65, abs=1e-3)
+
+
+@pytest.mark.parametrize("how", ["gap", "fallback"])
+def test_a_gap_or_a_fallen_back_plant_aborts_the_transient_and_the_pid_takes_over(how):
+    loop = Loop(*setup())
+    loop.run(50)
+    loop.ctl.request_setpoint(0.65)
+    loop.run(20)                                  # into BANG1 (t2 is about 9.6 s)
+    assert loop.ctl.mode in ON_PLAN
+    mf = loop.ctl.fallback_mv
+    if how == "gap":                              # 4 s without samples, mf applied
+        loop.run(40, apply=mf, skip=True)
+        first = loop.run(1, apply=mf)[0]
+    else:                                         # samples arrive, the plant holds mf
+        first = loop.run(1, apply=mf)[0]
+    aborted = [e for e in loop.events if e["kind"] == "transient_aborted"]
+    assert len(aborted) == 1 and aborted[0]["r"] == pytest.approx(0.65)
+    assert ("PV gap" if how == "gap" else "fallback MV") in aborted[0]["reason"]
+    # Bumpless from the MV the plant holds, regulating at the new set point.
+    assert first[3] == REGULATING and first[2] == pytest.approx(mf, abs=1e-9)
+    assert loop.ctl.setpoint == pytest.approx(0.65) and loop.ctl.transient is None
+    rows = loop.run(3000)
+    assert abs(rows[-1][1] - 0.65) < 1e-3
+    assert "transient_done" not in loop.kinds()   # the aborted record is never finished
+    # The next change is planned afresh from rest, as usual.
+    loop.ctl.request_setpoint(0.5)
+    loop.run(3000)
+    assert loop.kinds()[-1] == "transient_done" and abs(loop.plant.pv - 0.5) < 1e-3
+
+
+def test_one_missed_sample_or_a_late_answer_is_no_interruption():
+    loop = Loop(*setup())
+    loop.run(50)
+    loop.ctl.request_setpoint(0.65)
+    loop.run(10)
+    loop.run(1, skip=True)                        # one sample lost: 2 periods' spacing
+    prev = loop.mv
+    loop.run(1)
+    # A realtime plant that took our answer one step late still holds one of ours.
+    loop.ctl.on_sample(loop.t, loop.plant.pv, prev)
+    loop.t += DT
+    assert "transient_aborted" not in loop.kinds() and loop.ctl.mode in ON_PLAN
+
+
+def test_a_gap_while_regulating_restarts_the_pid_bumplessly_without_an_event():
+    loop = Loop(*setup())
+    loop.run(100)
+    mv = loop.mv
+    # 20 s without samples while something else moves the PV off the set point: the
+    # PID's integral must not take that error over the whole gap at once.
+    loop.run(200, apply=mv + 0.2, skip=True)
+    assert abs(loop.plant.pv - 0.5) > 0.05
+    first = loop.ctl.on_sample(loop.t, loop.plant.pv, mv)
+    assert first == pytest.approx(mv, abs=1e-9)
+    assert loop.ctl.mode == REGULATING and not loop.events
+
+
+def test_an_interrupted_step_test_stops_the_step_and_manual_stays_manual():
+    loop = Loop(*setup())
+    loop.run(30)
+    loop.ctl.start_step_test(0.1, 100.0)
+    loop.run(20)
+    assert loop.ctl.mode == STEP_TEST
+    loop.ctl.interrupt("no PV sample for 2 s (PV timeout)")
+    ev = loop.ctl.pop_events()
+    assert [e["kind"] for e in ev] == ["transient_aborted"] and ev[0]["record"] == "step_test"
+    first = loop.run(1, apply=0.5)[0]             # the plant fell back to the rest MV
+    assert first[3] == MANUAL and first[2] == pytest.approx(0.5)
+    loop.ctl.set_manual(0.3)
+    loop.ctl.interrupt("again")
+    assert loop.ctl.pop_events() == []            # nothing under way: nothing aborted
+    assert loop.run(1, apply=0.9)[0][2] == pytest.approx(0.3)   # the operator's MV stands
+
+
+# -- warm restart --------------------------------------------------------------------
+
+PLANT = {"name": "eq8", "mv_min": 0.0, "mv_max": 1.0, "pv_units": "", "mv_units": "",
+         "t": 100.0}
+
+
+def _saved(tmp_path, **over):
+    state = {"models": {d: EQ8.to_dict() for d in ("up", "down")}, "plan_models": None,
+             "setpoint": 0.65, "configured": None, "plant": warmstart.identity(PLANT),
+             "stopped": False, "t": 90.0}
+    state.update(over)
+    path = tmp_path / "loop" / warmstart.STATE_FILE
+    warmstart.save(path, state)
+    return warmstart.load(path)[0]
+
+
+def test_a_crashed_controller_resumes_its_models_and_set_point(tmp_path):
+    r = warmstart.resume(_saved(tmp_path), PLANT, None)
+    assert r.models == {"up": EQ8, "down": EQ8} and r.setpoint == 0.65
+
+
+@pytest.mark.parametrize("over, plant, models, sp", [
+    ({"stopped": True}, PLANT, True, False),                       # clean stop: the PV
+    ({"t": 200.0}, PLANT, True, False),                            # a plant started afresh
+    ({}, dict(PLANT, name="reactor"), False, False),               # another plant
+    ({"configured": {"up": {}, "down": {}}}, PLANT, False, False),  # configuration changed
+])
+def test_what_a_restart_takes_from_the_saved_state(tmp_path, over, plant, models, sp):
+    r = warmstart.resume(_saved(tmp_path, **over), plant, None)
+    assert (r.models is not None, r.setpoint is not None) == (models, sp) and r.note
+
+
+def test_an_unreadable_state_is_said_and_ignored(tmp_path):
+    path = tmp_path / warmstart.STATE_FILE
+    path.write_text("{not json")
+    doc, why = warmstart.load(path)
+    assert doc is None and "unreadable" in why
+    assert warmstart.resume(doc, PLANT, None).models is None
