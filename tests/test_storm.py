@@ -12,6 +12,7 @@ storm client; it prints one JSON object of what it sent and got.
 """
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -141,6 +142,14 @@ class _Latest:
         return self.msgs.get(kind)
 
 
+def _unseen(state, replies: list[dict]) -> str:
+    """The accepted set points the controller's log does not name (seq order)."""
+    logged = set(re.findall(r"\(seq (\d+)\)", (state / "logs" / "controller.log").read_text()))
+    missing = sorted(r["seq"] for r in replies
+                     if r["status"] == "accepted" and str(r["seq"]) not in logged)
+    return f"{len(missing)} set points not in the controller's log: {missing[:10]}"
+
+
 def _percentile(xs: list[float], q: float) -> float:
     xs = sorted(xs)
     return xs[min(len(xs) - 1, int(q * len(xs)))]
@@ -167,10 +176,18 @@ def test_a_storm_of_setpoint_requests_is_answered_and_the_last_accepted_wins(sit
             assert p.returncode == 0, err
             results.append(json.loads(out))
         during = dict(latest.count)          # statuses up to the storm's end (and before)
-        # A status of each service made after the storm.
+        # Statuses made after the storm, once the set points still in flight (behind the
+        # last replies) have reached the controller; if some never do, the checks below
+        # say which.
         seqs = {k: latest[k]["seq"] for k in before}
-        wait_for(lambda: all(latest[k]["seq"] >= seqs[k] + 2 for k in seqs), 10, 0.05,
-                 "statuses after the storm")
+        accepted = sum(r["status"] == "accepted" for res in results for r in res["replies"])
+        got = before["controller_status"]["counters"]["setpoints_received"] + accepted
+        try:
+            wait_for(lambda: all(latest[k]["seq"] >= seqs[k] + 2 for k in seqs) and
+                     latest["controller_status"]["counters"]["setpoints_received"] >= got,
+                     15, 0.05, "statuses after the storm")
+        except AssertionError:
+            pass
         after = {k: latest[k] for k in before}
     finally:
         zs.close()
@@ -219,7 +236,7 @@ def test_a_storm_of_setpoint_requests_is_answered_and_the_last_accepted_wins(sit
     print(f"controller: {pv} PV samples, {mv} MVs sent, {received} set points received; "
           f"plant: {samples} samples, {taken} MVs taken, {late} late; step lateness "
           f"histogram {hist} (up to {LATENCY_BINS} s)")
-    assert received == by_status["accepted"]             # every set point reached it
+    assert received == by_status["accepted"], _unseen(state, replies)   # every one reached it
     assert samples >= 0.8 * SECONDS * SAMPLES_PER_S      # the plant's clock ran
     assert abs(mv - pv) <= 2 and abs(taken - samples) <= 2, (pv, mv, taken, samples)
     # Answered in time mostly, even on a loaded machine; no step of the plant a second late.
