@@ -30,9 +30,10 @@ CLIENTS, RATE, SECONDS = 4, 250.0, 10.0     # 4 x 250/s x 10 s = 10,000 requests
 INVALID_EVERY = 10                          # one request in ten is not a valid one
 DDC = [sys.executable, "-m", "ddc"]
 # The second-order plant (dt 0.1 s) at 4x: a sample every 25 ms of wall time.
-UP = ["--plant", "second-order", "--loop", LOOP, "--speed", "4",
+SPEED = 4.0
+UP = ["--plant", "second-order", "--loop", LOOP, "--speed", f"{SPEED:g}",
       "--model", "1.3,28,0.3,0.2"]
-SAMPLES_PER_S = 4 / 0.1                     # speed / dt
+SAMPLES_PER_S = SPEED / 0.1                 # speed / dt
 
 
 def _invalid(i: int) -> tuple[bytes | None, str]:
@@ -110,14 +111,18 @@ def _ddc(*args, timeout=120):
     return p.returncode, p.stdout, p.stderr
 
 
-@pytest.fixture
-def site(tmp_path):
+@pytest.fixture(params=[0.0, 5.0], ids=["no-lockout", "lockout-5s"])
+def site(tmp_path, request):
+    """A ``ddc up`` site whose supervisor has a ramp lock-out of ``request.param`` plant s
+    (5 s: 1.25 s of wall time, so most valid requests are refused as too soon and the
+    last accepted one is followed by many refused ones)."""
     state = tmp_path / "state"
     port = free_port()
-    code, out, err = _ddc("up", "--state", str(state), "--port", str(port), *UP)
+    code, out, err = _ddc("up", "--state", str(state), "--port", str(port), *UP,
+                          f"--supervisor-args=--lockout={request.param:g}")
     assert code == 0, out + err
     try:
-        yield state, f"tcp/127.0.0.1:{port}"
+        yield state, f"tcp/127.0.0.1:{port}", request.param
     finally:
         _ddc("down", "--state", str(state))
 
@@ -156,7 +161,7 @@ def _percentile(xs: list[float], q: float) -> float:
 
 
 def test_a_storm_of_setpoint_requests_is_answered_and_the_last_accepted_wins(site, tmp_path):
-    state, endpoint = site
+    state, endpoint, lockout = site
     zs = open_session(Settings("client", connect=[endpoint]))
     try:
         latest = _Latest(zs)
@@ -208,12 +213,15 @@ def test_a_storm_of_setpoint_requests_is_answered_and_the_last_accepted_wins(sit
     assert all(n >= 0.5 * SECONDS for n in said.values()), said
     for res in results:                                     # none lost, per client
         assert len(res["replies"]) == res["sent"], (res["client"], res["sent"], len(res["replies"]))
-    # The bad ones were answered as what they are; the valid ones accepted (no lock-out).
+    # The bad ones were answered as what they are; the valid ones accepted, or refused
+    # as too soon under a lock-out.
     for r in replies:
         if r["want"] is not None:
             assert r["category"] == r["want"], r
-        else:
-            assert r["status"] == "accepted", r
+        elif r["status"] != "accepted":
+            assert lockout and r["category"] == "lockout", r
+    if lockout:                       # one change per lock-out (the storm may run long)
+        assert 2 <= by_status["accepted"] <= 1 + 1.5 * SECONDS * SPEED / lockout, by_status
     # The supervisor counted what the clients counted.
     b, a = before["supervisor_status"]["counters"], after["supervisor_status"]["counters"]
     assert a["requests"] - b["requests"] == sent
