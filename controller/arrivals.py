@@ -17,7 +17,22 @@ from __future__ import annotations
 from collections import deque
 from enum import StrEnum
 
-__all__ = ["Arrival", "Condition", "SampleOrder", "Watchdog"]
+__all__ = ["Arrival", "Condition", "SampleOrder", "Watchdog", "default_pv_timeout"]
+
+#: The default PV timeout, wall s: three sample periods of a realtime plant, within
+#: these bounds (below, a loaded 2-core host trips it by itself: a fit in the worker
+#: thread has held the GIL for 0.3 s), and this upper bound in lockstep.
+PV_TIMEOUT_MIN, PV_TIMEOUT_MAX = 0.5, 2.0
+
+
+def default_pv_timeout(dt: float, speed: float | None) -> float:
+    """The PV timeout when none is given, wall s: ``3 dt / speed`` (three sample
+    periods of a realtime plant sampled every ``dt`` plant s at ``speed`` times real
+    time) within [:data:`PV_TIMEOUT_MIN`, :data:`PV_TIMEOUT_MAX`];
+    :data:`PV_TIMEOUT_MAX` in lockstep (``speed`` None), where the plant waits."""
+    if not speed:
+        return PV_TIMEOUT_MAX
+    return min(max(3.0 * dt / speed, PV_TIMEOUT_MIN), PV_TIMEOUT_MAX)
 
 
 class Arrival(StrEnum):

@@ -37,6 +37,7 @@ from runtime.cli import (CliError, add_site_arguments, arg_type, close_hosted, f
                          loop_name, number, parse_range, Parser, positive, read_json,
                          run_main, site_loops, site_settings, Usage)
 
+from .arrivals import default_pv_timeout
 from .models import PARAMS, SOPDT
 from .modes import DEFAULT_SWITCH_TIMING, SWITCH_TIMINGS
 
@@ -134,9 +135,11 @@ def build_parser() -> Parser:
                    help="keep and refit separate models for increases and decreases")
     p.add_argument("--runs", default="runs", metavar="DIR",
                    help="runs directory; transient files go to DIR/<loop>/ (default runs)")
-    p.add_argument("--pv-timeout", type=positive, default=2.0, metavar="S",
-                   help="wall s without a PV sample before the condition is BAD "
-                        "(default 2)")
+    p.add_argument("--pv-timeout", type=positive, default=None, metavar="S",
+                   help="wall s without a PV sample before the condition is BAD and a "
+                        "transient under way is aborted (default: three sample periods "
+                        "of a realtime plant, at least 0.5 and at most 2 s; 2 s in "
+                        "lockstep)")
     p.add_argument("--failsafe", type=finite, metavar="MV",
                    help="on a PV timeout go to MANUAL at this MV (default: abort a "
                         "transient under way and, when samples return, regulate at the "
@@ -293,7 +296,10 @@ def _config(args, models, plan, plant: dict, zsettings):
                          f"limits [{lo:g}, {hi:g}]")
     cfg = ServiceConfig(args.loop, models, identify=args.identify,
                         per_direction=args.per_direction, runs=Path(args.runs),
-                        pv_timeout=args.pv_timeout, failsafe=args.failsafe,
+                        pv_timeout=args.pv_timeout or default_pv_timeout(
+                            plant["dt"], plant["speed"] if plant["mode"] == "realtime"
+                            else None),
+                        failsafe=args.failsafe,
                         step_size=args.step_size, step_direction=args.step_direction,
                         step_return=args.step_return,
                         rel_rms_limit=args.rel_rms_limit, mv_limits=args.mv_limits,

@@ -156,6 +156,7 @@ class ControllerService:
         self.order = SampleOrder(1e-9 * (self.mv_max - self.mv_min),
                                  check_held=cfg.failsafe is None)
         self._sp_seq: int | None = None
+        self._last_abort: dict | None = None     # the status's last_abort
         self._n = 0
         self._last_mode = None
         res = self._warm_start(plant)
@@ -415,6 +416,9 @@ class ControllerService:
         msg = wire.event_message(ev, self.recorder.path)
         msg = self.outbox.send("transient_event", msg, [self.recorder.file])
         self._say(wire.event_line(msg))
+        if msg["kind"] == "transient_aborted":
+            self._last_abort = {"t": msg["t"], "reason": msg["reason"],
+                                "file": msg.get("file")}
         return msg
 
     def _handle_events(self, events: list, sample=None) -> None:
@@ -465,7 +469,7 @@ class ControllerService:
                  "pv_age": None if ctl.t is None else self.watchdog.age(now),
                  "per_direction": self.cfg.per_direction, "mv_min": self.mv_min,
                  "mv_max": self.mv_max, **self.recorder.units,
-                 "last_fit": self.learning.last_fit,
+                 "last_fit": self.learning.last_fit, "last_abort": self._last_abort,
                  "log_file": None if self.recorder.path is None else str(self.recorder.path)}
         st = ctl.status()
         msg = wire.status_message(st, condition=self.watchdog.condition,

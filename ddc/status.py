@@ -213,6 +213,11 @@ def _print_controller(c: dict) -> None:
     plan = (c.get("plan_models") or {}).get("up")
     if plan:
         print(f"planning    {_plan_text(plan)}  (N-segment plans)")
+    ab = c.get("last_abort")
+    if ab:
+        n = (c.get("counters") or {}).get("transients_aborted")
+        print(f"aborted     {n if n is not None else '?'} transient(s); last at t "
+              f"{fmt(ab.get('t'), 's')}: {ab.get('reason')}")
 
 
 def _supervisor_line(s: dict) -> str:

@@ -307,6 +307,8 @@ def test_watchdog_bad_on_lost_samples_aborts_the_transient_and_resumes_bumplessl
     assert "PV timeout" in aborted["reason"] and aborted["r"] == pytest.approx(0.65)
     s = bus.wait_status(lambda s: s["counters"]["transients_aborted"] == 1)
     assert s["mode"] == "REGULATING" and s["sp"] == pytest.approx(0.65)
+    assert "PV timeout" in s["last_abort"]["reason"]
+    assert s["last_abort"]["file"] == aborted["file"]
     assert (s["counters"]["resent_answered"], s["counters"]["stale_samples"]) == (1, 1)
     path = aborted["file"]
     assert "PV timeout" in file_events(path, "transient_aborted")[0]["reason"]

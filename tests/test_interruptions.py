@@ -4,6 +4,7 @@ MV, the fallback MV it is told to use, and the warm-restart decisions."""
 import pytest
 
 from controller import warmstart
+from controller.arrivals import default_pv_timeout
 from controller.models import SOPDT
 from controller.modes import (BANG1, MANUAL, ON_PLAN, REGULATING, STEP_TEST,
                               TimeOptimalController)
@@ -168,3 +169,13 @@ def test_an_unreadable_state_is_said_and_ignored(tmp_path):
     doc, why = warmstart.load(path)
     assert doc is None and "unreadable" in why
     assert warmstart.resume(doc, PLANT, None).models is None
+
+
+@pytest.mark.parametrize("dt, speed, want", [
+    (1.0, 1.0, 2.0),      # real time, 1 s samples: 3 s, at most 2
+    (1.0, 4.0, 0.75),     # three sample periods
+    (1.0, 20.0, 0.5),     # 0.15 s would trip on a loaded host: at least 0.5
+    (0.1, None, 2.0),     # lockstep: the plant waits
+])
+def test_the_default_pv_timeout_is_three_sample_periods_within_bounds(dt, speed, want):
+    assert default_pv_timeout(dt, speed) == pytest.approx(want)
