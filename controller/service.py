@@ -201,7 +201,8 @@ class ControllerService:
         self._identity = warmstart.identity(plant)
         self._configured = (None if cfg.models is None else
                             {d: m.to_dict() for d, m in cfg.models.items()})
-        self._saved: dict | None = None          # the state last written
+        self._saved: dict | None = None          # the state last handed to the writer
+        self._state = warmstart.StateWriter(self._state_path, self._state_failed)
         doc, why = warmstart.load(self._state_path) if cfg.resume else (None, "")
         res = warmstart.resume(doc, plant, self._configured)
         self._plan_start = res.plan_models if res.models else cfg.plan_model
@@ -483,7 +484,8 @@ class ControllerService:
     def _keep_state(self, st: dict, stopped: bool = False) -> None:
         """Write the warm-restart state (:mod:`controller.warmstart`) when what it holds
         changed (``st``: the mode logic's status): the models once known, the set
-        point.  At most one write per status, so a crash loses at most a status period."""
+        point.  Checked at every status (a set point accepted makes one due at the next
+        sample); written by the writer's thread, so a crash loses at most that."""
         if not self.ident.models_known or st["sp"] is None:
             return
         keep = {"models": st["models"], "plan_models": st.get("plan_models"),
@@ -491,14 +493,14 @@ class ControllerService:
                 "plant": self._identity, "stopped": stopped}
         if keep == self._saved:
             return
-        try:
-            warmstart.save(self._state_path, {**keep, "t": st["t"],
-                                              "saved": time.strftime("%Y-%m-%dT%H:%M:%S")})
-            self._saved = keep
-        except OSError as e:
+        self._saved = keep
+        self._state.put({**keep, "t": st["t"], "saved": time.strftime("%Y-%m-%dT%H:%M:%S")})
+
+    def _state_failed(self, text: str) -> None:
+        """A warm-restart write failed (the writer's thread)."""
+        with self._lock:
             self.recorder.counters["log_errors"] += 1
-            self._saved = keep                 # said once per change, not every status
-            self._say(f"cannot save the warm-restart state {self._state_path}: {e}")
+            self._say(text)
 
     def _watch(self, now: float) -> None:
         quiet = self.watchdog.check(now)
@@ -542,6 +544,7 @@ class ControllerService:
             except Exception:           # the session may already be closing
                 pass
             self._keep_state(self.ctl.status(), stopped=True)
+        self._state.close()
         undeclare(self._token, *self._pub.values())
 
 

@@ -30,14 +30,15 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 from . import classes
 from .models import SOPDT
 
-__all__ = ["STATE_FILE", "VERSION", "Resume", "state_path", "identity", "load", "save",
-           "resume"]
+__all__ = ["STATE_FILE", "VERSION", "Resume", "StateWriter", "state_path", "identity",
+           "load", "save", "resume"]
 
 STATE_FILE = "controller-state.json"
 VERSION = 1
@@ -77,6 +78,54 @@ def save(path, state: dict) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+class StateWriter:
+    """Writes the newest state handed to it on a thread of its own: the sample loop
+    never waits for a disk, and a burst of set points (a storm: 900 a second) is one
+    write of the last.  A crash loses only what was handed over in the last write's
+    time (milliseconds).
+
+    Parameters
+    ----------
+    path : Path
+    failed : callable
+        ``failed(text)`` when a write fails (the next state is tried again).
+    """
+
+    def __init__(self, path, failed) -> None:
+        self.path, self._failed = Path(path), failed
+        self._cond = threading.Condition()
+        self._next: dict | None = None
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="warmstart", daemon=True)
+        self._thread.start()
+
+    def put(self, state: dict) -> None:
+        """Write ``state`` soon (replacing one handed over and not yet written)."""
+        with self._cond:
+            self._next = state
+            self._cond.notify()
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Write what is pending, then stop."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify()
+        self._thread.join(timeout)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._next is None and not self._closing:
+                    self._cond.wait()
+                state, self._next = self._next, None
+                if state is None:
+                    return
+            try:
+                save(self.path, state)
+            except OSError as e:
+                self._failed(f"cannot save the warm-restart state {self.path}: {e}")
 
 
 @dataclass(frozen=True)

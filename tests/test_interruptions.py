@@ -179,3 +179,18 @@ def test_an_unreadable_state_is_said_and_ignored(tmp_path):
 ])
 def test_the_default_pv_timeout_is_three_sample_periods_within_bounds(dt, speed, want):
     assert default_pv_timeout(dt, speed) == pytest.approx(want)
+
+
+def test_the_state_writer_writes_the_newest_state_of_a_burst(tmp_path):
+    path = tmp_path / "L" / warmstart.STATE_FILE
+    failed = []
+    w = warmstart.StateWriter(path, failed.append)
+    for i in range(2000):                         # a storm of set points
+        w.put({"setpoint": float(i)})
+    w.close()
+    assert warmstart.load(path)[0]["setpoint"] == 1999.0 and not failed
+    bad = warmstart.StateWriter(tmp_path / "file" / "x.json", failed.append)
+    (tmp_path / "file").write_text("a file, not a directory")
+    bad.put({"setpoint": 1.0})
+    bad.close()
+    assert failed and "cannot save" in failed[0]
