@@ -16,8 +16,8 @@ from zenoh_fixtures import free_port, wait_for
 
 DDC = [sys.executable, "-m", "ddc"]
 SERVICES = ("plant", "controller", "supervisor", "recorder")
-#: A lockstep loop that settles in a few seconds of wall time.
-LOOP = ("--plant", "second-order", "--loop", "L1", "--model", "1.3,28,0.3,0.2", "--lockstep")
+#: A loop that settles in a few seconds of wall time (lockstep unless --speed is given).
+LOOP = ("--plant", "second-order", "--loop", "L1", "--model", "1.3,28,0.3,0.2")
 
 
 def ddc(*args, timeout=120):
@@ -85,14 +85,14 @@ def test_the_site_file_key_supervise_is_a_flag():
 
 @pytest.fixture
 def site(tmp_path):
-    """``up(*flags)`` starts a lockstep site in its own state directory; it is brought
-    down at the end of the test whatever happened."""
+    """``up(*flags)`` starts a site (lockstep unless ``--speed``) in its own state
+    directory; it is brought down at the end of the test whatever happened."""
     state = tmp_path / "state"
     started = []
 
     def up(*flags):
         code, out, err = ddc("up", "--state", str(state), "--port", str(free_port()),
-                             *LOOP, *flags)
+                             *LOOP, *flags, *(() if "--speed" in flags else ("--lockstep",)))
         assert code == 0, out + err
         started.append(state)
         return state
@@ -241,3 +241,37 @@ def test_the_watchdog_logs_exit_codes_backs_off_and_leaves_exit_2_alone(tmp_path
     assert "badconf died (pid " in text and "exit code 2: a configuration it cannot use); " \
         "not restarted" in text, text
     assert text.count("badconf restarted") == 1 and dog.returncode == 0, text
+
+
+
+def test_plant_killed_mid_transient_the_transient_is_aborted_and_a_restart_regulates(site):
+    """The issue's acceptance: kill -9 of the plant mid-transient, the controller reports
+    BAD, the transient is aborted (its file says so), and after ``ddc restart plant``
+    the loop regulates again (real time at 5x: the transient lasts about 4 s of wall)."""
+    state = site("--speed", "5")
+    wait_for(lambda: regulating_ok(state), timeout=30, interval=0.3, what="regulating")
+    code, out, err = ddc("setpoint", "--state", str(state), "0.65")
+    assert code == 0 and out.startswith("accepted"), out + err
+
+    def mode():
+        return (status(state, "--wait", "0.3")[1].get("controller_status") or {}).get("mode")
+    assert wait_for(lambda: mode() in ("BANG1", "BANG2", "HOLD"), timeout=10, interval=0.05,
+                    what="the transient under way")
+    os.kill(pid(state, "plant"), signal.SIGKILL)
+
+    def bad():
+        code, st = status(state)
+        return code == 1 and st["down"] == ["plant"] and \
+            st["controller_status"]["condition"] == "BAD"
+    wait_for(bad, timeout=20, interval=0.3, what="the controller BAD, the plant down")
+
+    def aborted():
+        code, out, _ = ddc("log", "list", "--runs", str(state / "runs"), "--json")
+        rows = json.loads(out)["transients"] if code == 0 else []
+        return [r for r in rows if r.get("r") == pytest.approx(0.65)
+                and r.get("state") == "aborted" and r.get("aborted")]
+    wait_for(aborted, timeout=20, interval=0.5, what="the transient's file marked aborted")
+    code, out, err = ddc("restart", "--state", str(state), "plant")
+    assert code == 0 and "cannot resume the process state" in out, out + err
+    wait_for(lambda: regulating_ok(state), timeout=30, interval=0.3,
+             what="the controller regulating the restarted plant")
