@@ -68,7 +68,7 @@ def endpoints(n: int, port: int | None, connect: str | None, tls: bool) -> list[
     return [f"{proto}/{host}:{p}" for p in ports]
 
 
-def _distinct_free_ports(n: int) -> list[str]:
+def _distinct_free_ports(n: int) -> list[int]:
     ports: list[int] = []
     while len(ports) < n:
         p = _free_port()

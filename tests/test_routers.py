@@ -413,3 +413,32 @@ def test_one_router_killed_for_20_s_mid_transient_the_plant_falls_back_and_the_l
     assert back <= limit and aborted, figures
     if beyond > 5.0:                 # the one part still open (see above): said, not hidden
         pytest.xfail(f"issue 12 item 1: the fallback mf alone: {figures}")
+
+
+def test_the_acl_holds_on_every_router_and_identities_reach_across_the_mesh(site):
+    """``ddc up --routers 2 --users``: on the second router (the services use the first)
+    a wrong password is refused, the operator's own put of a set point reaches no one,
+    and the operator's request to the supervisor goes through the mesh and is applied."""
+    from runtime.acl import read_auth_file
+    from runtime.session import SessionError, Settings, open_session
+
+    state, w = site("--lockstep", "--routers", "2", "--users", "deploy/zenoh/users.txt")
+    second = [w.info["endpoints"][1]]
+    user, password = read_auth_file(str(state / "auth" / "operator.auth"))
+    with pytest.raises(SessionError):
+        open_session(Settings("client", connect=second, user=user, password=password + "x"))
+    op = open_session(Settings("client", connect=second, user=user, password=password))
+    try:
+        wait_for(lambda: w.counters().get("samples", 0) > 10, timeout=30, what="samples")
+        before = w.counters()["setpoints_received"]
+        op.put("ddc/loop1/setpoint", json.dumps({"loop": "loop1", "seq": 1, "r": 72.0}))
+        time.sleep(1.0)
+        assert w.counters()["setpoints_received"] == before        # denied at router-2
+        # The operator's request, from router-2 to the supervisor on the first router.
+        from ddc.setpoint import request
+        rep = request(op, "loop1", R1, timeout=10.0)
+        assert rep["status"] == "accepted", rep
+    finally:
+        op.close()
+    wait_for(lambda: regulating_at(w, R1) and "transient_done" in w.kinds(), timeout=60,
+             what="the operator's set point applied")
