@@ -35,7 +35,6 @@ from runtime.session import (DEFAULT_ENDPOINT, SessionError, Settings, load_conf
 from schemas import keys
 
 PROG = "python -m runtime.router"
-say = logger("router")
 # Zenoh's id syntax: up to 128 bits in lowercase hex, no leading zero.
 _ZID = re.compile(r"[1-9a-f][0-9a-f]{0,31}")
 
@@ -194,6 +193,7 @@ def run(argv=None) -> int:
         session = open_session(settings)
     except SessionError as e:                      # zenoh refuses: port in use, bad endpoint
         raise CliError(str(e), 1) from None
+    say = logger(args.name)                        # router-2: ... in a site's logs
     say(f"listening on {', '.join(settings.listen)}" + (f" ({notes})" if notes else ""))
     token = session.liveliness().declare_token(keys.router_alive(args.name))
     stop.wait()
