@@ -111,15 +111,26 @@ def _ddc(*args, timeout=120):
     return p.returncode, p.stdout, p.stderr
 
 
-@pytest.fixture(params=[0.0, 5.0], ids=["no-lockout", "lockout-5s"])
+#: The supervisor's Zenoh transmit queue at its smallest, waiting 1 us before dropping: a
+#: publication that may be dropped under load is then dropped at once, not 1 run in 10.
+SMALL_QUEUE = ("{transport: {link: {tx: {queue: {size: {data: 1}, "
+               "congestion_control: {drop: {wait_before_drop: 1}}}}}}}")
+
+
+@pytest.fixture(params=[0.0, 5.0], ids=["no-lockout-small-queue", "lockout-5s"])
 def site(tmp_path, request):
     """A ``ddc up`` site whose supervisor has a ramp lock-out of ``request.param`` plant s
     (5 s: 1.25 s of wall time, so most valid requests are refused as too soon and the
-    last accepted one is followed by many refused ones)."""
+    last accepted one is followed by many refused ones); without one, the supervisor's
+    transmit queue is the smallest (:data:`SMALL_QUEUE`)."""
     state = tmp_path / "state"
     port = free_port()
+    extra = f"--lockout={request.param:g}"
+    if not request.param:
+        (tmp_path / "small-queue.json5").write_text(SMALL_QUEUE)
+        extra += f" --zenoh-config={tmp_path / 'small-queue.json5'}"
     code, out, err = _ddc("up", "--state", str(state), "--port", str(port), *UP,
-                          f"--supervisor-args=--lockout={request.param:g}")
+                          f"--supervisor-args={extra}")
     assert code == 0, out + err
     try:
         yield state, f"tcp/127.0.0.1:{port}", request.param
