@@ -175,6 +175,8 @@ def status_message(st: dict, *, condition: str, identifying: bool, models_known:
            "identifying": identifying}
     if "time_left" in st:
         msg["time_left"] = st["time_left"]
+    if st.get("fallback") is not None:
+        msg["fallback"] = st["fallback"]
     if st.get("estimate") is not None:
         msg["estimate"] = plain(st["estimate"])
     if st.get("plan_models") is not None:

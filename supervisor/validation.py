@@ -133,14 +133,23 @@ def rest_from_status(msg: dict) -> RestPoint | None:
 
     During a transient the PV is moving, so the end of the plan in progress (its ``r`` at
     ``mf``) is used: a new change made now is re-planned by the controller from there.
-    Otherwise the PV is the estimator's filtered PV when the status carries the
-    estimate (one sample's measurement noise would otherwise enter the check).
+    Regulating with the controller's ``fallback`` MV known, the set point at that MV
+    (the rest the PID is bringing the process to).  Otherwise the PV is the
+    estimator's filtered PV when the status carries the estimate (one sample's
+    measurement noise would otherwise enter the check).
     """
     plan = msg.get("plan")
     if msg.get("mode") in _IN_TRANSIENT and plan:
         return RestPoint(float(plan["r"]), float(plan["mf"]), "end of the transient in progress")
     if msg.get("pv") is None or msg.get("mv") is None:
         return None
+    if msg.get("mode") == "REGULATING" and msg.get("fallback") is not None \
+            and msg.get("sp") is not None:
+        # Where the PID takes the process: its MV now may be far from any rest (at a
+        # bound after an aborted transient), and a change planned from it looks
+        # infeasible (mf beyond the bound) when it is not.
+        return RestPoint(float(msg["sp"]), float(msg["fallback"]),
+                         "set point and the controller's steady MV for it")
     est = msg.get("estimate") or {}
     if est.get("pv_hat") is not None:
         # The estimator's filtered PV, not one noisy sample (controller.estimator).

@@ -140,6 +140,26 @@ def test_rest_point_from_status_at_rest_in_transient_and_before_samples():
         0.5, 0.49, "controller status, estimated PV")
 
 
+def test_rest_point_while_the_pid_recovers_is_the_set_point_at_its_steady_mv():
+    """After an aborted transient the PID drives the MV at its bound: the MV now is no
+    rest MV (the water tank: 2 kW at 73.49 degF made 75.6 degF look infeasible, mf
+    2.02 kW, when it needs 1.29 kW); the controller's fallback MV is the one for sp."""
+    m = SOPDT(12.09, 151.8, 0.5336, 0.1627)
+    st = {"loop": LOOP, "seq": 1, "t": 300.0, "mode": "REGULATING", "pv": 73.49,
+          "sp": 75.3, "mv": 2.0, "fallback": 1.2654, "counters": {}}
+    assert rest_from_status(st) == RestPoint(75.3, 1.2654,
+                                             "set point and the controller's steady MV for it")
+    c = Context(LOOP, mv_min=0.0, mv_max=2.0, models={"up": m, "down": m}, t=300.0,
+                rest=rest_from_status(st))
+    d = check_setpoint(75.6, c)
+    assert d.status == "accepted" and abs(d.plan.mf - (1.2654 + 0.3 / 12.09)) < 1e-9, d
+    old = rest_from_status({**st, "fallback": None})          # without it: the MV now
+    assert old == RestPoint(73.49, 2.0, "controller status")
+    assert check_setpoint(75.6, Context(LOOP, mv_min=0.0, mv_max=2.0, models={"up": m},
+                                        t=300.0, rest=old)).category == "infeasible"
+    assert rest_from_status({**st, "mode": "MANUAL"}).r0 == 73.49  # the operator's MV
+
+
 def test_controller_busy_from_status():
     st = {"loop": LOOP, "mode": "REGULATING", "condition": "OK"}
     assert controller_busy(st) is None
