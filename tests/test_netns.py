@@ -164,7 +164,47 @@ def test_the_plant_link_down_for_2_s_mid_transient(netsite):
                     "a plant status with mv_source fallback:\n" + _logs(tmp))
     assert fell["mv"] == pytest.approx(mf, abs=1e-9), (fell, started)
     assert probe.last("status/plant")["counters"]["timeouts"] > timeouts
-    # The loop recovers: at rest at r under the PID, condition OK.
-    wait_for(lambda: _ready(probe) and abs(probe.last("status/controller")["pv"] - r) < 0.1,
-             90, 0.1, "PV back at the set point, REGULATING:\n" + _logs(tmp))
+    # The loop recovers: at rest at r (5 % of the change) for 100 s of plant time, under
+    # the PID, condition OK.
+    t_abort = aborted["t"]
+    settled = wait_for(lambda: _at_rest(probe, r, 0.05 * 2.0, 100.0), 120, 0.1,
+                       "PV at rest at the set point, REGULATING:\n" + _logs(tmp))
+    after = [s for s in probe.messages("status/controller") if s["t"] >= t_abort]
+    RECOVERY.update(r0=r0, r=r, peak=max(s["pv"] for s in after),
+                    mv=after[0]["mv"], fallback=fell["mv"])
+    print(f"\nlink down: aborted at t {t_abort:g} s, the controller's MV then "
+          f"{after[0]['mv']:g} (the plant's fallback {fell['mv']:g}); at rest at r {r} from "
+          f"t {settled:g} s; PV up to {RECOVERY['peak']:.3f}")
     assert probe.last("status/controller")["sp"] == r
+
+
+#: What the link-down test saw of the recovery, for the overshoot check below.
+RECOVERY: dict = {}
+
+
+@pytest.mark.xfail(strict=True, reason="known defect (reported to the coordinator): after "
+                   "the abort the PID takes over from the MV it last sent (the bang's bound), "
+                   "not the fallback the plant applied: overshoot 49 % of the change")
+def test_the_recovery_after_the_link_down_does_not_overshoot():
+    """The fallback is there so that a lost link does not end in an extreme: after it,
+    the PV goes beyond the new set point by at most 5 % of the change (the issue's bound
+    for a lost router)."""
+    if not RECOVERY:
+        pytest.skip("the link-down test did not run")
+    overshoot = (RECOVERY["peak"] - RECOVERY["r"]) / (RECOVERY["r"] - RECOVERY["r0"])
+    assert overshoot <= 0.05, RECOVERY
+
+
+def _at_rest(probe: Probe, r: float, band: float, span: float) -> float | None:
+    """Plant time from which every controller status of the last ``span`` s (or more)
+    is REGULATING, OK and within ``band`` of ``r``; None if not so."""
+    statuses = probe.messages("status/controller")
+    if not statuses:
+        return None
+    since = None
+    for s in reversed(statuses):
+        if not (s["mode"] == "REGULATING" and s["condition"] == "OK"
+                and abs(s["pv"] - r) <= band):
+            break
+        since = s["t"]
+    return since if since is not None and statuses[-1]["t"] - since >= span else None
