@@ -284,15 +284,15 @@ def test_ddc_up_refuses_a_bad_router_count_in_one_line(tmp_path):
 # -- the issue's one-router acceptance ----------------------------------------------------
 #
 # ISSUE 12 ACCEPTANCE, ONE ROUTER.  It rests on the plant's fallback MV (issue 12 item 1)
-# and on the controller aborting a transient across a gap (item 2).  Measured with both
-# (the plant's in 3e240d8, the controller's in the working tree): aborted, back at r
-# 775 s after the kill (limit 1099 s), but the PV goes 20.3 % of the change beyond r
-# (limit 5 %).  That is the plant itself: the simulated water tank from rest, 50 s of
-# heater off (40 s of transient + the 0.5 s wall MV timeout at 20x) then mf, bottoms at
-# 70.5341 degF, the value observed here; with no timeout at all (40 s) 7.6 %.  A fallback
-# of mf alone cannot meet 5 % for a kill this early in the first bang: the rest of the
-# plan (the second bang, then mf) would.  Until then that one check reports XFAIL with
-# the figures; every other check fails the test as usual.
+# and on the controller aborting a transient across a gap (item 2).  With the fallback
+# mf alone (3e240d8, f60c0ff): aborted, back at r 775 s after the kill (limit 1099 s),
+# but the PV 20.3 % of the change beyond r (limit 5 %) -- the plant itself: the
+# simulated water tank from rest, 50 s of heater off (40 s of transient + the 0.5 s wall
+# MV timeout at 20x) then mf, bottoms at 70.5341 degF, the value observed here.  With
+# the controller's safe fallback on a bang (controller/fallback.py, in the working tree
+# at 00:10): fallback MV 1.02771 held, 0.003 % beyond r, back at r 552 s after the kill,
+# aborted.  So it fails without that safe fallback (on the excursion, figures in the
+# message).
 
 OBSERVER = "b5e7e0"                  # the Zenoh id of the test's observer below
 
@@ -355,6 +355,7 @@ def test_one_router_killed_for_20_s_mid_transient_the_plant_falls_back_and_the_l
     aborted, and the loop is back at the set point (2 % band, for good) within 1.5x the
     open-loop 2 % settling of the fallback step, counted from the kill."""
     from plant_sim.bound import settling
+    from plant_sim.catalog import make_plant
     from runtime.session import Settings, open_session
 
     state, w = site("--speed", "20", pv=True)
@@ -366,25 +367,29 @@ def test_one_router_killed_for_20_s_mid_transient_the_plant_falls_back_and_the_l
     t_kill = w.pv[-1][0]                        # plant time of the last PV before the kill
     stand_in = _observer_router(w.info["endpoint"])
     seen = Watcher.__new__(Watcher)             # the observer: PV and plant status only
-    seen.lock, seen.pv, seen.status = threading.Lock(), [], {}
+    seen.lock, seen.pv, plant = threading.Lock(), [], []
+
+    def on_plant(sample):
+        msg = codec.decode("plant_status", sample.payload.to_bytes(), "loop1")
+        plant.append((msg["mv_source"], msg["mv"]))
     obs = open_session(Settings("client", connect=[w.info["endpoint"]],
                                 extra={"id": OBSERVER}))
     try:
         obs.declare_subscriber("ddc/loop1/pv", seen.on_pv)
-        obs.declare_subscriber("ddc/loop1/status/plant", seen._status("plant"))
+        obs.declare_subscriber("ddc/loop1/status/plant", on_plant)
         time.sleep(20.0)
-        fallback = seen.latest("plant")
     finally:
         obs.close()
         stand_in.close()
     code, out, err = ddc("restart", "--state", str(state), "router", timeout=60)
     assert code == 0, out + err
-    # Through the outage the plant applied the controller's fallback MV (mf).
-    assert fallback and fallback["mv_source"] == "fallback", fallback
-    mf = fallback["mv"]
+    # Through the outage the plant applied the controller's fallback MV.
+    assert plant and plant[-1][0] == "fallback", plant
+    held = sorted({round(mv, 5) for source, mv in plant if source == "fallback"})
     # The abort falls in the outage (its event went nowhere): the controller counts it.
     wait_for(lambda: w.counters().get("transients_aborted", 0) >= 1, timeout=30,
              what="the transient reported aborted")
+    mf = make_plant("water-tank").steady_mv(R1)         # the plan's final MV, exactly
     limit = 1.5 * _open_loop_settling(mf)
     band = 0.02 * (R0 - R1)
 
@@ -408,11 +413,9 @@ def test_one_router_killed_for_20_s_mid_transient_the_plant_falls_back_and_the_l
     aborted = bool(files) and bool(files[0]["show"]["aborted"])
     figures = (f"PV beyond r by {beyond:.3g} % of the change (limit 5); back at r {back:.4g} s "
                f"after the kill (limit {limit:.4g} = 1.5 x {limit / 1.5:.4g} s open loop at "
-               f"mf {mf:.5g}); transient file aborted: {aborted}")
+               f"mf {mf:.5g}); fallback MV held {held}; transient file aborted: {aborted}")
     print(figures)
-    assert back <= limit and aborted, figures
-    if beyond > 5.0:                 # the one part still open (see above): said, not hidden
-        pytest.xfail(f"issue 12 item 1: the fallback mf alone: {figures}")
+    assert beyond <= 5.0 and back <= limit and aborted, figures
 
 
 def test_the_acl_holds_on_every_router_and_identities_reach_across_the_mesh(site):
