@@ -277,6 +277,18 @@ class DisturbanceEstimator:
         self._Ud = self._u_at(self.t - self._dead, drop=True)
         self._correct(float(pv))
 
+    def coast(self, t: float, mv: float) -> None:
+        """No sample: carry the estimate to ``t`` (s) under ``mv`` (MV units) held since
+        the last update, on the model alone (a link lost, and what the plant held meanwhile
+        known); its uncertainty grows as over any prediction.  The next :meth:`update`
+        goes on from ``t``."""
+        if not _finite(t, mv) or self.t is None or not t > self.t:
+            raise ValueError(f"coast needs a finite t after the last update and a finite "
+                             f"mv (got t={t!r}, mv={mv!r}, last {self.t!r})")
+        self._predict(t - self.t, float(mv))
+        self.t, self._mv = float(t), float(mv)
+        self._Ud = self._u_at(self.t - self._dead, drop=True)
+
     def _predict(self, h: float, u: float) -> None:
         """Carry ``U``, ``z = (e1, e2, d)`` and its covariance over ``h`` s under MV ``u``."""
         self._hist.append((self.t, self._U1, self._U2, u))

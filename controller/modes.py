@@ -95,6 +95,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .estimator import DisturbanceEstimator, plan_with_disturbance
+from .fallback import safe_fallback
 from .models import SOPDT, ModelState, propagate, response_from_state
 from .pid import PID
 from .plan import plan_from_state
@@ -198,6 +199,12 @@ REST, MOVING = "rest", "moving"       # how a transient started (Transient.start
 #: plan under way no longer describes the process.  A single missed sample (2 periods)
 #: is not one.
 GAP_PERIODS = 3.0
+#: Samples whose fallback MV is remembered, to recognise it in what the plant held.
+FALLBACKS_KEPT = 1024
+#: After a change was aborted on its plan the fallback MV is held for a dead time and
+#: this many major time constants (at least ``preroll`` samples) before the loop looks
+#: whether the process rests (a new change from there) or moves (the PID).
+REFINISH_HOLD = 0.1
 
 
 def _drift(t: np.ndarray, x: np.ndarray) -> tuple[float, float]:
@@ -427,6 +434,10 @@ class TimeOptimalController:
         but rides the band's edge and is not at rest at t5: in a noise-free campaign the
         PID then took 140-390 s to settle the changes after the first, and the next
         change started from a moving process.
+    fallback_delay : float
+        Plant s between the last command a plant receives and its applying the fallback
+        MV (its MV timeout in plant time: ``mv_timeout * speed`` in real time; 0 in
+        lockstep), for :attr:`fallback_mv` on a bang.
     """
 
     def __init__(self, model, mv_min: float, mv_max: float, pid: PID | None = None, *,
@@ -436,7 +447,7 @@ class TimeOptimalController:
                  handoff: bool = True, tau_c: float | str | None = DEFAULT_TAU_C,
                  switch_timing: str = DEFAULT_SWITCH_TIMING, estimate: bool = True,
                  noise_sd: float | None = None, plan_model=None,
-                 objective: str = DEFAULT_OBJECTIVE) -> None:
+                 objective: str = DEFAULT_OBJECTIVE, fallback_delay: float = 0.0) -> None:
         models = model if isinstance(model, dict) else {UP: model, DOWN: model}
         self._check_args(models, mv_min, mv_max, dt, switch_timing, noise_sd, objective)
         self.models: dict[str, SOPDT] = {UP: models[UP].normalized(),
@@ -471,7 +482,10 @@ class TimeOptimalController:
         self._rest: deque = deque(maxlen=REST_MAX_SAMPLES)
         self._rest_mode: Mode | None = None
         self._events: list[dict] = []
-        self._fallbacks: deque = deque(maxlen=3)   # the last fallback_mv values
+        # The fallback_mv values of the last FALLBACKS_KEPT samples: after a lost link the
+        # queued samples arrive in a burst, and the one the plant fell back to was sent
+        # an outage's worth of samples before.
+        self._fallbacks: deque = deque(maxlen=FALLBACKS_KEPT)
         self.counters = {"samples": 0, "rejected_samples": 0, "setpoints_accepted": 0,
                          "setpoints_refused": 0, "replans": 0, "transients": 0}
         self.estimate = bool(estimate)
@@ -483,6 +497,7 @@ class TimeOptimalController:
         if self.estimate:
             self.counters["corrections"] = 0
         self.objective = objective
+        self.fallback_delay = float(fallback_delay)
 
     @staticmethod
     def _check_args(models: dict, mv_min: float, mv_max: float, dt: float,
@@ -513,6 +528,8 @@ class TimeOptimalController:
     #: sample resumes the loop (:meth:`_resume`).
     _interrupted: bool = False
     _keep_mv: bool = False
+    _fallback_now: float | None = None
+    _refinish: tuple | None = None        # (r, |r - r0|) of a change cut short
 
     def model_for(self, r0: float, r: float) -> SOPDT:
         return self.models[UP if r >= r0 else DOWN]
@@ -661,18 +678,33 @@ class TimeOptimalController:
     @property
     def fallback_mv(self) -> float | None:
         """The MV the plant is to go to if our commands stop (MV units; the wire's
-        ``mv_command.fallback``; None before the first sample).
+        ``mv_command.fallback``), as of the last sample (None before the first).
 
-        On a plan: its final MV ``mf``, the steady state of the new set point, so that a
-        lost link ends the bang-bang instead of holding an extreme.  Regulating: the MV
-        that holds the PV at the set point against the estimated disturbance (the PID's
-        steady output; the PID's output without the estimator), within the limits.
-        Step test: the rest MV before the step.  MANUAL: the operator's MV.
+        On a bang: the MV nearest the plan's final MV ``mf`` whose response from the
+        estimated state, with the bang running on for ``fallback_delay`` s, goes
+        beyond ``r`` by at most :data:`controller.fallback.MARGIN` of the change
+        (:func:`controller.fallback.safe_fallback`: ``mf`` itself overshoots after most
+        of a first bang), so a lost link ends the bang-bang instead of holding an
+        extreme; ``mf`` in HOLD, on an N-segment plan or without the estimator.
+        Regulating: the MV that holds the PV at the set point against the estimated
+        disturbance (the PID's steady output; the PID's output without the estimator),
+        within the limits.  Step test: the rest MV before the step.  MANUAL: the
+        operator's MV.
         """
+        return self._fallback_now
+
+    def _fallback(self) -> float | None:
+        """:attr:`fallback_mv` for the state after this sample."""
         if self.mv is None:
             return None
         tr = self.transient
-        if self.mode in ON_PLAN and tr is not None:
+        if (self.mode in (BANG1, BANG2) and tr is not None and tr.lin is None
+                and self.est is not None and tr.r != tr.r0):
+            est = self.est
+            u = safe_fallback(est.model, est.state, est.c_ref, est.m_ref, est.disturbance,
+                              self.mv, self.fallback_delay, tr.r0, tr.r,
+                              self.mv_min, self.mv_max)
+        elif self.mode in ON_PLAN and tr is not None:
             u = tr.mf
         elif self.mode == STEP_TEST:
             u = self._step["m0"]
@@ -696,6 +728,12 @@ class TimeOptimalController:
             what = "step_test" if self.mode == STEP_TEST else "transient"
             extra = {} if tr is None else {"r0": tr.r0, "r": tr.r}
             self._emit("transient_aborted", reason=reason, record=what, **extra)
+        # A change cut short on its plan is finished by a new one when the process is
+        # found at rest (:meth:`_refinish_check`).
+        # (A second interruption while the fallback is held keeps it.)
+        self._refinish = ((tr.r, abs(tr.r - tr.r0), tr.mf, tr.model) if self.mode in ON_PLAN
+                          and tr is not None else
+                          self._refinish if self.mode == MANUAL else None)
         # An operator's MANUAL MV stands; every other MV was ours to choose.
         self._keep_mv = self.mode == MANUAL
         if self.mode in ON_PLAN:
@@ -705,6 +743,44 @@ class TimeOptimalController:
         self.transient = None
         self._track = None
         self._interrupted = True
+
+    def _refinish_check(self) -> None:
+        """After a change was aborted on its plan (:meth:`interrupt`), the MV the plant
+        fell back to is held (a dead time and :data:`REFINISH_HOLD` T); then, at rest
+        short of ``r``
+        (the fallback may rest short: :mod:`controller.fallback`), a new time-optimal
+        change to ``r`` from that rest point, else the PID at ``r``, bumplessly."""
+        if self._refinish is None or self._interrupted:
+            return
+        r, change, mf, model = self._refinish
+        if self.mode != MANUAL or self._pending is not None:
+            self._refinish = None                # an operator's move or set point
+            return
+        # Long enough that what was in flight when the link went (a dead time of the
+        # bang) has reached the PV: a PV still flat within one dead time is no rest.
+        m = self.tuning_model()
+        hold = m.dead_time + max(self.preroll * self._period(self.t), REFINISH_HOLD * m.T)
+        held_for = self.t - self._rest[0][0] if self._rest else 0.0
+        if len(self._rest) < max(3, self.preroll) or held_for < hold:
+            return
+        self._refinish = None
+        # The fallback was mf (early in a bang), so the process is on its way to r: the
+        # PID finishes (across the namespaces: no overshoot; a change planned from the
+        # estimate of the process moving after a burst of queued samples overshot 75 %).
+        # It was short of mf (later: controller.fallback), so the process rests short of
+        # r by more than the band: a new change from where it is (water tank, link lost
+        # 40 s into the bang for 400 s: back at r in 562 s against 1,110 s by the PID).
+        short = abs(model.Kp * (self.mv - mf)) > self.settle_band * change
+        res = self.preview(r)
+        if short and res is not None and res.ok:
+            self._pending = r
+        else:
+            self.set_auto(r)
+
+    def _noise_floor(self) -> float:
+        """Three SDs of the measured PV noise (0 before it is measured), PV units."""
+        sd = self.noise_sd()
+        return 3.0 * sd if sd else 0.0
 
     def _gap(self, t: float, held: float | None) -> str | None:
         """Why the sample at ``t`` (s) interrupts the loop (:meth:`on_sample`), or
@@ -720,8 +796,8 @@ class TimeOptimalController:
         return None
 
     def _fell_back(self, held: float) -> bool:
-        """Whether the plant's ``held`` MV (MV units) is one of the last fallback MVs
-        we sent and none of the last few answers.  A realtime plant takes an answer
+        """Whether the plant's ``held`` MV (MV units) is one of the fallback MVs we sent
+        (:data:`FALLBACKS_KEPT`) and none of the last few answers.  A realtime plant takes an answer
         from its next step, and one that came late leaves an older one in force, so an
         MV merely older than our latest is no sign (at 200 samples/s a worker's fit
         delayed answers by 3 samples): the fallback's own value is."""
@@ -729,22 +805,54 @@ class TimeOptimalController:
         mvs = [self.mv, *(s[1] for s in list(self._recent)[-3:])]
         if any(abs(held - mv) <= tol for mv in mvs):
             return False
-        return any(abs(held - u) <= tol for u in self._fallbacks)
+        return self._sent_fallback(held)
+
+    def _sent_fallback(self, mv: float) -> bool:
+        """Whether ``mv`` (MV units) is one of the fallback MVs we sent
+        (:data:`FALLBACKS_KEPT`)."""
+        tol = 1e-9 * (self.mv_max - self.mv_min)
+        return any(u is not None and abs(mv - u) <= tol for u in self._fallbacks)
 
     def _resume(self, t: float, pv: float, held: float | None) -> None:
         """The first sample after :meth:`interrupt`: what came before the interruption
-        is no rest point and no pre-roll, the estimator starts again here, and the PID
-        takes over bumplessly from the MV the plant holds (``held``, else ours)."""
+        is no rest point and no pre-roll; the estimate is carried across the gap under
+        what the plant held (our last MV for ``fallback_delay`` s, then ``held``, the
+        fallback) and corrected by this sample; the PID takes over bumplessly from the
+        MV the plant holds (``held``, else ours), or after a change cut short on its
+        plan that MV is held while the loop looks where the process goes
+        (:meth:`_refinish_check`)."""
         self._interrupted = False
-        if held is not None and _finite_number(held) and not self._keep_mv:
-            self.mv = min(max(float(held), self.mv_min), self.mv_max)
+        u = (min(max(float(held), self.mv_min), self.mv_max)
+             if held is not None and _finite_number(held) else self.mv)
+        if self.est is not None:
+            t_fell = self.t + self.fallback_delay
+            if u != self.mv and self.t < t_fell < t:
+                self.est.coast(t_fell, self.mv)
+            self.est.update(t, pv, u)
+        if (self._refinish is not None and self._fallbacks
+                and not self._sent_fallback(u)):
+            # Not the MV this sample says was held: after a lost link the samples queued
+            # meanwhile arrive in a burst, the first still under the bang, and a realtime
+            # plant takes our answers to them as they come (a held bang overshot 44 %
+            # across the namespaces).  The last fallback we sent is what it falls back
+            # to; one it already applied stands.
+            u = self._fallbacks[-1]
+        if not self._keep_mv:
+            self.mv = u
         self._recent.clear()
         self._rest.clear()
         self._rest_mode = None
-        self._take_over(t, pv)
+        if self._refinish is not None:
+            self.mode = MANUAL
+        self.t, self.pv = t, pv
+        if self.mode == REGULATING:
+            self.pid.set_auto(t, self._pid_pv(pv), self.setpoint, self.mv)
+        else:
+            self.pid.set_manual(self.mv)
 
     # ------------------------------------------------------------------ the sample
-    def on_sample(self, t: float, pv: float, held: float | None = None) -> float:
+    def on_sample(self, t: float, pv: float, held: float | None = None,
+                  catching_up: bool = False) -> float:
         """Process the PV sample taken at plant time ``t`` (s); return the MV to hold
         until the next sample.
 
@@ -755,6 +863,10 @@ class TimeOptimalController:
         (:meth:`interrupt`): a transient or step test under way is aborted, and the loop
         regulates from here, bumplessly from the MV the plant holds.  An MV merely older
         than our latest answer is no sign (a realtime plant takes answers late).
+        ``catching_up`` says the sample is one of a burst queued while the link was
+        down (it arrived long before its plant time was due): no new change is started
+        on it (:meth:`_refinish_check`), since our answers to it reach a plant that has
+        moved on.
 
         A non-finite sample, or one not later than the previous, is rejected and
         counted, and the MV is held.
@@ -766,6 +878,8 @@ class TimeOptimalController:
         self.counters["samples"] += 1
         self._take(t, pv, held)
         self.t, self.pv = t, pv
+        if not catching_up:
+            self._refinish_check()
         if self._pending is not None:
             r, self._pending = self._pending, None
             self._start(t, r)
@@ -775,7 +889,8 @@ class TimeOptimalController:
             self._renew_track()
         self._note_rest(t, pv)
         self._record(t, pv)
-        self._fallbacks.append(self.fallback_mv)
+        self._fallback_now = self._fallback()
+        self._fallbacks.append(self._fallback_now)
         return self.mv
 
     # ------------------------------------------------------------------ internals
@@ -792,7 +907,7 @@ class TimeOptimalController:
         elif self._interrupted:
             self._resume(t, pv, held)
         elif self.est is not None:
-            self._estimate(t, pv)
+            self._estimate(t, pv, self.mv if held is None else held)
         elif self._on_plan():
             # The model runs beside the plant under the MV held since the last sample
             # (the paper's loop; the estimator replaces it).
@@ -838,10 +953,11 @@ class TimeOptimalController:
             return float(self._noise_given)
         return None if self._d2_var is None else math.sqrt(self._d2_var / 6.0)
 
-    def _estimate(self, t: float, pv: float) -> None:
-        """Update the estimator with the sample, under the MV held since the last one,
-        and the noise estimate (:meth:`noise_sd`)."""
-        self.est.update(t, pv, self.mv)
+    def _estimate(self, t: float, pv: float, mv: float) -> None:
+        """Update the estimator with the sample, under the MV ``mv`` held since the
+        last one (the plant's word for it when it says, else our answer), and the noise
+        estimate (:meth:`noise_sd`)."""
+        self.est.update(t, pv, mv)
         if self.mode == REGULATING and self.transient is None and len(self._recent) >= 2:
             d2 = pv - 2.0 * self._recent[-1][2] + self._recent[-2][2]
             v = d2 * d2
@@ -1446,7 +1562,7 @@ class TimeOptimalController:
                "mv": self.mv, "pid_mode": str(self.pid.mode), "pid": self.pid.terms._asdict(),
                "models": {d: m.to_dict() for d, m in self.models.items()},
                "counters": dict(self.counters), "plan": None,
-               "estimate": self._estimate_snapshot()}
+               "estimate": self._estimate_snapshot(), "fallback": self._fallback_now}
         if any(self.plan_models.values()):
             out["plan_models"] = {d: None if m is None else classes.to_dict(m)
                                   for d, m in self.plan_models.items()}

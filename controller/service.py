@@ -144,6 +144,15 @@ class ControllerService:
         self.mv_min, self.mv_max = cfg.mv_limits or (plant["mv_min"], plant["mv_max"])
         self.dt = plant["dt"]
         self._plant_mv = plant["mv"]
+        # How long a bang runs on, in plant s, before the plant falls back (its MV
+        # timeout); a lockstep plant waits instead.
+        realtime = plant.get("mode") == "realtime" and plant.get("speed")
+        self._fallback_delay = plant["mv_timeout"] * plant["speed"] if realtime else 0.0
+        #: Plant s per wall s of a realtime plant (None in lockstep), and the last
+        #: sample's (plant t, monotonic wall s): a burst of queued samples arrives far
+        #: faster than its plant time passes.
+        self._speed = plant["speed"] if realtime else None
+        self._arrival: tuple[float, float] | None = None
         self._desc_mv, self._desc_wall = None, 0.0   # a re-description (plant restart)
         self._lock = threading.RLock()
         self._log = logger("controller", self.loop)
@@ -220,7 +229,7 @@ class ControllerService:
         ctl = TimeOptimalController(dict(models), self.mv_min, self.mv_max, dt=self.dt,
                                     preroll=PREROLL, mv0=mv0, tau_c=self.cfg.tau_c,
                                     switch_timing=self.cfg.switch_timing, plan_model=plan,
-                                    setpoint=setpoint)
+                                    setpoint=setpoint, fallback_delay=self._fallback_delay)
         if old is not None:                 # counters are totals since start
             ctl.counters = old.counters
         self.ident.hold(ctl, mv0)           # the MV still until the step test
@@ -392,10 +401,20 @@ class ControllerService:
                         "reason": f"{why}; not refitted"})
             self.recorder.abort()
 
+    def _catching_up(self, t: float) -> bool:
+        """Whether the sample at plant time ``t`` came in a burst: after the last one
+        by less than a quarter of the wall time its plant time takes (samples queued
+        while a link was down, delivered at once when it is back)."""
+        now, last = time.monotonic(), self._arrival
+        self._arrival = (t, now)
+        if self._speed is None or last is None:
+            return False
+        return now - last[1] < 0.25 * (t - last[0]) / self._speed
+
     def _answer(self, seq: int, t: float, pv: float, data: bytes,
                 held: float | None = None) -> None:
         ctl = self.ctl
-        mv = ctl.on_sample(t, pv, held)
+        mv = ctl.on_sample(t, pv, held, self._catching_up(t))
         fallback = ctl.fallback_mv
         mv_data = self._write_mv(seq, t, mv, ctl.mode, fallback)
         self._put("mv", mv_data)                 # first: the plant waits for it

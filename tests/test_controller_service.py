@@ -295,10 +295,12 @@ def test_watchdog_bad_on_lost_samples_aborts_the_transient_and_resumes_bumplessl
     answers = wait_for(lambda: (lambda a: a if len(a) == 2 else None)(
         [m for m in bus.get("mv_command") if m["seq"] == pv["seq"]]), 5, what="re-answer")
     assert answers[0] == answers[1]       # a re-sent sample gets the same answer
-    # Every answer on the plan carries the plan's final MV as the fallback.
+    # Every answer on a bang carries a fallback between the plan's final MV (at first)
+    # and the start's (later in the bang, where mf would overshoot: controller.fallback).
     on_plan = [m for m in bus.get("mv_command") if m.get("mode") in ("BANG1", "BANG2")]
     mf = bus.events("transient_started")[0]["plan"]["mf"]
-    assert on_plan and all(m["fallback"] == pytest.approx(mf) for m in on_plan)
+    assert on_plan and on_plan[0]["fallback"] == pytest.approx(mf)
+    assert all(0.5 - 1e-9 <= m["fallback"] <= mf + 1e-9 for m in on_plan)
     # No samples: BAD within the timeout, and the plan under way is over: aborted, its
     # file closed with the reason, never refitted.
     bad = bus.wait_status(lambda s: s["condition"] == "BAD")
@@ -319,19 +321,20 @@ def test_watchdog_bad_on_lost_samples_aborts_the_transient_and_resumes_bumplessl
     rec = read_record(path)                      # readable, every sample up to the stop
     assert np.array_equal(rec["seq"], np.arange(rec["seq"][0], rec["seq"][-1] + 1))
     assert rec["seq"][-1] == pv["seq"]
-    # Back: OK, the PID takes over bumplessly from the MV the plant holds (its MV
-    # timeout ran out while it was stopped: our fallback, mf).
+    # Back: OK; bumpless from the MV the plant holds (its MV timeout ran out while it
+    # was stopped: our fallback), held while the loop looks where the process goes.
     k = len(bus.get("mv_command"))
     os.kill(plant.pid, signal.SIGCONT)
     bus.wait_status(lambda s: s["condition"] == "OK")
     first = bus.wait_n("mv_command", k + 1)[k]
     sample = next(p for p in bus.get("pv_sample") if p["seq"] == first["seq"])
-    assert first["mode"] == "REGULATING"
+    assert first["mode"] == "MANUAL"
     assert first["mv"] == pytest.approx(sample["mv_applied"], abs=1e-9)
     s = bus.wait_status(lambda s: s["condition"] == "OK" and s["t"] > pv["t"] + 60
                         and abs(s["pv"] - 0.65) < 0.01)
     assert s["mode"] == "REGULATING" and s["sp"] == pytest.approx(0.65)
-    assert not bus.events("transient_done")
+    # Any record finished since is a new change's, begun after the abort.
+    assert all(d["t_start"] > aborted["t"] for d in bus.events("transient_done"))
 
     # Killed mid-transient: BAD, aborted again; a new plant (its time starts again at 0):
     # re-initialised, bumpless.
@@ -422,8 +425,7 @@ def test_a_controller_killed_mid_transient_resumes_with_its_models_and_no_step_t
     ctl = start_controller(*args)
     # The step test, then the change back to the pre-test PV, refitted.
     bus.wait_n("fit_result", 1, timeout=90, source="refit")
-    s = bus.wait_status(lambda s: s["mode"] == "REGULATING" and not s["identifying"], 30)
-    adopted = s["models"]
+    bus.wait_status(lambda s: s["mode"] == "REGULATING" and not s["identifying"], 30)
     armed, kill = {"on": True}, {}
 
     def hook(kind, msg):
@@ -431,6 +433,7 @@ def test_a_controller_killed_mid_transient_resumes_with_its_models_and_no_step_t
                 and msg["to"] == "BANG2"):
             armed["on"] = False
             kill["status"] = len(bus.get("plant_status"))
+            kill["model"] = bus.get("model_update")[-1]["model"]      # adopted last
             os.kill(ctl.pid, signal.SIGKILL)
     bus.hook = hook
     bus.setpoint(0.65, seq=int(time.time() * 1000))
@@ -438,16 +441,20 @@ def test_a_controller_killed_mid_transient_resumes_with_its_models_and_no_step_t
     mf = bus.events("transient_started")[-1]["plan"]["mf"]
     fell = wait_for(lambda: [p for p in bus.get("plant_status")[kill["status"]:]
                              if p["condition"] == "mv_timeout"], 5, what="MV timeout")[0]
-    assert fell["mv_source"] == "fallback"
-    assert fell["mv"] == pytest.approx(mf, abs=1e-9)      # the plan's final MV, not a bound
+    sent = bus.get("mv_command")[-1]
+    # The last fallback sent, between the start's MV and mf (controller.fallback), not
+    # the bound the bang was on.
+    assert fell["mv_source"] == "fallback" and fell["mv"] == pytest.approx(sent["fallback"])
+    assert 0.5 - 1e-9 <= fell["mv"] <= mf + 1e-9 and fell["mv"] != sent["mv"]
     n, m = len(bus.get("mv_command")), len(bus.get("transient_event"))
     ctl = start_controller(*args)
     first = bus.wait_n("mv_command", n + 1)[n]
-    assert abs(first["mv"] - mf) <= 0.01 * 1.0           # bumpless: 1 % of the MV span
+    assert abs(first["mv"] - fell["mv"]) <= 0.01 * 1.0   # bumpless: 1 % of the MV span
     resumed = bus.wait_n("model_update", 1, source="config")[0]
     assert "resumed" in resumed["reason"]
+    assert resumed["model"] == kill["model"]
     s = bus.wait_status(lambda s: s["condition"] == "OK" and s["t"] > first["t"] + 30.0)
-    assert s["models"] == adopted and s["sp"] == pytest.approx(0.65)
+    assert s["models"]["up"] == kill["model"] and s["sp"] == pytest.approx(0.65)
     assert s["mode"] == "REGULATING" and not s["identifying"]
     bus.wait_status(lambda s: abs(s["pv"] - 0.65) < 0.005 and s["mode"] == "REGULATING")
     assert "step_test_started" not in [e["kind"] for e in bus.get("transient_event")[m:]]

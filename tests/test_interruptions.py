@@ -1,6 +1,7 @@
 """The mode logic across faults: gaps in the samples, a plant that fell back to another
 MV, the fallback MV it is told to use, and the warm-restart decisions."""
 
+import numpy as np
 import pytest
 
 from controller import warmstart
@@ -8,6 +9,7 @@ from controller.arrivals import default_pv_timeout
 from controller.models import SOPDT
 from controller.modes import (BANG1, MANUAL, ON_PLAN, REGULATING, STEP_TEST,
                               TimeOptimalController)
+from plant_sim.catalog import make_plant
 from plant_sim.linear import LinearPlant
 
 EQ8 = SOPDT(1.0, 20.0, 0.5, 0.1)
@@ -60,7 +62,7 @@ def test_the_fallback_is_the_plans_final_mv_on_a_plan_and_the_steady_mv_regulati
 
 
 @pytest.mark.parametrize("how", ["gap", "fallback"])
-def test_a_gap_or_a_fallen_back_plant_aborts_the_transient_and_the_pid_takes_over(how):
+def test_a_gap_or_a_fallen_back_plant_aborts_the_transient_and_the_pid_finishes(how):
     loop = Loop(*setup())
     loop.run(50)
     loop.ctl.request_setpoint(0.65)
@@ -75,12 +77,19 @@ def test_a_gap_or_a_fallen_back_plant_aborts_the_transient_and_the_pid_takes_ove
     aborted = [e for e in loop.events if e["kind"] == "transient_aborted"]
     assert len(aborted) == 1 and aborted[0]["r"] == pytest.approx(0.65)
     assert ("PV gap" if how == "gap" else "fallback MV") in aborted[0]["reason"]
-    # Bumpless from the MV the plant holds, regulating at the new set point.
-    assert first[3] == REGULATING and first[2] == pytest.approx(mf, abs=1e-9)
+    # Bumpless: the MV the plant holds, held while what was in flight reaches the PV
+    # (a dead time, 2 s, and 0.1 T); the fallback was mf (2 s into the bang), so the
+    # process is on its way to r and the PID finishes.
+    assert first[3] == MANUAL and first[2] == pytest.approx(mf, abs=1e-9)
     assert loop.ctl.setpoint == pytest.approx(0.65) and loop.ctl.transient is None
+    rows = loop.run(50)
+    assert [m for *_, m in rows[:38]] == [MANUAL] * 38 and rows[-1][3] == REGULATING
+    assert max(abs(b[2] - a[2]) for a, b in zip(rows, rows[1:])) < 0.05     # bumpless
     rows = loop.run(3000)
     assert abs(rows[-1][1] - 0.65) < 1e-3
-    assert "transient_done" not in loop.kinds()   # the aborted record is never finished
+    assert max(rows[i][1] for i in range(len(rows))) < 0.65 + 0.05 * 0.15
+    kinds = loop.kinds()
+    assert kinds.count("transient_started") == 1 and "transient_done" not in kinds
     # The next change is planned afresh from rest, as usual.
     loop.ctl.request_setpoint(0.5)
     loop.run(3000)
@@ -194,3 +203,107 @@ def test_the_state_writer_writes_the_newest_state_of_a_burst(tmp_path):
     bad.put({"setpoint": 1.0})
     bad.close()
     assert failed and "cannot save" in failed[0]
+
+
+# -- the issue's router-kill scenario, in process ---------------------------------------
+
+def _settled(t, pv, r, band, t0):
+    """Plant s from ``t0`` until the PV stays within ``band`` of ``r`` (inf: never)."""
+    out = np.flatnonzero(np.abs(pv - r) > band)
+    if out.size and out[-1] == pv.size - 1:
+        return float("inf")
+    return (t[out[-1] + 1] if out.size else t[0]) - t0
+
+
+def _water_tank_outage(at, outage, delay, backlog=False):
+    """Water tank 73.299 -> 71 degF on the issue's model, sampled at 1 s; the link lost
+    ``at`` s into the change for ``outage`` s, the plant's MV timeout ``delay`` s; with
+    ``backlog`` the samples of the outage are delivered in a burst when the link is
+    back (Zenoh queues them), the plant taking the answers as they come.
+    Returns (t, noise-free pv, change time, the fallback the plant applied, events)."""
+    plant = make_plant("water-tank")
+    model = SOPDT(12.09, 151.8, 0.5336, 0.1627)
+    ctl = TimeOptimalController(model, plant.mv_min, plant.mv_max, dt=1.0, mv0=plant.mv,
+                                fallback_delay=delay)
+    ts, pvs, events, t, held = [], [], [], 0.0, plant.mv
+    lost = fb = None
+    queued = []
+    while t < 3000.0:
+        if t == 300.0:
+            ctl.request_setpoint(71.0)
+        t0 = next((e["t"] for e in events if e["kind"] == "transient_started"), None)
+        if t0 is not None and lost is None and t >= t0 + at:
+            lost, fb, last = t, ctl.fallback_mv, held
+        if lost is not None and t < lost + outage:      # nothing reaches either side
+            applied = last if t < lost + delay else fb
+            if backlog:
+                queued.append((t, plant.pv, applied))
+            held = applied
+        else:
+            for tq, pq, hq in queued:                   # the burst, answered at once
+                ctl.on_sample(tq, pq, hq, catching_up=True)
+            queued = []
+            held = ctl.on_sample(t, plant.pv, held)
+            events += ctl.pop_events()
+        ts.append(t), pvs.append(plant.pv)
+        plant.step(1.0, held)
+        t += 1.0
+    return np.array(ts), np.array(pvs), t0, fb, events
+
+
+def _open_loop_settling(mf):
+    """2 % settling (s) of the water tank's open-loop step to ``mf`` from rest."""
+    plant = make_plant("water-tank")
+    r = plant.steady_pv(mf)
+    pv = []
+    for _ in range(3000):
+        pv.append(plant.pv)
+        plant.step(1.0, mf)
+    t = np.arange(3000.0)
+    return _settled(t, np.array(pv), r, 0.02 * abs(plant.scenario.r0 - r), 0.0), r
+
+
+@pytest.mark.parametrize("backlog", [False, True])
+def test_a_link_lost_40_s_into_the_first_bang_ends_within_5_percent_and_back_at_r(backlog):
+    # The issue's kill 2 s of wall time into the transient at 20x: 40 s of plant time,
+    # the MV timeout 0.5 s wall = 10 s, the router back 20 s wall = 400 s later.
+    t, pv, t0, fb, events = _water_tank_outage(40.0, 400.0, 10.0, backlog)
+    r0, r = 73.299, 71.0
+    change = abs(r - r0)
+    after = t >= t0
+    beyond = float(np.max(r - pv[after])) / change
+    kinds = [e["kind"] for e in events]
+    assert "transient_aborted" in kinds and kinds.count("transient_started") == 2
+    assert beyond <= 0.05, f"{beyond:.1%} of the change beyond r (limit 5 %)"
+    mf_settle, _ = _open_loop_settling(make_plant("water-tank").steady_mv(r))
+    settle = _settled(t[after], pv[after], r, 0.02 * change, t0)
+    assert settle <= 1.5 * mf_settle, (settle, mf_settle)
+    # The fallback the plant applied is not mf: mf after 50 s of heater off goes 20 %
+    # beyond r (the module docstring of controller.fallback).
+    assert fb > make_plant("water-tank").steady_mv(r) + 0.01
+
+
+@pytest.mark.parametrize("t_off, delay", [(5.0, 0.0), (30.0, 10.0), (40.0, 10.0),
+                                          (50.0, 0.0)])
+def test_the_fallback_of_a_bang_never_goes_beyond_r_on_an_exact_plant(t_off, delay):
+    from controller.fallback import safe_fallback
+    from controller.models import ModelState, propagate
+    m = SOPDT(12.09, 151.8, 0.5336, 0.1627)           # the water tank's model, linear
+    r0, r, m0 = 73.3, 71.0, 1.1
+    mf = m0 + (r - r0) / m.Kp
+    state = propagate(m, ModelState.at_rest(m0), 0.0, t_off)   # heater off t_off s
+    u = safe_fallback(m, state, r0, m0, 0.0, 0.0, delay, r0, r, 0.0, 2.0)
+    # Independent truth: the exact linear plant driven by the whole sequence.
+    plant = LinearPlant.sopdt(m.Kp, m.T, m.b, m.d, m.a, mv_min=0.0, mv_max=2.0)
+    plant.reset(m0)
+    pv, t = [], 0.0
+    while t < 3000.0:
+        plant.step(0.5, 0.0 if t < t_off + delay else u)
+        pv.append(r0 + plant.pv - m.Kp * m0)           # the plant's PV about its rest
+        t += 0.5
+    beyond = (r - min(pv)) / (r0 - r)
+    assert beyond <= 1e-3
+    if t_off <= 10.0:                                  # early: mf itself is safe
+        assert u == pytest.approx(mf)
+    else:                                              # later: nearer the start MV
+        assert mf < u <= m0

@@ -162,7 +162,10 @@ def test_the_plant_link_down_for_2_s_mid_transient(netsite):
     fell = wait_for(lambda: next((s for s in probe.messages("status/plant")[statuses:]
                                   if s["mv_source"] == "fallback"), None), 10, 0.05,
                     "a plant status with mv_source fallback:\n" + _logs(tmp))
-    assert fell["mv"] == pytest.approx(mf, abs=1e-9), (fell, started)
+    # The fallback the controller sent (controller.fallback): mf early in the bang, nearer
+    # the start's MV later, where mf itself would overshoot; never the bang's bound.
+    m0 = started["m0"]
+    assert min(m0, mf) - 1e-9 <= fell["mv"] <= max(m0, mf) + 1e-9, (fell, started)
     assert probe.last("status/plant")["counters"]["timeouts"] > timeouts
     # The loop recovers: at rest at r (5 % of the change) for 100 s of plant time, under
     # the PID, condition OK.
@@ -182,9 +185,6 @@ def test_the_plant_link_down_for_2_s_mid_transient(netsite):
 RECOVERY: dict = {}
 
 
-@pytest.mark.xfail(strict=True, reason="known defect (reported to the coordinator): after "
-                   "the abort the PID takes over from the MV it last sent (the bang's bound), "
-                   "not the fallback the plant applied: overshoot 49 % of the change")
 def test_the_recovery_after_the_link_down_does_not_overshoot():
     """The fallback is there so that a lost link does not end in an extreme: after it,
     the PV goes beyond the new set point by at most 5 % of the change (the issue's bound
