@@ -199,6 +199,7 @@ class ControllerService:
                       session.declare_subscriber(keys.setpoint(self.loop),
                                                  self._on_setpoint)]
         self._token = session.liveliness().declare_token(keys.alive(self.loop, "controller"))
+        self._close_orphan()
 
     # -- helpers ------------------------------------------------------------------------
 
@@ -214,6 +215,7 @@ class ControllerService:
         self._state = warmstart.StateWriter(self._state_path, self._state_failed)
         doc, why = warmstart.load(self._state_path) if cfg.resume else (None, "")
         res = warmstart.resume(doc, plant, self._configured)
+        self._orphan = (doc or {}).get("log_file")   # closed once publishing (_close_orphan)
         self._plan_start = res.plan_models if res.models else cfg.plan_model
         self._resume_sp = res.setpoint
         return res if res.note or not why else warmstart.Resume(note=why)
@@ -509,11 +511,33 @@ class ControllerService:
             return
         keep = {"models": st["models"], "plan_models": st.get("plan_models"),
                 "setpoint": st["sp"], "configured": self._configured,
-                "plant": self._identity, "stopped": stopped}
+                "plant": self._identity, "stopped": stopped,
+                "log_file": None if self.recorder.path is None else str(self.recorder.path)}
         if keep == self._saved:
             return
         self._saved = keep
         self._state.put({**keep, "t": st["t"], "saved": time.strftime("%Y-%m-%dT%H:%M:%S")})
+
+    def _close_orphan(self) -> None:
+        """The transient file a killed predecessor left open: closed, marked aborted
+        (:func:`controller.warmstart.close_orphan`), and said on the wire and in the
+        status's ``last_abort``."""
+        path, self._orphan = self._orphan, None
+        if not path:
+            return
+        reason = "the controller was restarted during it (killed or crashed); not refitted"
+        try:
+            done = warmstart.close_orphan(path, self.loop, reason)
+        except Exception as e:             # unreadable: left as it is, for ddc log recover
+            self._say(f"cannot close the transient file left open {path}: {e}")
+            return
+        if done is None:
+            return
+        with self._lock:
+            self.recorder.counters["transients_aborted"] += 1
+            self._emit({"kind": "transient_aborted", "t": done[0], "reason": reason})
+            self._last_abort = {"t": done[0], "reason": reason, "file": path}
+        self._say(f"closed {path} ({done[1]} messages), marked aborted")
 
     def _state_failed(self, text: str) -> None:
         """A warm-restart write failed (the writer's thread)."""

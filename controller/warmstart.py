@@ -18,6 +18,10 @@ whenever the adopted models or the set point change:
 ``plant``
     The plant's identity (name, MV limits, units): models are never carried over to
     another process.
+``log_file``
+    The transient (or step test) file being written, or null: a controller killed
+    mid-transient leaves it without its end, and the next start closes it, marked
+    aborted (:func:`close_orphan`).
 ``t``, ``stopped``
     The plant time of the last write (s) and whether the controller stopped cleanly.
     The set point is restored only after a crash (not ``stopped``) of a controller whose
@@ -38,7 +42,7 @@ from . import classes
 from .models import SOPDT
 
 __all__ = ["STATE_FILE", "VERSION", "Resume", "StateWriter", "state_path", "identity",
-           "load", "save", "resume"]
+           "load", "save", "resume", "close_orphan"]
 
 STATE_FILE = "controller-state.json"
 VERSION = 1
@@ -190,3 +194,29 @@ def resume(doc: dict | None, plant: dict, configured: dict | None) -> Resume:
                   setpoint=float(sp) if keep_sp else None,
                   note="resuming with the saved models (no step test)"
                        + (f" and set point {sp:.6g}" if keep_sp else ""))
+
+
+def close_orphan(path, loop: str, reason: str) -> tuple[float, int] | None:
+    """Close the transient file ``path`` a killed controller left open: everything
+    readable in it, then a ``transient_aborted`` event with ``reason``, rewritten as a
+    complete file in its place (so ``ddc log list`` shows it aborted, and no refit takes
+    it for a whole transient).  Returns ``(plant time of its last message, messages
+    kept)``, or None when there is nothing to close (no such file, or it is complete)."""
+    from schemas import codec, keys
+    from schemas.mcaplog import McapLog, is_complete, read_messages, read_metadata
+
+    path = Path(path)
+    if not path.is_file() or is_complete(path):
+        return None
+    tmp = path.with_name(path.name + ".part")
+    n, t_last = 0, 0.0
+    with McapLog(tmp, flush_interval=1e9, metadata=read_metadata(path)) as out:
+        for m in read_messages(path):
+            out.write(m.topic, m.kind, m.msg, t=m.log_time / 1e9)
+            n, t_last = n + 1, max(t_last, m.log_time / 1e9)
+        ev = {"loop": loop, "seq": 0, "t": t_last, "kind": "transient_aborted",
+              "reason": reason}
+        codec.encode("transient_event", ev)          # the contract, checked
+        out.write(keys.event(loop), "transient_event", ev, t=t_last)
+    os.replace(tmp, path)
+    return t_last, n

@@ -452,6 +452,15 @@ def test_a_controller_killed_mid_transient_resumes_with_its_models_and_no_step_t
     assert abs(first["mv"] - fell["mv"]) <= 0.01 * 1.0   # bumpless: 1 % of the MV span
     resumed = bus.wait_n("model_update", 1, source="config")[0]
     assert "resumed" in resumed["reason"]
+    # The record the killed controller left open: closed whole, marked aborted.
+    killed = bus.events("transient_started")[-1]["file"]
+    aborted = bus.wait_n("transient_event", 1, kind="transient_aborted")[-1]
+    assert "restarted" in aborted["reason"]
+    listed = json.loads(subprocess.run(
+        [sys.executable, "-m", "ddc", "log", "list", "--runs", str(tmp_path), "--json"],
+        capture_output=True, text=True, check=True).stdout)["transients"]
+    (row,) = [r for r in listed if killed.endswith(r["file"])]
+    assert row["state"] == "aborted" and "restarted" in row["aborted"]
     assert resumed["model"] == kill["model"]
     s = bus.wait_status(lambda s: s["condition"] == "OK" and s["t"] > first["t"] + 30.0)
     assert s["models"]["up"] == kill["model"] and s["sp"] == pytest.approx(0.65)
