@@ -135,24 +135,37 @@ def run(args) -> int:
     want = _expected(info)
     ok = not down and tokens is not None and all(want <= set(r["alive"]) for r in rows)
     if args.json:
-        head = {"endpoint": info["endpoint"], "endpoints": _endpoints(info),
-                "processes": site.running(), "process_status": procs, "down": down,
-                "liveliness": why or "ok"}
-        if len(rows) == 1:
-            print_json({**rows[0], **head})
-        else:
-            print_json({"site": info.get("site"), **head, "loops": rows})
-        return 0 if ok else 1
-    _print_processes(site, info, procs, down)
+        _print_json(site, info, rows, procs, down, why)
+    else:
+        _print_processes(site, info, procs, down)
+        _print_loops(rows, tokens, why, want, args.wait)
+    return 0 if ok else 1
+
+
+def _print_json(site, info: dict, rows: list[dict], procs: dict[str, dict], down: list[str],
+                why: str | None) -> None:
+    """The ``--json`` object: one loop's merged with the site's head, or the site's with
+    a list of loops."""
+    head = {"endpoint": info["endpoint"], "endpoints": _endpoints(info),
+            "processes": site.running(), "process_status": procs, "down": down,
+            "liveliness": why or "ok"}
+    if len(rows) == 1:
+        print_json({**rows[0], **head})
+    else:
+        print_json({"site": info.get("site"), **head, "loops": rows})
+
+
+def _print_loops(rows: list[dict], tokens: set | None, why: str | None, want: set[str],
+                 wait: float) -> None:
+    """One loop in detail, several as a table, or (no router answered) their names only."""
     if tokens is None:
         print(f"liveliness and loop status unavailable: {why}")
         shown = [f"{r['loop']} ({r['plant']})" for r in rows[:10]]
         print(f"loops: {', '.join(shown)}" + (" ..." if len(rows) > 10 else ""))
     elif len(rows) == 1:
-        _one(rows[0], want, args.wait)
+        _one(rows[0], want, wait)
     else:
-        _table(rows, want, args.wait)
-    return 0 if ok else 1
+        _table(rows, want, wait)
 
 
 def _endpoints(info: dict) -> list[str]:

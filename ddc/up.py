@@ -271,19 +271,12 @@ def run(args) -> int:
     tls = bool(getattr(args, "tls", False) or getattr(args, "tls_dir", None) or site_spec.tls)
     eps = routers.endpoints(getattr(args, "routers", None) or site_spec.routers, args.port,
                             site_spec.connect, tls)
-    endpoint = eps[0]
     runs = args.runs or str(site.dir / "runs")
     zargs = ["--zmode", "client", "--connect", ",".join(eps)]
     site.dir.mkdir(parents=True, exist_ok=True)
     loops = [lp.name for lp in site_spec.loops]
-    auth, acl_args, router_auth = None, [], None
     per_loop = _acl_per_loop(args, site_spec)
-    if args.users:
-        auth = _auth(args.users, site.dir / "auth", loops, per_loop)
-        dictionary = args.users
-        if len(eps) > 1:            # the routers authenticate to each other as "router"
-            dictionary, router_auth = routers.mesh_users(args.users, site.dir / "auth")
-        acl_args = _router_acl_args(dictionary, loops, per_loop)
+    auth, acl_args, router_auth = _access(args.users, site.dir / "auth", eps, loops, per_loop)
     tls_files = routers.prepare_tls(getattr(args, "tls_dir", None), site.dir) if tls else {}
     router_cmds = routers.commands(eps, acl_args, router_auth, tls_files.get("router"))
     site_file = _frozen_site_file(args.config, site)
@@ -294,17 +287,10 @@ def run(args) -> int:
         _add_auth_files(cmds, auth, loops, per_loop)
     for name, argv in cmds.items() if tls else ():     # each role presents its certificate
         argv += ["--zenoh-config", tls_files[name.partition("-")[0]]]
-    operator = {"endpoint": endpoint, "endpoints": eps, "auth_file": auth and auth["operator"],
+    operator = {"endpoint": eps[0], "endpoints": eps, "auth_file": auth and auth["operator"],
                 "zenoh_config": tls_files.get("operator")}
-    site.write_info({"site": site_spec.name, "config": site_file, "loops": loops,
-                     "loop": loops[0], "plants": {lp.name: lp.plant for lp in site_spec.loops},
-                     "plant": site_spec.loops[0].plant, "processes": site_spec.processes,
-                     "clock": site_spec.clock, "endpoint": endpoint, "endpoints": eps,
-                     "tls": tls, "zenoh_config": operator["zenoh_config"], "runs": runs,
-                     "auth_file": operator["auth_file"],
-                     "services": list(_services(site_spec)),
-                     "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-                     "commands": {**router_cmds, **cmds}})
+    _write_site_info(site, site_spec, site_file, operator, tls, runs,
+                     {**router_cmds, **cmds})
     procs = _start_services(site, router_cmds, cmds, operator, loops,
                             set(_services(site_spec)), args.timeout)
     _print_started(site, site_spec, eps, [*router_cmds, *cmds], procs, runs, requests)
@@ -312,6 +298,36 @@ def run(args) -> int:
         from .watchdog import start_watchdog
         start_watchdog(site, args.timeout)       # stops the site if it cannot start
     return 0
+
+
+def _access(users_file: str | None, auth_dir: Path, eps: list[str], loops: list[str],
+            per_loop: bool) -> tuple[dict[str, str] | None, list[str], str | None]:
+    """Without ``--users`` nothing; with it the auth files of every identity, the
+    routers' ACL arguments and (meshed routers) the routers' own auth file."""
+    if not users_file:
+        return None, [], None
+    auth = _auth(users_file, auth_dir, loops, per_loop)
+    dictionary, router_auth = users_file, None
+    if len(eps) > 1:            # the routers authenticate to each other as "router"
+        dictionary, router_auth = routers.mesh_users(users_file, auth_dir)
+    return auth, _router_acl_args(dictionary, loops, per_loop), router_auth
+
+
+def _write_site_info(site, site_spec, site_file: str | None, operator: dict, tls: bool,
+                     runs: str, argvs: dict[str, list[str]]) -> None:
+    """The site info the other commands read: its loops, processes, endpoints, the
+    operator's credentials and every process's command."""
+    loops = [lp.name for lp in site_spec.loops]
+    site.write_info({"site": site_spec.name, "config": site_file, "loops": loops,
+                     "loop": loops[0], "plants": {lp.name: lp.plant for lp in site_spec.loops},
+                     "plant": site_spec.loops[0].plant, "processes": site_spec.processes,
+                     "clock": site_spec.clock, "endpoint": operator["endpoint"],
+                     "endpoints": operator["endpoints"],
+                     "tls": tls, "zenoh_config": operator["zenoh_config"], "runs": runs,
+                     "auth_file": operator["auth_file"],
+                     "services": list(_services(site_spec)),
+                     "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+                     "commands": argvs})
 
 
 def _acl_per_loop(args, site_spec) -> bool:

@@ -143,28 +143,8 @@ def settings_from_args(args) -> tuple[Settings, str]:
     listen = args.listen or file_listen or [DEFAULT_ENDPOINT]
     connect = file_connect if args.connect is None else args.connect
     extra, notes = ({"id": args.id} if args.id else {}), []
-    if args.users:
-        users = acl.read_users(args.users)       # Zenoh's own error names no line
-        if not users:
-            raise ValueError(f"{args.users}: no user:password line")
-        extra.update(acl.router_auth(args.users))
-        notes.append(f"{len(users)} users")
-    if args.acl:
-        has_dict = base is not None and base.get_json(f"{acl.USRPWD}/dictionary_file") != "null"
-        if not (args.users or has_dict):
-            # The ACL names users: without authentication no client is anyone, and the
-            # default deny would silently drop everything.
-            raise ValueError("--acl needs --users FILE (or a usrpwd dictionary in --config)")
-        tls = all(ep.startswith("tls/") for ep in listen)
-        routers = acl.router_subjects(tls, args.trust_ids or ()) if args.mesh else None
-        extra["access_control"] = acl.acl_config(args.acl, args.acl_per_loop, routers)
-        notes.append(f"ACL for {', '.join(args.acl)}" + (" (meshed)" if args.mesh else ""))
-        if args.users:
-            missing = acl.missing_users(users, args.acl, args.acl_per_loop)
-            if missing:
-                notes.append(f"no password for {', '.join(missing)}")
-    elif args.acl_per_loop:
-        raise ValueError("--acl-per-loop needs --acl LOOPS")
+    users = _add_users(args, extra, notes)
+    _add_acl(args, base, listen, users, extra, notes)
     if args.trust_ids and not args.mesh:
         raise ValueError("--trust-ids needs --mesh")
     user = password = None
@@ -172,6 +152,42 @@ def settings_from_args(args) -> tuple[Settings, str]:
         user, password = acl.read_auth_file(args.auth_file)
     return (Settings("router", listen=listen, connect=connect, extra=extra, user=user,
                      password=password, config_file=args.config), "; ".join(notes))
+
+
+def _add_users(args, extra: dict, notes: list[str]) -> dict | None:
+    """The users of ``--users`` (None without), their authentication added to ``extra``
+    and their count to ``notes`` (in place); ValueError for a file of no user."""
+    if not args.users:
+        return None
+    users = acl.read_users(args.users)       # Zenoh's own error names no line
+    if not users:
+        raise ValueError(f"{args.users}: no user:password line")
+    extra.update(acl.router_auth(args.users))
+    notes.append(f"{len(users)} users")
+    return users
+
+
+def _add_acl(args, base, listen: list[str], users: dict | None, extra: dict,
+             notes: list[str]) -> None:
+    """The access control of ``--acl`` added to ``extra`` and described in ``notes`` (in
+    place); ValueError for an ACL without authentication or ``--acl-per-loop`` without it."""
+    if not args.acl:
+        if args.acl_per_loop:
+            raise ValueError("--acl-per-loop needs --acl LOOPS")
+        return
+    has_dict = base is not None and base.get_json(f"{acl.USRPWD}/dictionary_file") != "null"
+    if not (args.users or has_dict):
+        # The ACL names users: without authentication no client is anyone, and the
+        # default deny would silently drop everything.
+        raise ValueError("--acl needs --users FILE (or a usrpwd dictionary in --config)")
+    tls = all(ep.startswith("tls/") for ep in listen)
+    routers = acl.router_subjects(tls, args.trust_ids or ()) if args.mesh else None
+    extra["access_control"] = acl.acl_config(args.acl, args.acl_per_loop, routers)
+    notes.append(f"ACL for {', '.join(args.acl)}" + (" (meshed)" if args.mesh else ""))
+    if args.users:
+        missing = acl.missing_users(users, args.acl, args.acl_per_loop)
+        if missing:
+            notes.append(f"no password for {', '.join(missing)}")
 
 
 def run(argv=None) -> int:

@@ -289,39 +289,63 @@ def _site_table(site: dict, path: str) -> dict:
                          "routers", "tls"}
     if extra:
         raise SiteError(f"{where}: unknown key(s) {', '.join(sorted(extra))}")
-    clock = site.get("clock", "lockstep")
-    if clock not in CLOCKS:
-        raise SiteError(f"{where}: clock must be one of {', '.join(CLOCKS)} (got {clock!r})")
+    # In this order: a file of several bad keys is told of the first one only.
+    clock = _site_choice(site, "clock", "lockstep", CLOCKS, where)
+    speed = _site_speed(site, where)
+    processes = _site_choice(site, "processes", "shared", PROCESSES, where)
+    record = _site_flag(site, "record", True, where)
+    supervise = _site_flag(site, "supervise", False, where)
+    routers = _site_routers(site, where)
+    tls = _site_flag(site, "tls", False, where)
+    connect = _site_connect(site, where)
+    name = site.get("name", Path(path).stem)
+    if not isinstance(name, str) or not name.strip():
+        raise SiteError(f"{where}: name must be a non-empty string")
+    return {"name": name, "clock": clock, "speed": speed, "processes": processes,
+            "record": record, "connect": connect, "supervise": supervise,
+            "routers": routers, "tls": tls}
+
+
+def _site_choice(site: dict, key: str, default: str, choices: tuple[str, ...],
+                 where: str) -> str:
+    """``[site]`` ``key``, one of ``choices`` (``default`` when absent)."""
+    value = site.get(key, default)
+    if value not in choices:
+        raise SiteError(f"{where}: {key} must be one of {', '.join(choices)} (got {value!r})")
+    return value
+
+
+def _site_flag(site: dict, key: str, default: bool, where: str) -> bool:
+    value = site.get(key, default)
+    if not isinstance(value, bool):
+        raise SiteError(f"{where}: {key} must be true or false")
+    return value
+
+
+def _site_speed(site: dict, where: str) -> float:
+    """``[site] speed``: plant seconds per wall-clock second, a finite number > 0."""
     speed = site.get("speed", 1.0)
     if not (_is_num(speed) and math.isfinite(speed) and speed > 0):
         raise SiteError(f"{where}: speed must be a number > 0 (got {speed!r})")
-    processes = site.get("processes", "shared")
-    if processes not in PROCESSES:
-        raise SiteError(f"{where}: processes must be one of {', '.join(PROCESSES)} "
-                        f"(got {processes!r})")
-    record = site.get("record", True)
-    if not isinstance(record, bool):
-        raise SiteError(f"{where}: record must be true or false")
-    supervise = site.get("supervise", False)
-    if not isinstance(supervise, bool):
-        raise SiteError(f"{where}: supervise must be true or false")
-    routers, tls = site.get("routers", 1), site.get("tls", False)
+    return float(speed)
+
+
+def _site_routers(site: dict, where: str) -> int:
+    routers = site.get("routers", 1)
     if not (isinstance(routers, int) and not isinstance(routers, bool) and 1 <= routers <= 16):
         raise SiteError(f"{where}: routers must be a whole number from 1 to 16 (got {routers!r})")
-    if not isinstance(tls, bool):
-        raise SiteError(f"{where}: tls must be true or false")
+    return routers
+
+
+def _site_connect(site: dict, where: str) -> str | None:
+    """``[site] connect``: a checked Zenoh endpoint, or None."""
     connect = site.get("connect")
     if connect is not None:
         try:
             check_endpoint(connect)
         except ValueError as e:
             raise SiteError(f"{where}: connect: {e}") from None
-    name = site.get("name", Path(path).stem)
-    if not isinstance(name, str) or not name.strip():
-        raise SiteError(f"{where}: name must be a non-empty string")
-    return {"name": name, "clock": clock, "speed": float(speed), "processes": processes,
-            "record": record, "connect": connect, "supervise": supervise,
-            "routers": routers, "tls": tls}
+    return connect
 
 
 def _table(v, where: str) -> dict:
