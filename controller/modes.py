@@ -201,6 +201,9 @@ REST, MOVING = "rest", "moving"       # how a transient started (Transient.start
 GAP_PERIODS = 3.0
 #: Samples whose fallback MV is remembered, to recognise it in what the plant held.
 FALLBACKS_KEPT = 1024
+#: Our last answers an MV the plant held may be (a realtime plant takes answers late:
+#: at 200 samples a second a fit delayed them by 3 samples).
+LATE_ANSWERS = 10
 #: After a change was aborted on its plan the fallback MV is held for a dead time and
 #: this many major time constants (at least ``preroll`` samples) before the loop looks
 #: whether the process rests (a new change from there) or moves (the PID).
@@ -802,7 +805,7 @@ class TimeOptimalController:
         MV merely older than our latest is no sign (at 200 samples/s a worker's fit
         delayed answers by 3 samples): the fallback's own value is."""
         tol = 1e-9 * (self.mv_max - self.mv_min)
-        mvs = [self.mv, *(s[1] for s in list(self._recent)[-3:])]
+        mvs = [self.mv, *(s[1] for s in list(self._recent)[-LATE_ANSWERS:])]
         if any(abs(held - mv) <= tol for mv in mvs):
             return False
         return self._sent_fallback(held)
@@ -880,7 +883,7 @@ class TimeOptimalController:
         self.t, self.pv = t, pv
         if not catching_up:
             self._refinish_check()
-        if self._pending is not None:
+        if self._pending is not None and not catching_up:
             r, self._pending = self._pending, None
             self._start(t, r)
         self.mv = self._advance(t, pv)

@@ -147,7 +147,9 @@ class ControllerService:
         # How long a bang runs on, in plant s, before the plant falls back (its MV
         # timeout); a lockstep plant waits instead.
         realtime = plant.get("mode") == "realtime" and plant.get("speed")
-        self._fallback_delay = plant["mv_timeout"] * plant["speed"] if realtime else 0.0
+        # (+ dt: the plant applies it at its first step after the timeout)
+        self._fallback_delay = (plant["mv_timeout"] * plant["speed"] + plant["dt"]
+                                if realtime else 0.0)
         #: Plant s per wall s of a realtime plant (None in lockstep), and the last
         #: sample's (plant t, monotonic wall s): a burst of queued samples arrives far
         #: faster than its plant time passes.
@@ -209,6 +211,7 @@ class ControllerService:
         cfg = self.cfg
         self._state_path = warmstart.state_path(cfg.runs, self.loop)
         self._identity = warmstart.identity(plant)
+        self._run = plant.get("run")
         self._configured = (None if cfg.models is None else
                             {d: m.to_dict() for d, m in cfg.models.items()})
         self._saved: dict | None = None          # the state last handed to the writer
@@ -516,7 +519,8 @@ class ControllerService:
         if keep == self._saved:
             return
         self._saved = keep
-        self._state.put({**keep, "t": st["t"], "saved": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        self._state.put({**keep, "t": st["t"], "run": self._run,
+                         "saved": time.strftime("%Y-%m-%dT%H:%M:%S")})
 
     def _close_orphan(self) -> None:
         """The transient file a killed predecessor left open: closed, marked aborted
@@ -552,7 +556,9 @@ class ControllerService:
             self._say(f"no PV sample for {quiet:.3g} s "
                       f"(> {self.cfg.pv_timeout:g} s): condition BAD, no MV sent")
             self.recorder.flush()
-            if self.cfg.failsafe is None and self.ctl.t is not None:
+            if self.cfg.failsafe is None and self.ctl.t is not None and self._speed:
+                # (Lockstep: the plant waits for us, nothing happens meanwhile, and the
+                # plan goes on when samples return.)
                 # The plant applies our fallback MV (or its own policy) meanwhile: the
                 # plan under way is over, whatever happens next.
                 self.ctl.interrupt(f"no PV sample for {quiet:.3g} s (PV timeout)")

@@ -22,8 +22,9 @@ whenever the adopted models or the set point change:
     The transient (or step test) file being written, or null: a controller killed
     mid-transient leaves it without its end, and the next start closes it, marked
     aborted (:func:`close_orphan`).
-``t``, ``stopped``
-    The plant time of the last write (s) and whether the controller stopped cleanly.
+``run``, ``t``, ``stopped``
+    The plant run (its description's ``run``), the plant time of the last write (s) and
+    whether the controller stopped cleanly.
     The set point is restored only after a crash (not ``stopped``) of a controller whose
     plant ran on (its time is not earlier than ``t``): after a clean stop, or with a
     plant started afresh, the loop takes over where the PV is.
@@ -188,7 +189,10 @@ def resume(doc: dict | None, plant: dict, configured: dict | None) -> Resume:
         return Resume(note="saved models unusable: not used")
     sp = doc.get("setpoint")
     crashed = not doc.get("stopped", True)
-    same_run = isinstance(doc.get("t"), (int, float)) and plant.get("t", 0.0) >= doc["t"]
+    # The plant run it was regulating: the same run id (a simulator's), or, from a plant
+    # that names none, a plant time not earlier than the saved one.
+    same_run = (doc.get("run") == plant.get("run") if plant.get("run") or doc.get("run") else
+                isinstance(doc.get("t"), (int, float)) and plant.get("t", 0.0) >= doc["t"])
     keep_sp = crashed and same_run and isinstance(sp, (int, float))
     return Resume(models=models, plan_models=_plan_models(doc),
                   setpoint=float(sp) if keep_sp else None,

@@ -116,6 +116,8 @@ class PlantLoop:
         Says when a status is due; the loop marks the events worth one at once.
     noise_sd, seed : optional
         Reported in the description only.
+    run : str, optional
+        This run's identifier, in the description (``run``): new at every start.
 
     Attributes
     ----------
@@ -127,9 +129,9 @@ class PlantLoop:
 
     def __init__(self, plant: Plant, cfg: PlantServiceConfig, mv0: float, now: float, *,
                  rejections, pacer, noise_sd: float = 0.0,
-                 seed: int | None = None) -> None:
+                 seed: int | None = None, run: str | None = None) -> None:
         self.plant, self.cfg = plant, cfg
-        self.noise_sd, self.seed = float(noise_sd), seed
+        self.noise_sd, self.seed, self.run = float(noise_sd), seed, run
         self.samples = Samples(plant, now)
         self.watchdog = MvWatchdog(mv0, float(plant.mv_min), float(plant.mv_max),
                                    cfg.mv_timeout, cfg.failsafe, cfg.lockstep,
@@ -316,4 +318,5 @@ class PlantLoop:
                 "noise_sd": self.noise_sd, "seed": self.seed, "t": s.t, "seq": s.seq,
                 "condition": w.condition.value,
                 "state": plain(np.asarray(p.state, dtype=float).ravel()),
-                "pv": s.pv, "mv": w.mv, "extra": extra}
+                "pv": s.pv, "mv": w.mv, "extra": extra,
+                **({} if self.run is None else {"run": self.run})}

@@ -76,7 +76,8 @@ def timeout_policy(on_timeout: str | None, failsafe: float | None) -> OnTimeout:
 
 
 #: What the fallback is, by the controller mode that sent it (the log line's words).
-_FALLBACK_IS = {m: "the controller's planned final MV" for m in ("BANG1", "BANG2", "HOLD")}
+_FALLBACK_IS = {m: "the controller's fallback for its plan" for m in ("BANG1", "BANG2")}
+_FALLBACK_IS["HOLD"] = "the controller's planned final MV"
 _FALLBACK_IS["REGULATING"] = "the PID's steady output"
 
 

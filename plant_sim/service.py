@@ -40,6 +40,7 @@ from __future__ import annotations
 import heapq
 import threading
 import time
+import uuid
 
 from runtime.reporting import Rejections, StatusPacer, logger
 from runtime.session import undeclare
@@ -90,7 +91,7 @@ class PlantService:
         self._loop = PlantLoop(plant, cfg, mv0, time.monotonic(),
                                rejections=Rejections(("mv_command",), codec.CATEGORIES),
                                pacer=StatusPacer(cfg.status_period, min_gap=0.0),
-                               noise_sd=noise_sd, seed=seed)
+                               noise_sd=noise_sd, seed=seed, run=uuid.uuid4().hex[:12])
         self._lock = threading.Lock()
         self._fatal: str | None = None
         self._closed = False

@@ -61,7 +61,7 @@ def test_the_timeout_goes_where_the_policy_says(policy, failsafe, fallbacks, sou
 
 @pytest.mark.parametrize("policy, failsafe, fallbacks, words", [
     ("fallback", None, (0.91,),
-     "MV timeout after 0.5 s: fallback MV 0.91 (the controller's planned final MV)"),
+     "MV timeout after 0.5 s: fallback MV 0.91 (the controller's fallback for its plan)"),
     ("fallback", None, (None,), "holding the last MV 0.9 (policy fallback, but no fallback "
                                 "received yet)"),
     ("hold", None, (0.3,), "holding the last MV 0.9 (policy hold)"),
@@ -119,7 +119,7 @@ def test_the_loop_passes_each_fallback_and_reports_it():
     assert loop.watch(0.01 + cfg.mv_timeout) is None            # exactly the timeout
     said = loop.watch(0.02 + cfg.mv_timeout)
     assert said == ("loop t1: MV timeout after 0.5 s: fallback MV 0.35 "
-                    "(the controller's planned final MV)")
+                    "(the controller's fallback for its plan)")
     sample = loop.tick(loop.deadlines.deadline)
     assert sample[3] == 0.35                                     # mv_applied
     st = codec.decode("plant_status", codec.encode("plant_status", loop.status(1.0)))
@@ -230,7 +230,7 @@ def test_a_realtime_plant_goes_where_its_policy_says_when_commands_stop(policy):
         answering.set()
         assert ctl.status_where(lambda s: s["condition"] == "running"
                                 and s["mv_source"] == "controller", 5), p.output()
-        said = {"fallback": f"fallback MV {FALLBACK} (the controller's planned final MV)",
+        said = {"fallback": f"fallback MV {FALLBACK} (the controller's fallback for its plan)",
                 "hold": "holding the last MV 1 (policy hold)",
                 "failsafe": "fail-safe MV 0.2 (policy failsafe)"}[policy]
         assert f"loop {LOOP}: MV timeout after 0.5 s: {said}" in p.output()

@@ -166,6 +166,8 @@ def test_a_crashed_controller_resumes_its_models_and_set_point(tmp_path):
     ({"t": 200.0}, PLANT, True, False),                            # a plant started afresh
     ({}, dict(PLANT, name="reactor"), False, False),               # another plant
     ({"configured": {"up": {}, "down": {}}}, PLANT, False, False),  # configuration changed
+    ({"run": "a1"}, dict(PLANT, run="b2"), True, False),           # another plant run...
+    ({"run": "a1"}, dict(PLANT, run="a1"), True, True),            # ...or the same one
 ])
 def test_what_a_restart_takes_from_the_saved_state(tmp_path, over, plant, models, sp):
     r = warmstart.resume(_saved(tmp_path, **over), plant, None)
