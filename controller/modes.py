@@ -532,6 +532,8 @@ class TimeOptimalController:
     _interrupted: bool = False
     _keep_mv: bool = False
     _fallback_now: float | None = None
+    _plan_now: list | None = None
+    _hold_plan: list | None = None        # the plan a plant finishes on its own
     _refinish: tuple | None = None        # (r, |r - r0|) of a change cut short
 
     def model_for(self, r0: float, r: float) -> SOPDT:
@@ -696,6 +698,28 @@ class TimeOptimalController:
         """
         return self._fallback_now
 
+    @property
+    def fallback_plan(self) -> list | None:
+        """The plan under way from now on, ``[[t, mv], ...]`` (plant s, MV units; the
+        wire's ``mv_command.fallback_plan``), as of the last sample; None off a plan.
+
+        A plant that follows it on an MV timeout finishes the plan on its own clock:
+        whenever the link is lost, the process gets the very sequence it was planned
+        for, where no constant MV can both brake and end at ``r`` (:attr:`fallback`
+        after most of a bang is the start's MV, and still overshoots).
+        """
+        return self._plan_now
+
+    def _plan_ahead(self) -> list | None:
+        """:attr:`fallback_plan` for the state after this sample."""
+        tr = self.transient
+        if self.mode not in ON_PLAN or tr is None:
+            return None
+        t, sched = self.t, tr.schedule()
+        eps = 1e-9 * max(1.0, abs(t))
+        ahead = [[float(ts), float(u)] for ts, u in sched if ts > t + eps]
+        return [[float(t), float(mv_at(sched, t, eps))], *ahead][:64]
+
     def _fallback(self) -> float | None:
         """:attr:`fallback_mv` for the state after this sample."""
         if self.mv is None:
@@ -734,9 +758,11 @@ class TimeOptimalController:
         # A change cut short on its plan is finished by a new one when the process is
         # found at rest (:meth:`_refinish_check`).
         # (A second interruption while the fallback is held keeps it.)
-        self._refinish = ((tr.r, abs(tr.r - tr.r0), tr.mf, tr.model) if self.mode in ON_PLAN
-                          and tr is not None else
+        on_plan = self.mode in ON_PLAN and tr is not None
+        self._refinish = ((tr.r, abs(tr.r - tr.r0), tr.mf, tr.model) if on_plan else
                           self._refinish if self.mode == MANUAL else None)
+        self._hold_plan = (list(tr.schedule()) if on_plan else
+                           self._hold_plan if self.mode == MANUAL else None)
         # An operator's MANUAL MV stands; every other MV was ours to choose.
         self._keep_mv = self.mode == MANUAL
         if self.mode in ON_PLAN:
@@ -755,6 +781,10 @@ class TimeOptimalController:
         change to ``r`` from that rest point, else the PID at ``r``, bumplessly."""
         if self._refinish is None or self._interrupted:
             return
+        plan = self._hold_plan
+        if plan is not None and self.mode == MANUAL:
+            self.mv = min(max(mv_at(plan, self.t, 1e-9 * max(1.0, abs(self.t))),
+                              self.mv_min), self.mv_max)
         r, change, mf, model = self._refinish
         if self.mode != MANUAL or self._pending is not None:
             self._refinish = None                # an operator's move or set point
@@ -764,9 +794,10 @@ class TimeOptimalController:
         m = self.tuning_model()
         hold = m.dead_time + max(self.preroll * self._period(self.t), REFINISH_HOLD * m.T)
         held_for = self.t - self._rest[0][0] if self._rest else 0.0
-        if len(self._rest) < max(3, self.preroll) or held_for < hold:
+        if (len(self._rest) < max(3, self.preroll) or held_for < hold
+                or (plan is not None and self.t < plan[-1][0])):
             return
-        self._refinish = None
+        self._refinish = self._hold_plan = None
         # The fallback was mf (early in a bang), so the process is on its way to r: the
         # PID finishes (across the namespaces: no overshoot; a change planned from the
         # estimate of the process moving after a burst of queued samples overshot 75 %).
@@ -827,12 +858,26 @@ class TimeOptimalController:
         self._interrupted = False
         u = (min(max(float(held), self.mv_min), self.mv_max)
              if held is not None and _finite_number(held) else self.mv)
+        plan = self._hold_plan
+        h = self.dt if self.dt > 0 else t - self.t
+        eps = 1e-9 * max(1.0, abs(t))
+        following = (plan is not None and held is not None
+                     and abs(u - mv_at(plan, t - h, eps)) <= 1e-9 * (self.mv_max - self.mv_min))
         if self.est is not None:
-            t_fell = self.t + self.fallback_delay
-            if u != self.mv and self.t < t_fell < t:
-                self.est.coast(t_fell, self.mv)
+            if following:
+                self._coast_plan(plan, t, h)
+            else:
+                t_fell = self.t + self.fallback_delay
+                if u != self.mv and self.t < t_fell < t:
+                    self.est.coast(t_fell, self.mv)
             self.est.update(t, pv, u)
-        if (self._refinish is not None and self._fallbacks
+        if not following:
+            self._hold_plan = None
+        if following:
+            # The plant finishes the plan on its own clock (mv_command.fallback_plan):
+            # the hold follows it too (_refinish_check).
+            u = mv_at(plan, t, eps)
+        elif (self._refinish is not None and self._fallbacks
                 and not self._sent_fallback(u)):
             # Not the MV this sample says was held: after a lost link the samples queued
             # meanwhile arrive in a burst, the first still under the bang, and a realtime
@@ -852,6 +897,19 @@ class TimeOptimalController:
             self.pid.set_auto(t, self._pid_pv(pv), self.setpoint, self.mv)
         else:
             self.pid.set_manual(self.mv)
+
+    def _coast_plan(self, plan: list, t: float, h: float) -> None:
+        """Carry the estimate from the last sample to just before ``t`` (s) under
+        ``plan`` as a plant following it applies it: each switch at its first step start
+        (every ``h`` s from the last sample) at or after the planned time."""
+        t0 = self.t
+        for ts, _ in plan:
+            if not t0 < ts < t:
+                continue
+            k = math.ceil((ts - t0) / h - 1e-9)
+            at = t0 + k * h
+            if self.est.t < at < t:
+                self.est.coast(at, mv_at(plan, at - 0.5 * h))
 
     # ------------------------------------------------------------------ the sample
     def on_sample(self, t: float, pv: float, held: float | None = None,
@@ -893,6 +951,7 @@ class TimeOptimalController:
         self._note_rest(t, pv)
         self._record(t, pv)
         self._fallback_now = self._fallback()
+        self._plan_now = self._plan_ahead()
         self._fallbacks.append(self._fallback_now)
         return self.mv
 

@@ -420,8 +420,13 @@ class ControllerService:
                 held: float | None = None) -> None:
         ctl = self.ctl
         mv = ctl.on_sample(t, pv, held, self._catching_up(t))
-        fallback = ctl.fallback_mv
-        mv_data = self._write_mv(seq, t, mv, ctl.mode, fallback)
+        fallback, plan = ctl.fallback_mv, ctl.fallback_plan
+        if plan is None:
+            mv_data = self._write_mv(seq, t, mv, ctl.mode, fallback)
+        else:                                    # on a plan only: the full encoder
+            mv_data = codec.encode("mv_command", {
+                "loop": self.loop, "seq": seq, "t": t, "mv": mv, "mode": str(ctl.mode),
+                "fallback": fallback, "fallback_plan": plan})
         self._put("mv", mv_data)                 # first: the plant waits for it
         self.counters["mv_sent"] += 1
         self.order.answered(seq, t, mv, mv_data, fallback)

@@ -42,6 +42,11 @@ class Commands:
         self.latency = Delays()
         self._taken = -1             # realtime: seq of the latest command taken
 
+    @property
+    def taken(self) -> int:
+        """Realtime: seq of the sample the latest command taken answered (-1: none)."""
+        return self._taken
+
     def reject(self, category: str, reason: str, now: float) -> None:
         """An invalid payload arrived at ``now`` (monotonic wall s)."""
         self.received += 1

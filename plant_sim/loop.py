@@ -179,7 +179,8 @@ class PlantLoop:
         """The realtime step due now (``now`` >= :attr:`Deadlines.deadline`): the sample to
         publish."""
         self.deadlines.step_started(now)
-        return self.step(self.watchdog.command, now)
+        late = self.commands.taken < self.samples.seq     # no answer to the last sample
+        return self.step(self.watchdog.command_at(self.plant.t, late), now)
 
     # -- commands -------------------------------------------------------------------------
 
@@ -193,12 +194,14 @@ class PlantLoop:
             c.ignore()
         elif self._lockstep:
             if c.take_lockstep(seq, latest):
-                if self.watchdog.valid(mv, now, msg.get("fallback"), msg.get("mode")):
+                if self.watchdog.valid(mv, now, msg.get("fallback"), msg.get("mode"),
+                                       msg.get("fallback_plan")):
                     self.pacer.soon()
                 return self.step(mv, now)
         elif c.take_realtime(seq, latest, now, self.samples.sent):
             # In force from the next tick.
-            if self.watchdog.valid(mv, now, msg.get("fallback"), msg.get("mode")):
+            if self.watchdog.valid(mv, now, msg.get("fallback"), msg.get("mode"),
+                                   msg.get("fallback_plan")):
                 self.pacer.soon()
         return None
 

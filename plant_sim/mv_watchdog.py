@@ -5,11 +5,14 @@ When no valid MV arrives for ``mv_timeout`` s of wall time the plant is in condi
 goes to:
 
 ``fallback`` (the default)
-    The latest ``fallback`` the controller sent with its commands: during a transient
-    the planned final MV (the steady state for the new set point), in regulation the
-    PID's steady output.  Bang-bang makes the last MV the worst choice (it is an
-    extreme); the fallback is where the process was going.  Before any fallback has
-    been received the plant holds the last MV (source ``hold``).
+    The plan under way when the last command carried one (``fallback_plan``: the
+    remaining switches of a time-optimal plan, in plant time, its final MV last): the
+    plant finishes it on its own clock, as the controller would have, then holds its
+    final MV.  Otherwise the latest ``fallback`` the controller sent with its commands
+    (on a bang an MV whose response does not go beyond the new set point, in
+    regulation the PID's steady output).  Bang-bang makes the last MV the worst choice
+    (it is an extreme).  Before any fallback has been received the plant holds the
+    last MV (source ``hold``).
 ``hold``
     The last MV.
 ``failsafe``
@@ -129,6 +132,9 @@ class MvWatchdog:
         self.condition = Condition.WAITING
         self.fallback: float | None = None
         self._fallback_mode: str | None = None
+        #: The plan of the last command, ``[(t, mv), ...]`` (plant s, MV units), or None.
+        self.plan: list | None = None
+        self._following = False                # a timeout is following :attr:`plan`
         self.last_valid: float | None = None
         self.timeouts = self.stalls = 0
 
@@ -148,20 +154,38 @@ class MvWatchdog:
         return min(max(mv, self._lo), self._hi)
 
     def valid(self, mv: float, now: float, fallback: float | None = None,
-              mode: str | None = None) -> bool:
+              mode: str | None = None, plan: list | None = None) -> bool:
         """A valid MV command ``mv`` arrived at ``now`` (with ``fallback``, the MV to go
         to if commands stop, None: the latest one received stays; ``mode``, the
-        controller mode that sent it, names the fallback in the log); whether the
-        condition changed (back to running: worth a status at once)."""
+        controller mode that sent it, names the fallback in the log; ``plan``, the
+        plan under way, ``[[t, mv], ...]`` in plant s, None: none, so a command without
+        one ends the last); whether the condition changed (back to running: worth a
+        status at once)."""
         self.last_valid = now
         self.command = mv
         if fallback is not None:
             self.fallback, self._fallback_mode = fallback, mode
+        self.plan = None if not plan else [(float(t), float(u)) for t, u in plan]
+        self._following = False
         self.source = MvSource.CONTROLLER
         if self.condition == Condition.RUNNING:
             return False
         self.condition = Condition.RUNNING
         return True
+
+    def command_at(self, t: float, late: bool = False) -> float:
+        """The MV a realtime step starting at plant time ``t`` (s) applies: the plan's
+        MV at ``t`` while a timeout follows one, or while the answer to the latest
+        sample is ``late`` (the plan says what it would be: a bang must not overrun its
+        switch by the timeout), else :attr:`command`."""
+        if not (self._following or (late and self.plan)):
+            return self.command
+        u = self.plan[0][1]
+        for ts, ui in self.plan:
+            if ts > t + 1e-9 * max(1.0, abs(t)):
+                break
+            u = ui
+        return self.clip(u)
 
     def held(self, mv: float) -> float:
         """The plant held ``mv`` over a step: the clipped MV, now in force."""
@@ -178,6 +202,9 @@ class MvWatchdog:
         self.timeouts += 1
         if self._lockstep:
             self.stalls += 1
+        if self.on_timeout == OnTimeout.FALLBACK and self.plan:
+            self.source, self._following = MvSource.FALLBACK, True
+            return True
         target = self._target()
         if target is None:
             self.source = MvSource.HOLD
@@ -201,6 +228,10 @@ class MvWatchdog:
             return (f"{head}: lockstep, simulated time stands still, waiting for an MV "
                     f"(policy {self.on_timeout}: MV {self.mv:.6g} reported, nothing "
                     "applied until an MV answers the pending sample)")
+        if self._following:
+            steps = ", then ".join(f"{u:.6g} from t {t:.6g} s" for t, u in self.plan)
+            return (f"{head}: following the controller's plan on the plant's clock "
+                    f"(MV {steps})")
         if self.source == MvSource.FALLBACK:
             what = _FALLBACK_IS.get(self._fallback_mode, "the controller's latest fallback")
             return f"{head}: fallback MV {self.mv:.6g} ({what})"

@@ -1,7 +1,9 @@
 """The hot path: one generated check per flat message kind.
 
-A flat message schema (``pv_sample``, ``mv_command``, ...: an object whose every property
-is a plain scalar, no additional properties) gets one Python function, generated from
+A flat message schema (``pv_sample``, ``mv_command``, ...: an object whose every required
+property is a plain scalar, no additional properties; an optional property that is not,
+such as ``mv_command.fallback_plan``, sends the messages that carry it to the full
+path) gets one Python function, generated from
 the schema, that says whether a parsed message is valid *and* already in its normalised
 form (every field of its exact type and in range, no extra field), so the common message
 costs one parse and one call.  It only ever says yes for messages the full path (the
@@ -142,7 +144,10 @@ def fast_check(schema: dict):
     for i, k in enumerate(optional, len(required)):
         cond = _condition(props[k], schema, i, env, "v")
         if cond is None:
-            return None
+            # An optional field with no fast test (an array): a message that carries it
+            # takes the full path; the others stay here.
+            body += [f"    if g({k!r}) is not None:", "        return False"]
+            continue
         body += [f"    v = g({k!r})",
                  "    if v is not None:",
                  f"        if not ({cond}):",

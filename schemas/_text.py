@@ -28,6 +28,40 @@ _ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
 dumps = _ENCODER.encode
 
 
+#: Deepest nesting of arrays and objects parsed (the messages nest at most 4 deep; a
+#: deeper valid value is still a schema error, not a parse error).  Near a thousand the
+#: stdlib parser's recursion limit decides, and how deep it reaches depends on the
+#: caller's own stack: a 954-deep array parsed in one call and failed in the next, so
+#: the verdict on one payload was not one.  Well below that, whatever the caller.
+MAX_DEPTH = 400
+
+
+def _too_deep(text: str) -> bool:
+    """Whether ``text`` nests arrays or objects more than :data:`MAX_DEPTH` deep
+    (brackets inside strings not counted); only payloads with that many brackets are
+    scanned."""
+    if text.count("[") + text.count("{") <= MAX_DEPTH:
+        return False
+    depth, in_str, esc = 0, False, False
+    for ch in text:
+        if in_str:
+            if esc:
+                esc = False
+            elif ch == "\\":
+                esc = True
+            elif ch == '"':
+                in_str = False
+        elif ch == '"':
+            in_str = True
+        elif ch in "[{":
+            depth += 1
+            if depth > MAX_DEPTH:
+                return True
+        elif ch in "]}":
+            depth -= 1
+    return False
+
+
 def _raw_decode(text: str):
     try:
         return _DECODER.raw_decode(text)
@@ -65,6 +99,8 @@ def parse(data):
         or infinity literal.
     """
     text = _text_of(data)
+    if _too_deep(text):
+        raise WireError(f"not JSON here: nested too deeply (more than {MAX_DEPTH})", "not_json")
     try:
         # raw_decode skips json.loads' two whitespace scans; trailing text (JSON allows
         # only whitespace there) is checked by hand, leading whitespace takes the slow path.

@@ -404,7 +404,8 @@ def test_killed_controller_plant_falls_back_and_a_restarted_one_resumes_bumpless
     n = len(bus.get("mv_command"))
     ctl = start_controller(*args)
     first = bus.wait_n("mv_command", n + 1)[n]
-    assert abs(first["mv"] - held["mv"]) <= 1e-12 and first["t"] >= last["t"]
+    # Bumpless: within 1 % of the MV span (the figure) of what the plant holds.
+    assert abs(first["mv"] - held["mv"]) <= 0.01 and first["t"] >= last["t"]
     # The warm restart: the adopted model and, after a crash, the set point.
     s = bus.wait_status(lambda s: s["condition"] == "OK" and s["t"] > first["t"] + 1.0)
     assert s["mode"] == "REGULATING" and s["sp"] == pytest.approx(0.65)
@@ -442,10 +443,15 @@ def test_a_controller_killed_mid_transient_resumes_with_its_models_and_no_step_t
     fell = wait_for(lambda: [p for p in bus.get("plant_status")[kill["status"]:]
                              if p["condition"] == "mv_timeout"], 5, what="MV timeout")[0]
     sent = bus.get("mv_command")[-1]
-    # The last fallback sent, between the start's MV and mf (controller.fallback), not
-    # the bound the bang was on.
-    assert fell["mv_source"] == "fallback" and fell["mv"] == pytest.approx(sent["fallback"])
-    assert 0.5 - 1e-9 <= fell["mv"] <= mf + 1e-9 and fell["mv"] != sent["mv"]
+    # The plant finishes the plan on its own clock (mv_command.fallback_plan): by the
+    # timeout (10 s of plant time) past t4, at the plan's final MV mf.
+    assert fell["mv_source"] == "fallback" and sent["fallback_plan"][-1][1] == mf
+    final = wait_for(lambda: [p for p in bus.get("plant_status")[kill["status"]:]
+                              if p["t"] > sent["fallback_plan"][-1][0] + 1.0], 5, what="t4")
+    assert final[0]["mv"] == pytest.approx(mf, abs=1e-12), (
+        [(q["t"], q["mv"], q["mv_source"]) for q in bus.get("plant_status")[kill["status"]:]],
+        sent)
+    fell = final[0]
     n, m = len(bus.get("mv_command")), len(bus.get("transient_event"))
     ctl = start_controller(*args)
     first = bus.wait_n("mv_command", n + 1)[n]

@@ -105,13 +105,19 @@ def test_the_mv_timeout_defaults():
     assert PlantServiceConfig("a", failsafe=0.1).on_timeout == "failsafe"
 
 
-def test_the_loop_passes_each_fallback_and_reports_it():
+def _realtime_loop(dt, speed):
+    """A realtime plant loop of the normalized plant, started at wall time 0."""
     p = make_plant("normalized")
-    cfg = PlantServiceConfig(loop="t1", mode="realtime", dt=0.005, speed=2.0)
+    cfg = PlantServiceConfig(loop="t1", mode="realtime", dt=dt, speed=speed)
     loop = PlantLoop(p, cfg, p.steady_mv(p.scenario.r0), now=0.0,
                      rejections=Rejections(("mv_command",), codec.CATEGORIES),
                      pacer=StatusPacer(cfg.status_period, min_gap=0.0))
     loop.begin(0.0)
+    return p, cfg, loop
+
+
+def test_the_loop_passes_each_fallback_and_reports_it():
+    p, cfg, loop = _realtime_loop(0.005, 2.0)
     st = codec.decode("plant_status", codec.encode("plant_status", loop.status(0.0)))
     assert (st["on_timeout"], st["fallback"], st["waiting_for_mv"]) == ("fallback", None, False)
     loop.tick(loop.deadlines.deadline)
@@ -272,3 +278,27 @@ def test_a_command_with_a_malformed_fallback_is_rejected_whole():
     # A huge but finite fallback is a number: valid on the wire, clipped by the plant.
     assert codec.decode("mv_command", codec.encode(
         "mv_command", {**good, "fallback": 1e300}))["fallback"] == 1e300
+
+
+def test_a_timeout_on_a_plan_finishes_it_on_the_plants_clock():
+    p, cfg, loop = _realtime_loop(0.5, 100.0)
+    loop.tick(loop.deadlines.deadline)
+    plan = [[0.5, 1.0], [3.0, 0.0], [4.5, 0.4]]        # bang, bang, final MV
+    loop.take({"seq": 1, "mv": 1.0, "mode": "BANG1", "fallback": 0.3,
+               "fallback_plan": plan}, 0.01)
+    said = loop.watch(0.02 + cfg.mv_timeout)
+    assert said.startswith("loop t1: MV timeout after 0.5 s: following the controller's "
+                           "plan on the plant's clock (MV 1 from t 0.5 s, then 0 from t 3 s")
+    applied = []
+    for _ in range(12):                       # steps starting at t 0.5, 1.0, ... 6.0 s
+        t0 = p.t
+        applied.append((t0, loop.tick(loop.deadlines.deadline)[3]))
+    want = [(t0, 1.0 if t0 < 3.0 else 0.0 if t0 < 4.5 else 0.4) for t0, _ in applied]
+    assert applied == want
+    st = codec.decode("plant_status", codec.encode("plant_status", loop.status(1.0)))
+    assert (st["mv_source"], st["mv"]) == ("fallback", 0.4)
+    # A command without a plan (regulating) ends it: the scalar fallback again.
+    loop.take({"seq": loop.samples.seq, "mv": 0.5, "mode": "REGULATING",
+               "fallback": 0.45}, 1.0)
+    loop.watch(1.0 + 2 * cfg.mv_timeout)
+    assert loop.tick(loop.deadlines.deadline)[3] == 0.45

@@ -9,6 +9,7 @@ from controller.arrivals import default_pv_timeout
 from controller.models import SOPDT
 from controller.modes import (BANG1, MANUAL, ON_PLAN, REGULATING, STEP_TEST,
                               TimeOptimalController)
+from controller.segments import mv_at
 from plant_sim.catalog import make_plant
 from plant_sim.linear import LinearPlant
 
@@ -217,11 +218,13 @@ def _settled(t, pv, r, band, t0):
     return (t[out[-1] + 1] if out.size else t[0]) - t0
 
 
-def _water_tank_outage(at, outage, delay, backlog=False):
+def _water_tank_outage(at, outage, delay, backlog=False, follow=False):
     """Water tank 73.299 -> 71 degF on the issue's model, sampled at 1 s; the link lost
     ``at`` s into the change for ``outage`` s, the plant's MV timeout ``delay`` s; with
     ``backlog`` the samples of the outage are delivered in a burst when the link is
-    back (Zenoh queues them), the plant taking the answers as they come.
+    back (Zenoh queues them), the plant taking the answers as they come; with
+    ``follow`` the plant finishes the plan on its own clock after its timeout
+    (``fallback_plan``), else it holds the scalar fallback.
     Returns (t, noise-free pv, change time, the fallback the plant applied, events)."""
     plant = make_plant("water-tank")
     model = SOPDT(12.09, 151.8, 0.5336, 0.1627)
@@ -236,8 +239,10 @@ def _water_tank_outage(at, outage, delay, backlog=False):
         t0 = next((e["t"] for e in events if e["kind"] == "transient_started"), None)
         if t0 is not None and lost is None and t >= t0 + at:
             lost, fb, last = t, ctl.fallback_mv, held
+            plan = ctl.fallback_plan
         if lost is not None and t < lost + outage:      # nothing reaches either side
-            applied = last if t < lost + delay else fb
+            applied = (last if t < lost + delay else
+                       mv_at(plan, t, 1e-9) if follow else fb)
             if backlog:
                 queued.append((t, plant.pv, applied))
             held = applied
@@ -309,3 +314,20 @@ def test_the_fallback_of_a_bang_never_goes_beyond_r_on_an_exact_plant(t_off, del
         assert u == pytest.approx(mf)
     else:                                              # later: nearer the start MV
         assert mf < u <= m0
+
+
+@pytest.mark.parametrize("at", [40.0, 55.0, 75.0, 95.0])
+def test_a_plant_that_finishes_the_plan_itself_ends_at_r_wherever_the_link_is_lost(at):
+    # The plan is 0 kW until t2 = 71 s, 2 kW until t4 = 100 s, then mf: lost late in
+    # the first bang or in the second, no constant fallback can both brake and end at
+    # r (the scalar one, at most the start's MV, went 9-41 % beyond r); the plan's own
+    # sequence, finished on the plant's clock, does.
+    t, pv, t0, fb, events = _water_tank_outage(at, 400.0, 10.0, follow=True)
+    r0, r = 73.299, 71.0
+    change = abs(r - r0)
+    after = t >= t0
+    beyond = float(np.max(r - pv[after])) / change
+    assert "transient_aborted" in [e["kind"] for e in events]
+    assert beyond <= 0.05, f"{beyond:.1%} of the change beyond r (limit 5 %)"
+    mf_settle, _ = _open_loop_settling(make_plant("water-tank").steady_mv(r))
+    assert _settled(t[after], pv[after], r, 0.02 * change, t0) <= 1.5 * mf_settle

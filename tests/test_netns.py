@@ -162,10 +162,11 @@ def test_the_plant_link_down_for_2_s_mid_transient(netsite):
     fell = wait_for(lambda: next((s for s in probe.messages("status/plant")[statuses:]
                                   if s["mv_source"] == "fallback"), None), 10, 0.05,
                     "a plant status with mv_source fallback:\n" + _logs(tmp))
-    # The fallback the controller sent (controller.fallback): mf early in the bang, nearer
-    # the start's MV later, where mf itself would overshoot; never the bang's bound.
-    m0 = started["m0"]
-    assert min(m0, mf) - 1e-9 <= fell["mv"] <= max(m0, mf) + 1e-9, (fell, started)
+    # The plant finishes the plan on its own clock (mv_command.fallback_plan): its MV is
+    # one of the plan's, the bound of the bang due at that time or mf.
+    plan = started["plan"]
+    assert any(abs(fell["mv"] - u) <= 1e-9 for u in (plan["first_bound"],
+                                                     plan["second_bound"], mf)), fell
     assert probe.last("status/plant")["counters"]["timeouts"] > timeouts
     # The loop recovers: at rest at r (5 % of the change) for 100 s of plant time, under
     # the PID, condition OK.
