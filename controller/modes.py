@@ -858,33 +858,7 @@ class TimeOptimalController:
         self._interrupted = False
         u = (min(max(float(held), self.mv_min), self.mv_max)
              if held is not None and _finite_number(held) else self.mv)
-        plan = self._hold_plan
-        h = self.dt if self.dt > 0 else t - self.t
-        eps = 1e-9 * max(1.0, abs(t))
-        following = (plan is not None and held is not None
-                     and abs(u - mv_at(plan, t - h, eps)) <= 1e-9 * (self.mv_max - self.mv_min))
-        if self.est is not None:
-            if following:
-                self._coast_plan(plan, t, h)
-            else:
-                t_fell = self.t + self.fallback_delay
-                if u != self.mv and self.t < t_fell < t:
-                    self.est.coast(t_fell, self.mv)
-            self.est.update(t, pv, u)
-        if not following:
-            self._hold_plan = None
-        if following:
-            # The plant finishes the plan on its own clock (mv_command.fallback_plan):
-            # the hold follows it too (_refinish_check).
-            u = mv_at(plan, t, eps)
-        elif (self._refinish is not None and self._fallbacks
-                and not self._sent_fallback(u)):
-            # Not the MV this sample says was held: after a lost link the samples queued
-            # meanwhile arrive in a burst, the first still under the bang, and a realtime
-            # plant takes our answers to them as they come (a held bang overshot 44 %
-            # across the namespaces).  The last fallback we sent is what it falls back
-            # to; one it already applied stands.
-            u = self._fallbacks[-1]
+        u = self._resume_estimate(t, pv, u, held is not None)
         if not self._keep_mv:
             self.mv = u
         self._recent.clear()
@@ -897,6 +871,37 @@ class TimeOptimalController:
             self.pid.set_auto(t, self._pid_pv(pv), self.setpoint, self.mv)
         else:
             self.pid.set_manual(self.mv)
+
+    def _resume_estimate(self, t: float, pv: float, u: float, said: bool) -> float:
+        """The estimate brought across the interruption to the sample at ``t`` (s) under
+        what the plant held (``u``; ``said``: the plant said so); returns the MV to hold
+        from now."""
+        plan = self._hold_plan
+        h = self.dt if self.dt > 0 else t - self.t
+        eps = 1e-9 * max(1.0, abs(t))
+        following = (plan is not None and said and abs(u - mv_at(plan, t - h, eps))
+                     <= 1e-9 * (self.mv_max - self.mv_min))
+        if self.est is not None:
+            if following:
+                self._coast_plan(plan, t, h)
+            else:
+                t_fell = self.t + self.fallback_delay
+                if u != self.mv and self.t < t_fell < t:
+                    self.est.coast(t_fell, self.mv)
+            self.est.update(t, pv, u)
+        if following:
+            # The plant finishes the plan on its own clock (mv_command.fallback_plan):
+            # the hold follows it too (_refinish_check).
+            return mv_at(plan, t, eps)
+        self._hold_plan = None
+        if self._refinish is not None and self._fallbacks and not self._sent_fallback(u):
+            # Not the MV this sample says was held: after a lost link the samples queued
+            # meanwhile arrive in a burst, the first still under the bang, and a realtime
+            # plant takes our answers to them as they come (a held bang overshot 44 %
+            # across the namespaces).  The last fallback we sent is what it falls back
+            # to; one it already applied stands.
+            return self._fallbacks[-1]
+        return u
 
     def _coast_plan(self, plan: list, t: float, h: float) -> None:
         """Carry the estimate from the last sample to just before ``t`` (s) under
