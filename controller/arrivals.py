@@ -17,12 +17,18 @@ from __future__ import annotations
 from collections import deque
 from enum import StrEnum
 
-__all__ = ["Arrival", "Condition", "SampleOrder", "Watchdog", "default_pv_timeout"]
+__all__ = ["Arrival", "Condition", "SampleOrder", "Watchdog", "default_pv_timeout",
+           "ABORT_MIN"]
 
-#: The default PV timeout, wall s: three sample periods of a realtime plant, within
-#: these bounds (below, a loaded 2-core host trips it by itself: a fit in the worker
-#: thread has held the GIL for 0.3 s), and this upper bound in lockstep.
-PV_TIMEOUT_MIN, PV_TIMEOUT_MAX = 0.5, 2.0
+#: The default PV timeout (condition BAD), wall s: three sample periods of a realtime
+#: plant, within these bounds, and the upper bound in lockstep.
+PV_TIMEOUT_MIN, PV_TIMEOUT_MAX = 0.1, 2.0
+#: The least wall time without a sample that aborts a transient by default (condition
+#: BAD alone comes sooner; an explicit --pv-timeout aborts at once): a loaded 2-core
+#: host stalls a loop by itself (a fit has held the GIL for 0.3 s, and ten loops
+#: changing at once stalled a process hosting five past 0.5 s: an abort, a second change,
+#: no refit), and a plant that follows the plan meanwhile needs no abort to be safe.
+ABORT_MIN = 2.0
 
 
 def default_pv_timeout(dt: float, speed: float | None) -> float:

@@ -136,10 +136,10 @@ def build_parser() -> Parser:
     p.add_argument("--runs", default="runs", metavar="DIR",
                    help="runs directory; transient files go to DIR/<loop>/ (default runs)")
     p.add_argument("--pv-timeout", type=positive, default=None, metavar="S",
-                   help="wall s without a PV sample before the condition is BAD and a "
-                        "transient under way is aborted (default: three sample periods "
-                        "of a realtime plant, at least 0.5 and at most 2 s; 2 s in "
-                        "lockstep)")
+                   help="wall s without a PV sample before the condition is BAD "
+                        "(default: three sample periods of a realtime plant, at least "
+                        "0.1 and at most 2 s; 2 s in lockstep); a transient under way "
+                        "is aborted after it (by default after at least 2 s)")
     p.add_argument("--failsafe", type=finite, metavar="MV",
                    help="on a PV timeout go to MANUAL at this MV (default: abort a "
                         "transient under way and, when samples return, regulate at the "
@@ -305,7 +305,7 @@ def _config(args, models, plan, plant: dict, zsettings):
                         rel_rms_limit=args.rel_rms_limit, mv_limits=args.mv_limits,
                         tau_c=args.tuning, switch_timing=args.switch_timing,
                         plan_classes=args.plan_classes, plan_model=plan,
-                        resume=args.resume)
+                        resume=args.resume, abort_after=args.pv_timeout)
     what = ("identifying the model by a step test" if args.identify else
             f"model {models['up']}" if models["up"] == models["down"] else
             f"models up {models['up']} / down {models['down']}")

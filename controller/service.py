@@ -59,7 +59,7 @@ from schemas import codec, keys
 from schemas.codec import WireError
 
 from . import warmstart, wire
-from .arrivals import Arrival, Condition, SampleOrder, Watchdog
+from .arrivals import ABORT_MIN, Arrival, Condition, SampleOrder, Watchdog
 from .identification import Identification
 from .learning import Learning
 from .models import SOPDT
@@ -107,6 +107,8 @@ class ServiceConfig:
     :mod:`controller.segments`); ``plan_classes`` learns it from the step test and every
     transient (:class:`controller.learning.Learning`).  The SOPDT ``models`` still tune
     the PID and run the estimator either way.
+    ``abort_after`` is how long without a sample aborts a transient under way, wall s
+    (None: ``pv_timeout``, at least :data:`controller.arrivals.ABORT_MIN`).
     ``resume`` starts from the warm-restart state of a controller that ran before
     (:mod:`controller.warmstart`: its adopted models, no step test; after a crash its
     set point too); False ignores it (and it is overwritten).
@@ -129,6 +131,7 @@ class ServiceConfig:
     plan_classes: bool = False
     plan_model: object | None = None
     resume: bool = True
+    abort_after: float | None = None
 
 
 class ControllerService:
@@ -168,6 +171,7 @@ class ControllerService:
                                  check_held=cfg.failsafe is None)
         self._sp_seq: int | None = None
         self._last_abort: dict | None = None     # the status's last_abort
+        self._gap_open = False                   # BAD, and the transient not yet aborted
         self._n = 0
         self._last_mode = None
         res = self._warm_start(plant)
@@ -352,6 +356,7 @@ class ControllerService:
                                    f"{self.ctl.mv:.6g}")
             self._answer(seq, t, msg["pv"], data, msg.get("mv_applied"))
         if self.watchdog.seen(time.monotonic()):
+            self._gap_open = False
             self.pacer.soon()
             self._say("PV samples arriving: condition OK")
 
@@ -561,18 +566,23 @@ class ControllerService:
             self._say(f"no PV sample for {quiet:.3g} s "
                       f"(> {self.cfg.pv_timeout:g} s): condition BAD, no MV sent")
             self.recorder.flush()
-            if self.cfg.failsafe is None and self.ctl.t is not None and self._speed:
-                # (Lockstep: the plant waits for us, nothing happens meanwhile, and the
-                # plan goes on when samples return.)
-                # The plant applies our fallback MV (or its own policy) meanwhile: the
-                # plan under way is over, whatever happens next.
-                self.ctl.interrupt(f"no PV sample for {quiet:.3g} s (PV timeout)")
-                self._handle_events(self.ctl.pop_events())
-            elif self.cfg.failsafe is not None and self.ctl.t is not None:
+            self._gap_open = True
+            if self.cfg.failsafe is not None and self.ctl.t is not None:
                 self._abort("PV timeout: fail-safe")
                 self.ctl.set_manual(self.cfg.failsafe)
                 self._say(f"fail-safe: MANUAL at MV {self.cfg.failsafe:.6g}")
                 self.ident.failsafe()
+            self.pacer.soon()
+        quiet = self.watchdog.age(now)
+        if (self._gap_open and quiet > (self.cfg.abort_after or
+                                        max(self.cfg.pv_timeout, ABORT_MIN))
+                and self.cfg.failsafe is None and self.ctl.t is not None and self._speed):
+            # The plant goes on without our answers (its plan or fallback, its own
+            # policy): the plan under way is over here, whatever happens next.
+            # (Lockstep: the plant waits, nothing moves, the plan goes on.)
+            self._gap_open = False
+            self.ctl.interrupt(f"no PV sample for {quiet:.3g} s (PV timeout)")
+            self._handle_events(self.ctl.pop_events())
             self.pacer.soon()
         self.recorder.flush_idle()
         # Early statuses are not held back (min_gap 0): a trip is published at once.

@@ -186,7 +186,8 @@ def test_an_unreadable_state_is_said_and_ignored(tmp_path):
 @pytest.mark.parametrize("dt, speed, want", [
     (1.0, 1.0, 2.0),      # real time, 1 s samples: 3 s, at most 2
     (1.0, 4.0, 0.75),     # three sample periods
-    (1.0, 20.0, 0.5),     # 0.15 s would trip on a loaded host: at least 0.5
+    (1.0, 20.0, 0.15),    # three periods (the abort waits at least 0.5 s)
+    (0.1, 20.0, 0.1),     # at least 0.1
     (0.1, None, 2.0),     # lockstep: the plant waits
 ])
 def test_the_default_pv_timeout_is_three_sample_periods_within_bounds(dt, speed, want):
