@@ -86,6 +86,7 @@ class SampleOrder:
         self.last: tuple[int, float, bytes] | None = None
         self._recent: deque = deque(maxlen=self.RECENT)
         self._fallback: float | None = None    # the last fallback MV we sent
+        self._plan: tuple = ()                 # ... and the MVs of the last plan sent
 
     def classify(self, seq: int, t: float, held: float | None, after_gap: bool,
                  mv_now: float | None) -> Arrival:
@@ -110,17 +111,20 @@ class SampleOrder:
         """Whether ``held`` is ``mv_now``, one of the last MVs sent or the last fallback
         MV sent (the plant applies it on its MV timeout: still our loop)."""
         mvs = (*(() if mv_now is None else (mv_now,)), *self._recent,
-               *(() if self._fallback is None else (self._fallback,)))
+               *(() if self._fallback is None else (self._fallback,)), *self._plan)
         return any(abs(held - mv) <= self.tolerance for mv in mvs)
 
     def answered(self, seq: int, t: float, mv: float, data: bytes,
-                 fallback: float | None = None) -> None:
-        """Sample ``seq`` at ``t`` was answered with ``mv`` (encoded: ``data``), and
-        ``fallback`` as the MV to fall back to."""
+                 fallback: float | None = None, plan: list | None = None) -> None:
+        """Sample ``seq`` at ``t`` was answered with ``mv`` (encoded: ``data``),
+        ``fallback`` as the MV to fall back to and ``plan`` (``[[t, mv], ...]``) the
+        plan a plant finishes on its own (its MVs are ours too)."""
         self.last = (seq, t, data)
         self._recent.append(mv)
         if fallback is not None:
             self._fallback = fallback
+        if plan is not None:
+            self._plan = tuple(u for _, u in plan)
 
     def forget(self) -> None:
         """Start afresh: the next sample is the first."""

@@ -434,7 +434,7 @@ class ControllerService:
                 "fallback": fallback, "fallback_plan": plan})
         self._put("mv", mv_data)                 # first: the plant waits for it
         self.counters["mv_sent"] += 1
-        self.order.answered(seq, t, mv, mv_data, fallback)
+        self.order.answered(seq, t, mv, mv_data, fallback, plan)
         sample = (t, data, mv_data)
         self._handle_events(ctl.pop_events(), sample)
         self.recorder.remember(sample)

@@ -332,3 +332,14 @@ def test_a_plant_that_finishes_the_plan_itself_ends_at_r_wherever_the_link_is_lo
     assert beyond <= 0.05, f"{beyond:.1%} of the change beyond r (limit 5 %)"
     mf_settle, _ = _open_loop_settling(make_plant("water-tank").steady_mv(r))
     assert _settled(t[after], pv[after], r, 0.02 * change, t0) <= 1.5 * mf_settle
+
+
+def test_a_plant_finishing_our_plan_after_a_gap_is_still_ours():
+    from controller.arrivals import Arrival, SampleOrder
+    order = SampleOrder(1e-9)
+    order.answered(10, 1.0, 1.0, b"", fallback=0.62, plan=[[1.0, 1.0], [9.6, 0.0],
+                                                            [12.5, 0.65]])
+    # After a timeout the plant reports the plan's later MVs: ours, not a foreign MV.
+    for held in (0.0, 0.65, 0.62, 1.0):
+        assert order.classify(11, 30.0, held, True, 1.0) is Arrival.NEXT
+    assert order.classify(11, 30.0, 0.3, True, 1.0) is Arrival.FOREIGN
