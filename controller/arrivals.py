@@ -123,8 +123,7 @@ class SampleOrder:
         self._recent.append(mv)
         if fallback is not None:
             self._fallback = fallback
-        if plan is not None:
-            self._plan = tuple(u for _, u in plan)
+        self._plan = tuple(u for _, u in plan) if plan else ()
 
     def forget(self) -> None:
         """Start afresh: the next sample is the first."""

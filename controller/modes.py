@@ -644,9 +644,11 @@ class TimeOptimalController:
         return res
 
     def set_manual(self, mv: float) -> None:
-        """Operator MANUAL: hold ``mv`` (clipped); abandons any transient."""
+        """Operator MANUAL: hold ``mv`` (clipped); abandons any transient (and the hold
+        after an outage)."""
         self.mode = MANUAL
         self.transient = None
+        self._refinish = self._hold_plan = None
         self.mv = min(max(float(mv), self.mv_min), self.mv_max)
         self.pid.set_manual(self.mv)
 
@@ -713,18 +715,31 @@ class TimeOptimalController:
     def _plan_ahead(self) -> list | None:
         """:attr:`fallback_plan` for the state after this sample."""
         tr = self.transient
-        if self.mode not in ON_PLAN or tr is None:
+        if self._holding_plan():
+            sched = self._hold_plan               # after an outage, still the plan's
+        elif self.mode not in ON_PLAN or tr is None:
             return None
-        t, sched = self.t, tr.schedule()
+        else:
+            sched = tr.schedule()
+        t = self.t
         eps = 1e-9 * max(1.0, abs(t))
         ahead = [[float(ts), float(u)] for ts, u in sched if ts > t + eps]
-        return [[float(t), float(mv_at(sched, t, eps))], *ahead][:64]
+        pairs = [[float(t), float(mv_at(sched, t, eps))], *ahead]
+        # At most 64 pairs on the wire, the final MV always among them.
+        return pairs if len(pairs) <= 64 else pairs[:63] + pairs[-1:]
+
+    def _holding_plan(self) -> bool:
+        """Whether the hold after an outage follows the plan the plant finished."""
+        return (self._hold_plan is not None and self._refinish is not None
+                and self.mode == MANUAL)
 
     def _fallback(self) -> float | None:
         """:attr:`fallback_mv` for the state after this sample."""
         if self.mv is None:
             return None
         tr = self.transient
+        if self._holding_plan():
+            return float(self._hold_plan[-1][1])  # the plan's final MV
         if (self.mode in (BANG1, BANG2) and tr is not None and tr.lin is None
                 and self.est is not None and tr.r != tr.r0):
             est = self.est
@@ -787,7 +802,7 @@ class TimeOptimalController:
                               self.mv_min), self.mv_max)
         r, change, mf, model = self._refinish
         if self.mode != MANUAL or self._pending is not None:
-            self._refinish = None                # an operator's move or set point
+            self._refinish = self._hold_plan = None   # an operator's move or set point
             return
         # Long enough that what was in flight when the link went (a dead time of the
         # bang) has reached the PV: a PV still flat within one dead time is no rest.
@@ -914,7 +929,8 @@ class TimeOptimalController:
             k = math.ceil((ts - t0) / h - 1e-9)
             at = t0 + k * h
             if self.est.t < at < t:
-                self.est.coast(at, mv_at(plan, at - 0.5 * h))
+                # Up to `at` the plant held the MV of the step before it.
+                self.est.coast(at, mv_at(plan, at - h, 1e-9 * max(1.0, abs(at))))
 
     # ------------------------------------------------------------------ the sample
     def on_sample(self, t: float, pv: float, held: float | None = None,

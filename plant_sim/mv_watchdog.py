@@ -166,6 +166,8 @@ class MvWatchdog:
         if fallback is not None:
             self.fallback, self._fallback_mode = fallback, mode
         self.plan = None if not plan else [(float(t), float(u)) for t, u in plan]
+        if self.plan and any(b[0] <= a[0] for a, b in zip(self.plan, self.plan[1:])):
+            self.plan = None                   # not in time order: not a plan to follow
         self._following = False
         self.source = MvSource.CONTROLLER
         if self.condition == Condition.RUNNING:

@@ -343,3 +343,44 @@ def test_a_plant_finishing_our_plan_after_a_gap_is_still_ours():
     for held in (0.0, 0.65, 0.62, 1.0):
         assert order.classify(11, 30.0, held, True, 1.0) is Arrival.NEXT
     assert order.classify(11, 30.0, 0.3, True, 1.0) is Arrival.FOREIGN
+
+
+def _held_after_an_outage():
+    """The water tank's loop holding the plan after a 20 s outage 5 s into the change
+    (the plant finished the plan meanwhile), and the plan it holds."""
+    plant = make_plant("water-tank")
+    ctl = TimeOptimalController(SOPDT(12.09, 151.8, 0.5336, 0.1627), 0.0, 2.0, dt=1.0,
+                                mv0=plant.mv, fallback_delay=10.0)
+    t, held = 0.0, plant.mv
+    for _ in range(100):
+        held = ctl.on_sample(t, plant.pv, held)
+        plant.step(1.0, held), ctl.pop_events()
+        t += 1.0
+    ctl.request_setpoint(71.0)
+    for _ in range(6):
+        held = ctl.on_sample(t, plant.pv, held)
+        plant.step(1.0, held)
+        t += 1.0
+    plan = ctl.fallback_plan
+    for _ in range(20):                            # the plant finishes the plan itself
+        held = mv_at(plan, t - 1.0, 1e-9)
+        plant.step(1.0, mv_at(plan, t, 1e-9))
+        t += 1.0
+    mv = ctl.on_sample(t, plant.pv, mv_at(plan, t - 1.0, 1e-9))
+    return ctl, plan, t, mv
+
+
+def test_the_hold_after_an_outage_still_sends_the_plan_and_its_final_mv():
+    ctl, plan, t, mv = _held_after_an_outage()
+    assert ctl.mode == MANUAL and mv == mv_at(plan, t, 1e-9)       # following the plan
+    # A second outage now: the plant is told the rest of the same plan, and mf.
+    assert ctl.fallback_plan[-1] == plan[-1] and ctl.fallback_mv == plan[-1][1]
+    ctl.set_manual(1.5)                            # an operator's MV stands
+    assert ctl.on_sample(t + 1.0, 72.0, mv) == 1.5 and ctl.fallback_plan is None
+
+
+def test_a_long_plan_keeps_its_final_mv_on_the_wire():
+    ctl, plan, t, _ = _held_after_an_outage()
+    ctl._hold_plan = [(t + i, float(i % 2)) for i in range(100)] + [(t + 100, 0.9)]
+    pairs = ctl._plan_ahead()
+    assert len(pairs) == 64 and pairs[-1] == [t + 100, 0.9]
