@@ -84,9 +84,11 @@ class _Samples(NamedTuple):
 
 
 def _loop(plant: Plant, decide, dt: float, duration: float, r0: float, r: float,
-          preroll: int = PREROLL) -> _Samples:
+          preroll: int = PREROLL, switches=()) -> _Samples:
     """Run ``decide(t, pv) -> mv`` from ``preroll`` samples at rest to ``duration`` s
-    after the change (t = 0)."""
+    after the change (t = 0).  ``switches`` (``[(t, mv), ...]``, same time base) change
+    the MV inside a sample period at those exact times (the plant's step is split
+    there); ``decide`` gives the MV from each sample on."""
     n = preroll + int(round(duration / dt)) + 1
     t = (np.arange(n) - preroll) * dt
     mv, pv, true = np.empty(n), np.empty(n), np.empty(n)
@@ -94,8 +96,13 @@ def _loop(plant: Plant, decide, dt: float, duration: float, r0: float, r: float,
     for i in range(n):
         pv[i] = y
         true[i] = plant.pv
-        mv[i] = decide(t[i], y)
-        y = plant.step(dt, mv[i])
+        mv[i] = u = decide(t[i], y)
+        start, end = t[i], t[i] + dt
+        for ts, un in switches:
+            if start < ts < end:
+                plant.step(ts - start, u)
+                start, u = ts, un
+        y = plant.step(end - start, u)
     sp = np.where(t >= 0.0, r, r0)
     return _Samples(t, mv, pv, sp, true)
 
@@ -114,7 +121,8 @@ def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
                model: SOPDT | None = None, handoff: bool = True,
                dead_time: float | None = None,
                tau_c: float | str | None = DEFAULT_TAU_C,
-               switch_timing: str = DEFAULT_SWITCH_TIMING) -> Run:
+               switch_timing: str = DEFAULT_SWITCH_TIMING,
+               exact_switches: bool = False) -> Run:
     """Simulate the change ``r0 -> r`` under one policy.
 
     Parameters
@@ -138,8 +146,11 @@ def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
         The PID's closed-loop time constant or rule (:mod:`controller.tuning`).
     switch_timing : {"average", "sample"}
         ``auto``: the MV over a sample period containing a switch
-        (:class:`~controller.modes.TimeOptimalController`).  ``programmed`` always
-        switches at the first sample at or after t2 and t4, as by hand.
+        (:class:`~controller.modes.TimeOptimalController`).
+    exact_switches : bool
+        ``programmed``: switch at t2 and t4 exactly (the plant's step is split there),
+        as ``ddc sim --t2/--t4`` does; False (default) at the first sample at or after
+        each, as a DDC loop switching by hand.
 
     Notes
     -----
@@ -155,7 +166,8 @@ def run_change(plant: Plant, r0: float, r: float, dt: float, duration: float, *,
         plant.change_at(0, plant.t + preroll * dt)
     change = _Change(plant, r0, r, dt, duration, m0, preroll)
     if policy in ("programmed", "step"):
-        return _run_sequence(change, policy, t2, t4, model, handoff, dead_time, tau_c)
+        return _run_sequence(change, policy, t2, t4, model, handoff, dead_time, tau_c,
+                             exact_switches)
     if model is None:
         raise ValueError(f"policy {policy!r} needs a model")
     if policy == "pid":
@@ -178,10 +190,10 @@ class _Change:
     m0: float
     preroll: int = PREROLL
 
-    def loop(self, decide) -> _Samples:
-        """The sampled loop under ``decide(t, pv) -> mv``."""
+    def loop(self, decide, switches=()) -> _Samples:
+        """The sampled loop under ``decide(t, pv) -> mv`` (and exact ``switches``)."""
         return _loop(self.plant, decide, self.dt, self.duration, self.r0, self.r,
-                     self.preroll)
+                     self.preroll, switches)
 
     def pid(self, model: SOPDT, tau_c):
         """The SIMC-tuned PID for ``model``, bumpless from rest at ``r0``."""
@@ -191,7 +203,7 @@ class _Change:
 
 
 def _run_sequence(ch: _Change, policy: str, t2, t4, model, handoff, dead_time,
-                  tau_c) -> Run:
+                  tau_c, exact: bool = False) -> Run:
     """``programmed`` and ``step``: one bound until t2, the other until t4, then the
     exact final MV (held, or handed to the PID at t5 = t4 + dead time)."""
     K, k = ch.plant.mv_max, ch.plant.mv_min
@@ -209,7 +221,7 @@ def _run_sequence(ch: _Change, policy: str, t2, t4, model, handoff, dead_time,
             raise ValueError("--handoff pid needs a model for the PID tuning")
         pid = ch.pid(model, tau_c)
     decide = _sequence_decide(ch, (u1, u2, mf), (t2, t4, t5), pid)
-    s = ch.loop(decide)
+    s = ch.loop(decide, [(t2, u2), (t4, mf)] if exact and programmed else ())
     return Run(s.t, s.mv, s.pv, s.sp, ch.r0, ch.r, t2 if programmed else None,
                t4 if programmed else None, t5, model, pv_true=s.pv_true)
 

@@ -42,7 +42,8 @@ def add_parser(sub) -> None:
     p.add_argument("--switch-timing", choices=SWITCH_TIMINGS, default=DEFAULT_SWITCH_TIMING,
                    help="--auto: the MV over the sample period containing a switch, the "
                         "planned MV's time-average (default) or the old bound until the "
-                        "next sample (--t2/--t4 always switch at samples)")
+                        "next sample (--t2/--t4 switch at exactly the times given, "
+                        "between samples if need be; those are the times reported)")
     p.add_argument("--dt", type=positive, help="sample period, s (plant default)")
     p.add_argument("--duration", type=positive, help="run length after the change, s")
     p.add_argument("--noise", type=finite, default=0.0, help="PV measurement noise SD, PV units")
@@ -180,7 +181,7 @@ def _simulate(args, plant, s: _Setup):
             model, ident = identify_by_step_test(plant, s.r0, s.r, s.dt, s.duration)
         result = run_change(plant, s.r0, s.r, s.dt, s.duration, policy=s.policy,
                             t2=args.t2, t4=args.t4, model=model, handoff=s.handoff,
-                            switch_timing=args.switch_timing)
+                            switch_timing=args.switch_timing, exact_switches=True)
     except ValueError as e:
         raise CliError(str(e), code=1) from None
     return model, ident, result
