@@ -207,20 +207,22 @@ def close_orphan(path, loop: str, reason: str) -> tuple[float, int] | None:
     it for a whole transient).  Returns ``(plant time of its last message, messages
     kept)``, or None when there is nothing to close (no such file, or it is complete)."""
     from schemas import codec, keys
-    from schemas.mcaplog import McapLog, is_complete, read_messages, read_metadata
+    from schemas.mcaplog import is_complete, recover
 
     path = Path(path)
     if not path.is_file() or is_complete(path):
         return None
-    tmp = path.with_name(path.name + ".part")
-    n, t_last = 0, 0.0
-    with McapLog(tmp, flush_interval=1e9, metadata=read_metadata(path)) as out:
-        for m in read_messages(path):
-            out.write(m.topic, m.kind, m.msg, t=m.log_time / 1e9)
-            n, t_last = n + 1, max(t_last, m.log_time / 1e9)
+    ended: list = []
+
+    def aborted(out, t_last: float) -> None:
         ev = {"loop": loop, "seq": 0, "t": t_last, "kind": "transient_aborted",
               "reason": reason}
         codec.encode("transient_event", ev)          # the contract, checked
         out.write(keys.event(loop), "transient_event", ev, t=t_last)
+        ended.append(t_last)
+
+    # Copied whole into a new file, then renamed over the old one.
+    tmp = path.with_name(path.name + ".closed")
+    n = recover(path, tmp, aborted)
     os.replace(tmp, path)
-    return t_last, n
+    return ended[0], n

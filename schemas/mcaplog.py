@@ -334,8 +334,10 @@ def read_metadata(path) -> dict:
     return {r.name: dict(r.metadata) for r in _records(path) if isinstance(r, Metadata)}
 
 
-def recover(src, dst) -> int:
-    """Write to ``dst`` a complete MCAP copy of everything readable in ``src``.
+def recover(src, dst, last=None) -> int:
+    """Write to ``dst`` a complete MCAP copy of everything readable in ``src``, then
+    whatever ``last(out, t_last)`` writes to it (``t_last``: the plant time of the last
+    message copied, s; a closing event, say).
 
     Returns the number of messages copied.  ``dst`` must differ from ``src``."""
     src, dst = Path(src), Path(dst)
@@ -343,11 +345,13 @@ def recover(src, dst) -> int:
         raise ValueError("recover needs a different output file")
     meta = read_metadata(src)
     tmp = dst.with_suffix(dst.suffix + ".part")
-    n = 0
+    n, t_last = 0, 0.0
     with McapLog(tmp, flush_interval=1e9, metadata=meta) as out:
         for m in read_messages(src):
             out.write(m.topic, m.kind, m.msg, t=m.log_time / 1e9)
-            n += 1
+            n, t_last = n + 1, max(t_last, m.log_time / 1e9)
+        if last is not None:
+            last(out, t_last)
     os.replace(tmp, dst)
     return n
 
