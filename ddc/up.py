@@ -6,6 +6,13 @@ are started first (one, or ``--routers N`` meshed ones, over TLS with ``--tls``:
 :mod:`ddc.routers`) and every service connects to all of them as a client.  How loops map to processes
 is the site file's ``processes``: ``shared`` (one plant, controller, supervisor and
 recorder process per loop group, each hosting its loops) or ``per-loop``.
+
+The clock of one loop from flags: ``--lockstep`` (the plant waits for each MV: tests and
+batch runs), ``--speed N``, or by default realtime at the plant's own speed
+(:func:`plant_sim.config.default_speed`: its scenario run in 50 wall s, at most 50 samples
+per wall s; the water tank at 30x, so a set-point change takes about 5 s to watch).  A
+site file says its clock itself (``[site] clock``, lockstep when absent:
+:mod:`runtime.sitefile`).
 """
 from __future__ import annotations
 
@@ -37,7 +44,11 @@ def add_parser(sub) -> None:
                        "(flags) or of every loop of a site file (--config), as background "
                        "processes with pid files and logs in the state directory, and returns "
                        "once every one is alive (liveliness tokens) -- or fails with the "
-                       "reason and leaves nothing running.")
+                       "reason and leaves nothing running.  Without --lockstep or --speed "
+                       "the plant runs in real time at its own default speed: its scenario's "
+                       "run (a change and its settling) in 50 s of wall time, at most 50 "
+                       "samples per wall s -- the water tank at 30x, a change in about 5 s "
+                       "(the up: line says the speed).")
     add_state_arg(p)
     p.add_argument("--config", metavar="SITE.toml",
                    help="site file with many loops (deploy/site.example.toml); the "
@@ -46,8 +57,12 @@ def add_parser(sub) -> None:
                    "(default water-tank)")
     p.add_argument("--loop", default=None, help="loop name (default loop1)")
     clock = p.add_mutually_exclusive_group()
-    clock.add_argument("--lockstep", action="store_true", help="plant waits for each MV (default)")
-    clock.add_argument("--speed", type=positive, help="real time at N times real speed")
+    clock.add_argument("--lockstep", action="store_true",
+                       help="the plant waits for each MV, as fast as the loop goes (tests and "
+                            "batch runs; default: real time at the plant's own speed)")
+    clock.add_argument("--speed", type=positive,
+                       help="real time at N times real speed (default: the plant's scenario "
+                            "run in 50 wall s, at most 50 samples/s; water tank 30)")
     p.add_argument("--dt", type=positive, help="sample period, s (plant default)")
     m = p.add_mutually_exclusive_group()
     m.add_argument("--model", type=model_arg, metavar="KP,T,B,D[,A]", help="initial model")
@@ -120,9 +135,37 @@ def _one_loop(args) -> sitefile.SiteSpec:
     if getattr(args, "plan_classes", False):      # callers building their own args
         loop["plan_classes"] = True
     loop.update(_disturbances(args))
-    site = {"clock": "realtime" if args.speed else "lockstep", "speed": args.speed or 1.0,
-            "processes": "per-loop"}
+    clock = "lockstep" if args.lockstep else "realtime"
+    speed = args.speed or (1.0 if args.lockstep else _default_speed(loop["plant"], args.dt))
+    site = {"clock": clock, "speed": speed, "processes": "per-loop"}
     return sitefile.from_dict({"site": site, "loop": [loop]}, "the command line")
+
+
+def _default_speed(plant: str, dt: float | None) -> float:
+    """The plant's default realtime speed (:func:`plant_sim.config.default_speed`) at its
+    scenario's sample period or ``dt``."""
+    from plant_sim.catalog import make_plant
+    from plant_sim.config import default_speed
+
+    scenario = make_plant(plant).scenario
+    return default_speed(scenario.duration, dt or scenario.dt)
+
+
+def _clock_defaulted(args) -> bool:
+    """Whether the plant's rule chose the clock (one loop from flags, no clock flag)."""
+    return not (args.config or args.lockstep or args.speed)
+
+
+def clock_text(site_spec: sitefile.SiteSpec, default: bool) -> str:
+    """The clock in words for the ``up:`` line (``default``: chosen by the plant's rule)."""
+    if site_spec.clock != "realtime":
+        return "lockstep"
+    text = f"realtime at {site_spec.speed:g}x"
+    if default:
+        from plant_sim.config import MAX_SAMPLE_RATE, SCENARIO_WALL
+        text += (f" (default: the plant's scenario run in {SCENARIO_WALL:g} wall s, at most "
+                 f"{MAX_SAMPLE_RATE:g} samples/s)")
+    return text
 
 
 def _disturbances(args) -> dict:
@@ -293,7 +336,8 @@ def run(args) -> int:
                      {**router_cmds, **cmds})
     procs = _start_services(site, router_cmds, cmds, operator, loops,
                             set(_services(site_spec)), args.timeout)
-    _print_started(site, site_spec, eps, [*router_cmds, *cmds], procs, runs, requests)
+    _print_started(site, site_spec, eps, [*router_cmds, *cmds], procs, runs, requests,
+                   clock_text(site_spec, _clock_defaulted(args)))
     if getattr(args, "supervise", False) or site_spec.supervise:
         from .watchdog import start_watchdog
         start_watchdog(site, args.timeout)       # stops the site if it cannot start
@@ -321,7 +365,9 @@ def _write_site_info(site, site_spec, site_file: str | None, operator: dict, tls
     site.write_info({"site": site_spec.name, "config": site_file, "loops": loops,
                      "loop": loops[0], "plants": {lp.name: lp.plant for lp in site_spec.loops},
                      "plant": site_spec.loops[0].plant, "processes": site_spec.processes,
-                     "clock": site_spec.clock, "endpoint": operator["endpoint"],
+                     "clock": site_spec.clock,
+                     "speed": site_spec.speed if site_spec.clock == "realtime" else None,
+                     "endpoint": operator["endpoint"],
                      "endpoints": operator["endpoints"],
                      "tls": tls, "zenoh_config": operator["zenoh_config"], "runs": runs,
                      "auth_file": operator["auth_file"],
@@ -414,12 +460,13 @@ def _connect_router(site, started: dict, operator: dict, timeout: float):
 
 
 def _print_started(site, site_spec, eps: list[str], names: list[str], procs: dict, runs: str,
-                   requests: str) -> None:
+                   requests: str, clock: str) -> None:
     loops = [lp.name for lp in site_spec.loops]
     what = (f"loop {loops[0]} on {site_spec.loops[0].plant}" if len(loops) == 1 else
             f"site {site_spec.name}: {len(loops)} loops in {len(names) - len(eps)} service "
             f"processes ({site_spec.processes})")
-    print(f"up: {what}, router{'s' if len(eps) > 1 else ''} {', '.join(eps)}, state {site.dir}")
+    print(f"up: {what}, {clock}, router{'s' if len(eps) > 1 else ''} {', '.join(eps)}, "
+          f"state {site.dir}")
     for name in names:
         print(f"  {name:<18} pid {procs[name].pid:<8} log {site.logs / (name + '.log')}")
     print(f"  transients -> {runs}; set-point requests -> {requests}")

@@ -5,6 +5,13 @@ speed)`` wall s (three sample periods, at least half a second: at speed 20 and d
 bang-bang extreme runs on for 0.5 s of wall time, 10 s of plant time, before the
 plant's policy takes over); lockstep 2 s (simulated time stands still meanwhile, the
 plant only waits and says so).
+
+``ddc up``'s default clock (:func:`default_speed`) is realtime at a speed from the plant's
+own time scale: its scenario's run (``Scenario.duration``, a change and its settling:
+about 6-8 times the lags and dead time of the linear plants, 1,500 s for the water tank)
+in :data:`SCENARIO_WALL` wall s, at most :data:`MAX_SAMPLE_RATE` samples per wall s.  The
+water tank runs at 30x: its default change (t5 about 145 s of plant time) takes about 5 s
+of wall time, a sample every 33 ms.
 """
 from __future__ import annotations
 
@@ -16,7 +23,8 @@ from schemas import keys
 
 from .mv_watchdog import timeout_policy
 
-__all__ = ["Mode", "PlantServiceConfig", "default_mv_timeout"]
+__all__ = ["Mode", "PlantServiceConfig", "default_mv_timeout", "default_speed",
+           "SCENARIO_WALL", "MAX_SAMPLE_RATE"]
 
 #: Lockstep's MV timeout, wall s.
 LOCKSTEP_MV_TIMEOUT = 2.0
@@ -24,6 +32,13 @@ LOCKSTEP_MV_TIMEOUT = 2.0
 REALTIME_TIMEOUT_PERIODS = 3.0
 #: ... and at least this long, wall s (below it, scheduling jitter would trip it).
 REALTIME_MIN_MV_TIMEOUT = 0.5
+#: The default speed shows the plant's scenario run in this many wall s (a change of it
+#: in a few seconds: :func:`default_speed`) ...
+SCENARIO_WALL = 50.0
+#: ... at most this many samples per wall s: a period of 20 ms, against 5-10 ms for the
+#: p99 PV->MV latency of 50 loops at 10 Hz (README "Many loops"), and three periods
+#: within the controller's shortest PV timeout (0.1 s).
+MAX_SAMPLE_RATE = 50.0
 
 
 class Mode(StrEnum):
@@ -120,3 +135,16 @@ def default_mv_timeout(mode: str, dt: float, speed: float) -> float:
     if mode == Mode.LOCKSTEP:
         return LOCKSTEP_MV_TIMEOUT
     return max(REALTIME_MIN_MV_TIMEOUT, REALTIME_TIMEOUT_PERIODS * dt / speed)
+
+
+def default_speed(duration: float, dt: float) -> float:
+    """``ddc up``'s realtime speed when no clock is given, simulated s per wall s: the
+    plant's scenario run ``duration`` (simulated s) in :data:`SCENARIO_WALL` wall s, at
+    most :data:`MAX_SAMPLE_RATE` samples of period ``dt`` (simulated s) per wall s;
+    rounded down to two significant digits (water tank 1,500 s at dt 1 s: 30)."""
+    if not (duration > 0 and dt > 0 and math.isfinite(duration) and math.isfinite(dt)):
+        raise ValueError(f"duration and dt must be finite and > 0 (got {duration!r}, {dt!r})")
+    speed = min(duration / SCENARIO_WALL, MAX_SAMPLE_RATE * dt)
+    unit = 10.0 ** (math.floor(math.log10(speed)) - 1)
+    # Down, so that the rounding never takes the rate above its bound.
+    return float(f"{math.floor(speed / unit * (1 + 1e-12)) * unit:.2g}")

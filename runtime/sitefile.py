@@ -4,8 +4,8 @@ Example (deploy/site.example.toml is a complete one)::
 
     [site]
     name = "north-unit"            # shown by ddc status
-    clock = "realtime"             # or "lockstep" (default)
-    speed = 1.0                    # realtime: simulated s per wall s
+    clock = "realtime"             # or "lockstep" (default: below)
+    speed = 1.0                    # realtime: simulated s per wall s (default 1)
     processes = "shared"           # or "per-loop" (below)
     record = true                  # run the continuous recorder (default true)
     supervise = false              # ddc up also starts the watchdog (ddc up --supervise)
@@ -41,6 +41,13 @@ option, so a site file is validated by exactly the rules of the command line
 ``per-loop``
     one process per service and loop (``--site FILE --loops NAME``): isolation at
     the cost of one Python interpreter (and its memory) per process.
+
+The clock: a site file without ``clock`` runs lockstep, unlike ``ddc up`` from flags
+(realtime at the plant's own speed, :func:`plant_sim.config.default_speed`).  A site's
+``speed`` is one number for every loop, and its loops may be plants of time scales 10,000
+times apart (the normalized SOPDT settles in 1 s, the water tank in 700 s): no one default
+suits them all, so a site that runs in real time says so and at what speed.  Lockstep, the
+old default of both, keeps batch and test sites as they were.
 
 Pure parsing: no I/O beyond reading the file, no Zenoh.
 """

@@ -23,7 +23,7 @@ def ddc(*args, timeout=120):
 def site(tmp_path):
     state = tmp_path / "state"
     code, out, err = ddc("up", "--state", str(state), "--plant", "second-order", "--loop", "L1",
-                         "--model", "1.3,28,0.3,0.2")
+                         "--model", "1.3,28,0.3,0.2", "--lockstep")
     assert code == 0, out + err
     try:
         yield state
@@ -99,6 +99,34 @@ def test_bad_operator_input_is_rejected_and_nothing_reaches_the_controller(site)
     sv = st["supervisor_status"]["counters"]      # refused there, never published
     assert (sv["accepted"], sv["published"]) == (0, 0) and sv["refused"] >= 1, sv
     assert st["supervisor_status"]["last_decision"]["category"] == "infeasible"
+
+
+def test_up_without_a_clock_flag_runs_in_real_time_at_the_plants_speed(tmp_path):
+    """``ddc up`` with no clock flag: realtime at the water tank's documented 30x, so a
+    change (its plan's t5) takes a few seconds of wall time, and site.json and the
+    plant's status say so; --help says what the default is."""
+    state = tmp_path / "rt"
+    code, out, err = ddc("up", "--state", str(state), "--model", "12.09,151.8,0.5336,0.1627")
+    assert code == 0, out + err
+    try:
+        assert "realtime at 30x (default: the plant's scenario run in 50 wall s" in out, out
+        info = json.loads((state / "site.json").read_text())
+        assert (info["clock"], info["speed"]) == ("realtime", 30.0)
+        code, out, err = ddc("status", "--state", str(state), "--json")
+        plant = json.loads(out)["plant_status"]
+        assert (plant["mode"], plant["speed"]) == ("realtime", 30.0), plant
+        t0, w0 = plant["t"], time.monotonic()
+        code, out, err = ddc("setpoint", "--state", str(state), "71", "--preview", "--json")
+        t5 = json.loads(out)["plan"]["t5"]
+        assert 2.0 < t5 / 30.0 < 8.0, t5                   # a few seconds to watch
+        time.sleep(1.0)
+        code, out, err = ddc("status", "--state", str(state), "--json")
+        rate = (json.loads(out)["plant_status"]["t"] - t0) / (time.monotonic() - w0)
+        assert 0 < rate < 60, rate                           # not lockstep's thousands
+    finally:
+        ddc("down", "--state", str(state))
+    code, out, err = ddc("up", "--help")
+    assert "real time at the plant's own speed" in " ".join(out.split()), out
 
 
 def test_up_fails_cleanly_and_leaves_nothing(tmp_path):
