@@ -20,16 +20,28 @@ with the first model known that model stays, else identification fails (a new st
 test from the fail-safe jump would start from a PV still moving and fit nonsense, a
 gain of the wrong sign).
 
+Progress (:meth:`Identification.progress`, the status's ``identification``): the phase,
+the plant time into it, how long it is expected to take and how long until set points are
+taken.  The step test ends when settled (the mode logic's rule, between :data:`STEP_MIN`
+and :data:`STEP_MAX` sample periods), so its length is estimated from the response so far
+(:func:`expected_step`, on the PV the service shows it at each status): the increments of
+the PV over the last two thirds of the elapsed time give the slowest time constant, and
+the first time the settling rule holds on that exponential is the expected end; unknown
+until the response bends (dead time, an S-shaped start).  The fit itself takes wall
+time, not plant time; a step back is expected to take as long as the first step.
+
 Pure logic: the mode logic it drives (:class:`controller.modes.TimeOptimalController`)
 is passed in, the fits are made elsewhere (:mod:`controller.learning`), and the events
 it returns are published by the service.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import StrEnum
 
-__all__ = ["Phase", "Ticket", "Identification", "STEP_MIN", "STEP_MAX"]
+__all__ = ["Phase", "Ticket", "Identification", "STEP_MIN", "STEP_MAX", "expected_step",
+           "progress_text"]
 
 #: Step test duration bounds, in sample periods: at least long enough that noise alone
 #: cannot look settled, at most long enough for any plant sampled at T/100 or faster.
@@ -84,12 +96,17 @@ class Identification:
         Whether the step back's model is adopted for its direction.
     say : callable, optional
         ``say(text)``: one log line per decision.
+    preroll : int
+        Samples at rest before the step (the recorder's pre-roll), for the progress.
+    speed : float or None
+        The plant's realtime speed (plant s per wall s) for the progress's wall times;
+        None in lockstep or unknown.
     """
 
     def __init__(self, enabled: bool, *, dt: float, mv_min: float, mv_max: float,
                  step_size: float = 0.1, step_direction: str = "mid",
                  step_return: str = "optimal", per_direction: bool = False,
-                 say=None) -> None:
+                 say=None, preroll: int = 20, speed: float | None = None) -> None:
         self.phase = Phase.PREROLL if enabled else Phase.KNOWN
         self.generation = 0
         self.dt, self.mv_min, self.mv_max = float(dt), float(mv_min), float(mv_max)
@@ -98,6 +115,11 @@ class Identification:
         self._say = say or (lambda text: None)
         self._c0: float | None = None       # the pre-test PV (step_return "step")
         self._first = None                  # the first step's model (step_return "step")
+        self.preroll, self.speed = int(preroll), speed
+        self._since: float | None = None    # plant time the phase began (progress)
+        self._seen: tuple | None = None     # (phase, generation) _since belongs to
+        self._points: list[tuple[float, float]] = []   # (t, pv) of the step under way
+        self._first_len: float | None = None           # the first step's length, s
 
     # -- what the service asks ----------------------------------------------------------
 
@@ -139,6 +161,7 @@ class Identification:
             dm = self._sign(ctl.mv) * self.step_size * (self.mv_max - self.mv_min)
         ctl.start_step_test(dm, STEP_MAX * self.dt, STEP_MIN * self.dt)
         self.phase = Phase.STEP_BACK if back else Phase.STEP
+        self._points = [(ctl.t, ctl.pv)]
         return {"kind": "step_test_started", "t": ctl.t, "dm": dm, "m0": ctl.mv,
                 "c0": ctl.pv}
 
@@ -150,6 +173,8 @@ class Identification:
         """The step test ``ev`` (``step_test_done``) goes to its fit: its ticket, and
         the PV the loop is to end up at (the pre-test PV)."""
         back = self.phase is Phase.STEP_BACK
+        if not back and ev.get("t") is not None and self._points:
+            self._first_len = ev["t"] - self._points[0][0]
         self.phase = Phase.FITTING_BACK if back else Phase.FITTING
         return Ticket(self.phase, self.generation), self._c0 if back else ev["c0"]
 
@@ -225,6 +250,64 @@ class Identification:
         self._say(f"{why}; regulating at the pre-test PV {self._c0:.6g}")
         return ctl.pop_events()
 
+    # -- progress -----------------------------------------------------------------------
+
+    def progress(self, t: float | None, pv: float | None) -> dict | None:
+        """Where identification stands at plant time ``t`` (s) with PV ``pv`` (taken
+        into the step's estimate): the status's ``identification`` object, or None
+        when it does not run.  Times are plant s; ``expected`` and ``accept_in`` are
+        None while unknown, ``accept_at_least`` is never (see the module docstring)."""
+        if not self.identifying or t is None:
+            return None
+        if self._seen != (self.phase, self.generation):
+            self._seen, self._since = (self.phase, self.generation), t
+        if self.phase in (Phase.STEP, Phase.STEP_BACK):
+            return self._stepping(t, pv)
+        elapsed = max(0.0, t - self._since)
+        if self.phase is Phase.PREROLL:
+            left = max(0.0, self.preroll * self.dt - elapsed)
+            out = self._report(elapsed, self.preroll * self.dt, None, left + self._step_min)
+        else:                               # fitting: wall time; then the step back
+            after = self._after_first if self.phase is Phase.FITTING else 0.0
+            out = self._report(elapsed, None, after, 0.0)
+        return out
+
+    @property
+    def _step_min(self) -> float:
+        return STEP_MIN * self.dt
+
+    @property
+    def _after_first(self) -> float | None:
+        """Plant s of identification after the first step's fit: the step back's
+        length (as long as the first step) with step_return "step", else none."""
+        if self.step_return != "step":
+            return 0.0
+        return self._first_len
+
+    def _stepping(self, t: float, pv: float | None) -> dict:
+        """The progress of the step (or step back) under way."""
+        pts = self._points
+        if pv is not None and math.isfinite(pv) and pts and t > pts[-1][0]:
+            pts.append((t, pv))
+        t0, c0 = pts[0]
+        elapsed = max(0.0, t - t0)
+        expected = expected_step(pts, STEP_MIN * self.dt, STEP_MAX * self.dt)
+        if expected is None and self.phase is Phase.STEP_BACK:
+            expected = self._first_len
+        after = 0.0 if self.phase is Phase.STEP_BACK else self._after_first
+        left = None if expected is None or after is None else max(0.0, expected - elapsed) + after
+        floor = max(0.0, self._step_min - elapsed) + (
+            self._step_min if self.phase is Phase.STEP and self.step_return == "step" else 0.0)
+        return self._report(elapsed, expected, left, floor)
+
+    def _report(self, elapsed: float, expected: float | None, left: float | None,
+                at_least: float) -> dict:
+        out = {"phase": self.phase.value, "elapsed": elapsed, "expected": expected,
+               "accept_in": left, "accept_at_least": at_least}
+        if self.speed:
+            out["speed"] = self.speed
+        return out
+
     # -- interruptions ------------------------------------------------------------------
 
     def restarted(self) -> None:
@@ -260,3 +343,98 @@ class Identification:
             self.phase = Phase.FAILED
             self._say("identification interrupted by the fail-safe: no model; holding "
                       "the fail-safe MV (restart the controller, or give it --model)")
+
+
+def _at(pts: list[tuple[float, float]], t: float) -> float:
+    """The PV of ``pts`` (``(t, pv)`` in time order) at ``t``, linearly interpolated."""
+    lo, hi = 0, len(pts) - 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if pts[mid][0] <= t:
+            lo = mid
+        else:
+            hi = mid
+    (ta, ya), (tb, yb) = pts[lo], pts[hi]
+    return ya if tb <= ta else ya + (yb - ya) * min(1.0, max(0.0, (t - ta) / (tb - ta)))
+
+
+def expected_step(pts: list[tuple[float, float]], t_min: float,
+                  t_max: float) -> float | None:
+    """The expected length (plant s) of a step test whose PV so far is ``pts``
+    (``(t, pv)`` in time order from the step, the first at rest), or None while it
+    cannot be told.
+
+    The mode logic ends a step when at least ``t_min`` s have passed and, over the last
+    third of the elapsed time, the PV moved by less than 1 % of its total change (else
+    at ``t_max``).  With ``a, b, c`` the PV change at a third, two thirds and all of the
+    elapsed time ``e``, the ratio ``q = (c - b) / (b - a)`` of successive increments is
+    ``exp(-e / 3 T)`` on a first-order response past its dead time; the response is
+    continued from now as that exponential (final change ``c + (c - b) q / (1 - q)``)
+    and the rule scanned on it.  None when ``q`` is not in (0, 1) (the PV has not moved
+    yet, is still accelerating, or noise hides the trend) or when the rule would not
+    hold before ``t_max`` with less than half of it elapsed.
+    """
+    if len(pts) < 4:
+        return None
+    t0, c0 = pts[0]
+    e = pts[-1][0] - t0
+    a, b, c = (_at(pts, t0 + f * e) - c0 for f in (1 / 3, 2 / 3, 1.0))
+    if b - a == 0 or e <= 0:
+        return None
+    q = (c - b) / (b - a)
+    if not 0.0 < q < 1.0:
+        return None
+    T = e / 3.0 / -math.log(q)
+    final = c + (c - b) * q / (1.0 - q)
+
+    def change(tau: float) -> float:        # the PV change tau s after the step
+        if tau <= e:
+            return _at(pts, t0 + tau) - c0
+        return final - (final - c) * math.exp(-(tau - e) / T)
+
+    tau = max(e, t_min)
+    while tau < t_max:
+        total = abs(change(tau))
+        if total > 0 and abs(change(tau) - change(2 * tau / 3)) < 0.01 * total:
+            return tau
+        tau *= 1.01
+    # Not settled before the longest step on this trend: so slow a trend early on is
+    # more likely the start of an S-shaped response than the step's real length.
+    return t_max if e >= 0.5 * t_max else None
+
+
+_PHASE_WORDS = {"preroll": "pre-roll at rest", "step": "step test",
+                "fitting": "fitting the step test", "step_back": "step back",
+                "fitting_back": "fitting the step back"}
+
+
+def _secs(x: float) -> str:
+    return f"{x:,.0f}" if x >= 10 else f"{x:.2g}"
+
+
+def _wait(plant_s: float, speed: float | None) -> str:
+    """A wait in plant s, and in wall s at ``speed`` when known."""
+    out = f"{_secs(plant_s)} s plant time"
+    return out + (f", ~{_secs(plant_s / speed)} s wall at {speed:g}x" if speed else "")
+
+
+def progress_text(p: dict) -> str:
+    """The status's ``identification`` object (:meth:`Identification.progress`) in
+    words: "identifying: step test, 41 of ~120 s plant time; set points accepted in ~80
+    s plant time, ~3 s wall at 30x"."""
+    phase = _PHASE_WORDS.get(p.get("phase"), str(p.get("phase")))
+    elapsed, expected, speed = p.get("elapsed") or 0.0, p.get("expected"), p.get("speed")
+    if p.get("phase") in ("fitting", "fitting_back"):
+        head = f"{phase} (wall time, {_secs(elapsed)} s plant time so far)"
+    elif expected is not None:
+        head = f"{phase}, {_secs(elapsed)} of ~{_secs(expected)} s plant time"
+    else:
+        head = f"{phase}, {_secs(elapsed)} s plant time, its length not known yet"
+    left = p.get("accept_in")
+    if left is not None and left <= 0:
+        tail = "set points accepted once the fit is adopted"
+    elif left is not None:
+        tail = f"set points accepted in ~{_wait(left, speed)}"
+    else:
+        tail = f"set points accepted in at least {_wait(p.get('accept_at_least') or 0.0, speed)}"
+    return f"identifying: {head}; {tail}"

@@ -179,7 +179,8 @@ class ControllerService:
         self.ident = Identification(
             cfg.identify and res.models is None, dt=self.dt, mv_min=self.mv_min, mv_max=self.mv_max,
             step_size=cfg.step_size, step_direction=cfg.step_direction,
-            step_return=cfg.step_return, per_direction=cfg.per_direction, say=self._say)
+            step_return=cfg.step_return, per_direction=cfg.per_direction, say=self._say,
+            preroll=PREROLL, speed=self._speed)
         self.recorder = Recorder(cfg.runs, self.loop, plant, self._say)
         self.outbox = Outbox(self.loop, self._put)
         self.learning = Learning(
@@ -509,7 +510,8 @@ class ControllerService:
         st = ctl.status()
         msg = wire.status_message(st, condition=self.watchdog.condition,
                                   identifying=self.ident.identifying,
-                                  models_known=self.ident.models_known, extra=extra)
+                                  models_known=self.ident.models_known, extra=extra,
+                                  progress=self.ident.progress(ctl.t, ctl.pv))
         self.outbox.send("controller_status", msg, [self.recorder.file])
         self._last_mode = ctl.mode
         self.pacer.sent(time.monotonic())

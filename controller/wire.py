@@ -164,10 +164,12 @@ def _detail_parts(msg: dict) -> list[str]:
 
 
 def status_message(st: dict, *, condition: str, identifying: bool, models_known: bool,
-                   extra: dict) -> dict:
+                   extra: dict, progress: dict | None = None) -> dict:
     """``controller_status`` fields from :meth:`TimeOptimalController.status` ``st``
     and the service's ``extra`` fields (counters are merged); ``models`` is null unless
-    ``models_known`` (the mode logic holds a placeholder until identified)."""
+    ``models_known`` (the mode logic holds a placeholder until identified).
+    ``progress``: :meth:`controller.identification.Identification.progress`, the
+    ``identification`` field while identifying (absent otherwise)."""
     msg = {"t": st["t"], "mode": st["mode"], "condition": condition,
            "pid_mode": st["pid_mode"], "pv": st["pv"], "sp": st["sp"], "mv": st["mv"],
            "pid": plain(st["pid"]), "plan": plain(st["plan"]),
@@ -181,6 +183,8 @@ def status_message(st: dict, *, condition: str, identifying: bool, models_known:
         msg["estimate"] = plain(st["estimate"])
     if st.get("plan_models") is not None:
         msg["plan_models"] = plain(st["plan_models"])
+    if progress is not None:
+        msg["identification"] = plain(progress)
     counters = dict(st["counters"])
     counters.update(extra.pop("counters", {}))
     msg["counters"] = counters

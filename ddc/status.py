@@ -204,7 +204,7 @@ def _one(r: dict, want: set[str], wait: float) -> None:
     c, p = r.get("controller_status"), r.get("plant_status")
     if p:
         print(f"plant       t {fmt(p.get('t'), 's')}  PV {fmt(p.get('pv'))}  MV {fmt(p.get('mv'))}"
-              f"  {p.get('mode', '')} {p.get('condition', '')}")
+              f"  {p.get('mode', '')}{_speed(p)} {p.get('condition', '')}")
     if c:
         _print_controller(c)
     s = r.get("supervisor_status")
@@ -215,11 +215,20 @@ def _one(r: dict, want: set[str], wait: float) -> None:
         print(f"no status messages within {wait:g} s")
 
 
+def _speed(p: dict) -> str:
+    """A realtime plant's speed, `` at 30x`` (nothing in lockstep)."""
+    return f" at {p['speed']:g}x" if p.get("speed") else ""
+
+
 def _print_controller(c: dict) -> None:
-    """The controller's mode, SP, PV and MV, and its model (of increases) if it has one."""
+    """The controller's mode, SP, PV and MV, identification's progress while it runs,
+    and its model (of increases) if it has one."""
     model = (c.get("models") or {}).get("up") or {}
     print(f"controller  mode {c.get('mode')}  {c.get('condition', '')}  SP {fmt(c.get('sp'))}"
           f"  PV {fmt(c.get('pv'))}  MV {fmt(c.get('mv'))}")
+    if c.get("identification"):
+        from controller.identification import progress_text
+        print(f"            {progress_text(c['identification'])}")
     if model:
         print(f"model       Kp {fmt(model.get('Kp'))}  T {fmt(model.get('T'), 's')}  "
               f"b {fmt(model.get('b'))}  d {fmt(model.get('d'))}")

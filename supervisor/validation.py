@@ -13,10 +13,12 @@ invalid      not_json,       the payload is not a ``setpoint_request`` (codec ca
 invalid      wrong_loop      a request for another loop
 refused      out_of_range    ``r`` outside the configured PV range ``[lo, hi]``
 refused      no_plant        MV limits unknown (no plant description yet)
+refused      controller_     the controller cannot act on a set point now: it is
+             busy            identifying its model (step test: the reason says how long
+                             until set points are taken, in plant time and, realtime,
+                             wall time) or reports BAD (no PV)
 refused      no_model        no model known yet for either direction
 refused      no_state        no controller status with PV and MV yet (no rest point)
-refused      controller_     the controller cannot act on a set point now: it is
-             busy            identifying its model (step test) or reports BAD (no PV)
 refused      infeasible      ``switching_times`` says infeasible: the MV holding ``r`` at
                              rest is not strictly inside the MV limits
 refused      plan_invalid    ``switching_times`` says invalid (bad model or numbers)
@@ -35,6 +37,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from controller.identification import progress_text
 from controller.models import SOPDT
 from controller.switching import SwitchingResult, SwitchStatus, switching_times
 from schemas import codec
@@ -163,6 +166,9 @@ def controller_busy(msg: dict) -> str | None:
     now, or None.  It would refuse one itself; refusing here tells the operator why and
     keeps the refused value off the set-point key."""
     if msg.get("identifying") or msg.get("mode") == "STEP_TEST":
+        if msg.get("identification"):
+            # What the controller expects (controller.identification): how long to wait.
+            return f"the controller is {progress_text(msg['identification'])}"
         return "the controller is identifying its model (step test): try again after it"
     if msg.get("condition") == "BAD":
         return "the controller reports BAD (no PV samples): it cannot act on a set point"
@@ -284,12 +290,12 @@ def _not_ready(r: float, ctx: Context) -> tuple[str, str] | None:
             return "out_of_range", f"r={_fmt(r)} is outside the PV range [{_fmt(lo)}, {_fmt(hi)}]"
     if ctx.mv_min is None or ctx.mv_max is None:
         return "no_plant", "MV limits unknown: no plant description yet"
+    if ctx.busy is not None:            # before no_model: identifying says how long
+        return "controller_busy", ctx.busy
     if not ctx.models:
         return "no_model", "no model known yet (waiting for the controller's model_update)"
     if ctx.rest is None:
         return "no_state", "no rest point yet (no controller status with PV and MV)"
-    if ctx.busy is not None:
-        return "controller_busy", ctx.busy
     return None
 
 

@@ -168,3 +168,107 @@ def test_a_failsafe_trip_keeps_a_first_model_else_fails():
         assert bool(said) == (phase in (Phase.PREROLL, Phase.FITTING, Phase.STEP_BACK,
                                         Phase.FITTING_BACK))
         assert not idn.current(ticket) or not said
+
+
+# -- progress ---------------------------------------------------------------------------
+
+def _first_order(t_end, T=100.0, d=10.0, K=2.0, every=10.0, base=5.0):
+    """A first-order step response with dead time sampled every ``every`` s to ``t_end``."""
+    import math
+    n = int(t_end / every)
+    return [(i * every, base + (K * (1 - math.exp(-(i * every - d) / T)) if i * every > d
+                               else 0.0)) for i in range(n + 1)]
+
+
+def _settles_at(T=100.0, d=10.0, t_min=200.0):
+    """When the mode logic's rule (last third moved < 1 % of the change) first holds on
+    that response, by a fine scan (the independent truth)."""
+    import math
+    y = lambda t: 1 - math.exp(-(t - d) / T) if t > d else 0.0   # noqa: E731
+    tau = t_min
+    while abs(y(tau) - y(2 * tau / 3)) >= 0.01 * abs(y(tau)):
+        tau += 0.1
+    return tau
+
+
+def test_the_step_length_is_estimated_from_the_response_so_far():
+    from controller.identification import expected_step
+    truth = _settles_at()
+    assert 680 < truth < 700                               # about 7 time constants
+    assert expected_step(_first_order(20), 200, 20000) is None    # dead time: not moved
+    for t in (100, 200, 400):
+        assert abs(expected_step(_first_order(t), 200, 20000) - truth) < 0.02 * truth, t
+    # Flat (noise-free rest) or still accelerating: unknown, not a guess.
+    assert expected_step([(t, 1.0) for t in range(10)], 200, 20000) is None
+    assert expected_step([(float(t), t * t) for t in range(10)], 200, 20000) is None
+
+
+def test_progress_through_preroll_step_and_fit_says_when_set_points_are_taken():
+    idn, _ = ident(speed=30.0)
+    ctl = ctl_at_rest()
+    p = idn.progress(0.0, 0.5)
+    assert p["phase"] == "preroll" and p["expected"] == 20 * DT and p["accept_in"] is None
+    assert p["accept_at_least"] == pytest.approx(20 * DT + 200 * DT) and p["speed"] == 30.0
+    assert idn.progress(1.0, 0.5)["elapsed"] == pytest.approx(1.0)
+    idn.start(ctl)
+    t0 = ctl.t
+    resp = [(t0 + t, c) for t, c in _first_order(300, T=10.0, d=1.0, K=0.1, every=1.0,
+                                                              base=0.5)]
+    for t, c in resp[:41]:                                  # 40 s into the step
+        p = idn.progress(t, c)
+    truth = _settles_at(T=10.0, d=1.0, t_min=200 * DT)
+    assert p["phase"] == "step" and p["elapsed"] == pytest.approx(40.0)
+    assert p["expected"] == pytest.approx(truth, rel=0.05)
+    assert p["accept_in"] == pytest.approx(p["expected"] - 40.0)   # step_return optimal
+    ev = dict(step_done(ctl), t=t0 + truth)
+    idn.fitting(ev)
+    p = idn.progress(t0 + truth, 0.6)
+    assert p["phase"] == "fitting" and p["accept_in"] == 0.0 and p["expected"] is None
+    idn.identified(ctl, ev, MODEL, "ok")
+    assert idn.progress(t0 + truth + 1, 0.6) is None              # known: nothing to say
+
+
+def test_with_a_step_back_the_wait_includes_it_at_the_first_steps_length():
+    idn, _ = ident(step_return="step")
+    ctl = ctl_at_rest()
+    idn.start(ctl)
+    ev = dict(step_done(ctl), t=ctl.t + 50.0)              # the first step took 50 s
+    idn.fitting(ev)
+    assert idn.progress(10.0, 0.6)["accept_in"] == 50.0           # fitting, then the back
+    idn.identified(ctl, ev, MODEL, "ok")
+    idn.go_back(ctl, ev)
+    p = idn.progress(ctl.t + 5.0, 0.6)
+    assert p["phase"] == "step_back" and p["expected"] == 50.0
+    assert p["accept_in"] == pytest.approx(45.0) and "speed" not in p    # lockstep
+
+
+def test_progress_in_words():
+    from controller.identification import progress_text
+    p = {"phase": "step", "elapsed": 41.0, "expected": 120.0, "accept_in": 80.0,
+         "accept_at_least": 159.0, "speed": 30.0}
+    assert progress_text(p) == ("identifying: step test, 41 of ~120 s plant time; set "
+                                "points accepted in ~80 s plant time, ~2.7 s wall at 30x")
+    p.update(expected=None, accept_in=None, speed=None)
+    assert progress_text(p) == ("identifying: step test, 41 s plant time, its length not "
+                                "known yet; set points accepted in at least 159 s plant time")
+    assert "once the fit is adopted" in progress_text({**p, "phase": "fitting", "accept_in": 0.0})
+
+
+def test_the_status_carries_the_progress_and_validates_with_and_without_it():
+    from controller import wire
+    from schemas import codec
+    idn, _ = ident(speed=30.0)
+    ctl = ctl_at_rest()
+    idn.start(ctl)
+
+    def status(progress):
+        msg = wire.status_message(ctl.status(), condition="OK", identifying=True,
+                                  models_known=False, extra={}, progress=progress)
+        return codec.decode("controller_status",
+                            codec.encode("controller_status", {"loop": "L", "seq": 0, **msg}))
+
+    got = status(idn.progress(ctl.t, ctl.pv))["identification"]
+    assert got["phase"] == "step" and got["speed"] == 30.0 and got["expected"] is None
+    assert "identification" not in status(None)              # a status as before
+    with pytest.raises(codec.WireError):
+        status({**got, "phase": "resting"})

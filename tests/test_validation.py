@@ -168,6 +168,24 @@ def test_controller_busy_from_status():
     assert "BAD" in controller_busy({**st, "condition": "BAD"})
 
 
+def test_identifying_the_refusal_says_how_long_to_wait_before_no_model():
+    """While the step test runs nothing is known (no model yet): the refusal is the
+    controller's, with the wait it reports in plant time and, realtime, wall time."""
+    from supervisor.validation import observe_status
+    st = {"loop": LOOP, "t": 64.0, "mode": "STEP_TEST", "condition": "OK", "pv": 0.5,
+          "mv": 0.5, "sp": 0.5, "identifying": True, "models": None,
+          "identification": {"phase": "step", "elapsed": 41.0, "expected": 120.0,
+                             "accept_in": 80.0, "accept_at_least": 159.0, "speed": 30.0}}
+    c = ctx(models={})
+    observe_status(c, st)
+    d = check_setpoint(0.6, c)
+    assert d.category == "controller_busy", d
+    assert "80 s plant time, ~2.7 s wall at 30x" in d.reason and "41 of ~120 s" in d.reason
+    del st["identification"]["speed"]                       # lockstep: plant time only
+    observe_status(c, st)
+    assert check_setpoint(0.6, c).reason.endswith("set points accepted in ~80 s plant time")
+
+
 def test_decode_request_returns_request():
     msg, bad = decode_request(req(r=1, request_id="x"), LOOP)
     assert bad is None and msg["r"] == 1.0 and isinstance(msg["r"], float)
