@@ -25,7 +25,6 @@ shows a traceback).  See :mod:`controller.service` for what is published where.
 """
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -35,7 +34,7 @@ from schemas import keys
 from runtime.reporting import logger
 from runtime.cli import (CliError, add_site_arguments, arg_type, close_hosted, finite,
                          loop_name, number, parse_range, Parser, positive, read_json,
-                         run_main, site_loops, site_settings, Usage)
+                         run_main, site_loops, site_settings, Usage, stop_on_signals)
 
 from .arrivals import default_pv_timeout
 from .models import PARAMS, SOPDT
@@ -204,9 +203,7 @@ def run(argv: list[str] | None = None) -> int:
 
     from .service import run_controllers
 
-    stop = threading.Event()                 # handlers first: a SIGTERM at start-up
-    for sig in (signal.SIGTERM, signal.SIGINT):  # still ends cleanly
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         zs = session.open_session(zsettings)
     except session.SessionError as e:

@@ -33,6 +33,7 @@ COMMANDS = {
     "status": ("status", "every loop: services alive, PV, SP, MV, mode, model"),
     "setpoint": ("setpoint", "request a new set point through the supervisor"),
     "watch": ("watch", "live view: PV, SP, MV, mode, countdown, trend"),
+    "foxglove": ("foxglove", "serve the site's loops live to Foxglove (WebSocket)"),
     "down": ("down", "stop every service of the site"),
     "restart": ("restart", "stop one service of the site and start it again with its "
                            "recorded command line"),

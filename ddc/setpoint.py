@@ -5,8 +5,6 @@ from __future__ import annotations
 import math
 import uuid
 
-from schemas import codec, keys
-
 from .common import fmt, print_json
 from .sitecmd import add_state_arg, connect, pick_loop, site_info, site_of
 
@@ -28,17 +26,11 @@ def add_parser(sub) -> None:
 def request(session, loop: str, r: float, preview: bool = False, timeout: float = 5.0,
             source: str = "ddc setpoint") -> dict:
     """Send one setpoint_request; the decoded setpoint_reply (or a local ``refused``)."""
+    from supervisor.client import ask
     req = {"loop": loop, "r": r, "request_id": uuid.uuid4().hex[:16], "source": source}
     if preview:
         req["preview"] = True
-    for reply in session.get(keys.supervisor_request(loop), payload=codec.encode("setpoint_request", req),
-                             timeout=timeout):
-        try:
-            return codec.decode("setpoint_reply", reply.ok.payload.to_bytes(), loop=loop)
-        except (codec.WireError, AttributeError, ValueError) as e:
-            return {"loop": loop, "status": "invalid", "reason": f"unreadable reply: {e}"}
-    return {"loop": loop, "status": "refused",
-            "reason": f"no supervisor answered for loop {loop!r} within {timeout:g} s"}
+    return ask(session, req, timeout)
 
 
 def run(args) -> int:

@@ -17,13 +17,11 @@ session is what ``ddc status`` shows (its liveliness token is missing).
 """
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
-import threading
 import time
 
-from runtime.cli import CliError, Parser, positive, run_main
+from runtime.cli import CliError, Parser, positive, run_main, stop_on_signals
 from runtime.reporting import logger
 
 from .backoff import Backoff
@@ -149,9 +147,7 @@ def run(argv=None) -> int:
     if not info or not info.get("commands"):
         raise CliError(f"no site in {site.dir}", code=2)
     say = logger(WATCHDOG)
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     dog = Watchdog(site, info["commands"], say=lambda text: say(_stamped(text)))
     say(_stamped(f"watching {', '.join(dog.commands)} every {args.poll:g} s"))
     while not stop.wait(args.poll):

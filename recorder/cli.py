@@ -10,13 +10,11 @@ Exit codes: 0 stopped by SIGTERM/SIGINT (the files closed properly), 1 a runtime
 """
 from __future__ import annotations
 
-import signal
 import sys
-import threading
 
 from runtime import session
 from runtime.cli import (CliError, add_site_arguments, loop_name, Parser, positive,
-                         run_main, site_loops, site_settings, Usage)
+                         run_main, site_loops, site_settings, Usage, stop_on_signals)
 from schemas import keys
 
 from .service import CHANNEL, Recorder, say, run_recorders
@@ -127,9 +125,7 @@ def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     names, zsettings = _loops(args)
     # Handlers first: a SIGTERM during start-up still ends cleanly.
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     recs = [Recorder(n, args.runs, args.rotate_mb * 1e6, args.rotate_s) for n in names]
     if not _open_files(recs):
         return 1

@@ -244,3 +244,15 @@ def close_hosted(stop, threads, services, session, say=None) -> None:
             service.close()
     finally:
         session.close()
+
+
+def stop_on_signals():
+    """A ``threading.Event`` that SIGTERM and SIGINT set: a service's stop flag.  Install
+    it before anything slow, so a SIGTERM during start-up still ends cleanly; the
+    handler only sets the flag (the service's loop sees it and closes its files)."""
+    import signal
+    import threading
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop

@@ -23,9 +23,7 @@ from __future__ import annotations
 
 import argparse
 import re
-import signal
 import sys
-import threading
 
 from runtime import acl
 from runtime.cli import CliError, Parser, Usage, run_main
@@ -33,6 +31,7 @@ from runtime.reporting import logger
 from runtime.session import (DEFAULT_ENDPOINT, SessionError, Settings, load_config,
                              open_session, parse_endpoints)
 from schemas import keys
+from .cli import stop_on_signals
 
 PROG = "python -m runtime.router"
 # Zenoh's id syntax: up to 128 bits in lowercase hex, no leading zero.
@@ -202,9 +201,7 @@ def run(argv=None) -> int:
         except Exception as e:                     # zenoh refuses a value
             raise Usage(str(e).splitlines()[0]) from None
         return 0
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         session = open_session(settings)
     except SessionError as e:                      # zenoh refuses: port in use, bad endpoint

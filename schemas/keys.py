@@ -13,6 +13,9 @@ One loop (one plant, its controller, its supervisor) owns the subtree ``ddc/<loo
     ddc/<loop>/status/supervisor    supervisor_status  supervisor -> anyone
     ddc/<loop>/plant/describe       queryable: reply plant_description
     ddc/<loop>/supervisor/request   queryable: query setpoint_request, reply setpoint_reply
+    ddc/<loop>/supervisor/reply     setpoint_reply     Foxglove only: the bridge's reply to
+                                    a request a Foxglove client published
+                                    (not a Zenoh key: nothing is put on it)
     ddc/<loop>/alive/<service>      liveliness token while <service> runs
     ddc/_site/alive/<router>        liveliness token while a router runs (router,
                                     router-2, ... with several)
@@ -27,7 +30,7 @@ import re
 __all__ = ["ROOT", "NAME_PATTERN", "SERVICES", "TOPICS", "QUERYABLES", "check_loop",
            "check_service", "pv", "mv", "setpoint", "model", "event", "fit",
            "controller_status", "plant_status", "supervisor_status", "plant_describe",
-           "supervisor_request",
+           "supervisor_request", "supervisor_reply", "FOXGLOVE_TOPICS",
            "alive", "alive_all", "router_alive", "site_all", "loop_all", "topic_of"]
 
 ROOT = "ddc"
@@ -54,6 +57,11 @@ TOPICS = {
 QUERYABLES = {
     "plant/describe": (None, "plant_description"),
     "supervisor/request": ("setpoint_request", "setpoint_reply"),
+}
+
+#: Topics of the Foxglove bridge alone (no Zenoh key): key suffix -> message kind.
+FOXGLOVE_TOPICS = {
+    "supervisor/reply": "setpoint_reply",
 }
 
 
@@ -125,6 +133,12 @@ def plant_describe(loop: str) -> str:
 def supervisor_request(loop: str) -> str:
     """Queryable of the supervisor: setpoint_request in, setpoint_reply out."""
     return _key(loop, "supervisor/request")
+
+
+def supervisor_reply(loop: str) -> str:
+    """Foxglove topic (not a Zenoh key) of the bridge's replies to the set-point requests
+    Foxglove clients publish on :func:`supervisor_request`."""
+    return _key(loop, "supervisor/reply")
 
 
 def alive(loop: str, service: str) -> str:

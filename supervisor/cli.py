@@ -21,7 +21,6 @@ line on stderr (``DDC_DEBUG=1`` shows a traceback).
 from __future__ import annotations
 
 import re
-import signal
 import sys
 import threading
 
@@ -29,7 +28,7 @@ from runtime import session
 from runtime.reporting import logger
 from runtime.cli import (CliError, add_site_arguments, arg_type, close_hosted, nonnegative,
                          parse_range, Parser, positive, run_main, site_loops,
-                         site_settings, Usage)
+                         site_settings, Usage, stop_on_signals)
 from schemas import keys
 
 from . import options
@@ -160,9 +159,7 @@ def run(argv: list[str] | None = None) -> int:
 
     logs = _request_logs(cfgs)
     # Handlers first: a SIGTERM during start-up (waiting for the plant) still ends cleanly.
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         zs = session.open_session(zsettings)
     except session.SessionError as e:

@@ -67,7 +67,8 @@ def test_bad_arguments_one_line_nonzero_no_traceback(args):
 
 
 def test_help_on_every_command():
-    for cmd in ("times", "table", "sim", "fit", "demo", "up", "down", "status", "setpoint", "watch"):
+    for cmd in ("times", "table", "sim", "fit", "demo", "up", "down", "status", "setpoint", "watch",
+                "foxglove"):
         code, out, _ = ddc(cmd, "--help")
         assert code == 0 and "usage" in out
 
@@ -209,13 +210,14 @@ def test_every_command_is_listed_with_its_own_help_line():
 
 
 _HEAVY = ("numpy", "scipy", "zenoh", "mcap", "zstandard", "matplotlib", "plant_sim.linear",
-          "controller")
+          "controller", "foxglove")
 #: Light controller modules a command may name at start-up (ddc log: the file reader).
 _LIGHT = ("controller", "controller.transient_file")
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["status"], ["setpoint", "--help"],
-                                  ["log", "--help"], ["up", "--help"], ["down"]])
+                                  ["log", "--help"], ["up", "--help"], ["down"],
+                                  ["foxglove", "--help"]])
 def test_a_command_loads_only_what_it_needs(argv, tmp_path):
     """Sub-commands are imported when chosen, plants are named without importing them:
     listing or refusing imports none of the heavy modules (what makes start-up slow)."""

@@ -3,7 +3,8 @@ import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("schemas", "runtime", "plant_sim", "controller", "supervisor", "recorder", "ddc")
+PACKAGES = ("schemas", "runtime", "plant_sim", "controller", "supervisor", "recorder",
+            "foxglove_bridge", "ddc")
 
 
 def test_layout_lists_every_module_under_its_package():

@@ -1,6 +1,7 @@
 """The layering a reader sees from the folder list: every import points down.
 
-    schemas  <  runtime  <  plant_sim  <  controller  <  supervisor  <  recorder  <  ddc
+    schemas  <  runtime  <  plant_sim  <  controller  <  supervisor  <  recorder
+             <  foxglove_bridge  <  ddc
 
 (``bench`` and ``tests`` sit above everything.)  The mathematics -- plant models,
 switching times, model responses, fitting, PID, the controller's mode logic, the
@@ -15,7 +16,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = ("schemas", "runtime", "plant_sim", "controller", "supervisor", "recorder", "ddc")
+LAYERS = ("schemas", "runtime", "plant_sim", "controller", "supervisor", "recorder",
+          "foxglove_bridge", "ddc")
 
 #: The adapters of the service packages: the modules that may do I/O.  Every other
 #: module of these packages is mathematics.
@@ -23,7 +25,9 @@ ADAPTERS = {
     "plant_sim": ("__init__", "__main__", "cli", "service"),
     "controller": ("__init__", "__main__", "cli", "service", "learning", "adapt", "outbox",
                    "recording", "transient_log", "transient_file", "wire", "warmstart"),
-    "supervisor": ("__init__", "__main__", "cli", "service", "options", "requestlog"),
+    "supervisor": ("__init__", "__main__", "cli", "service", "options", "requestlog",
+                   "client"),
+    "foxglove_bridge": ("__init__", "__main__", "cli", "service", "client"),
 }
 MATH = {pkg: tuple(sorted(p.stem for p in (ROOT / pkg).glob("*.py") if p.stem not in names))
         for pkg, names in ADAPTERS.items()}

@@ -1,0 +1,55 @@
+"""``ddc foxglove``: watch the running site live in Foxglove (the bridge,
+:mod:`foxglove_bridge`, in the foreground as the operator), and the bridge's command
+line ``ddc up --foxglove`` starts in the background."""
+from __future__ import annotations
+
+from .sitecmd import add_state_arg, site_info, site_of
+
+#: Foxglove's conventional WebSocket port.
+PORT = 8765
+
+
+def add_parser(sub) -> None:
+    from foxglove_bridge.cli import port_number
+    p = sub.add_parser("foxglove", help="serve the site's loops live to Foxglove (WebSocket)",
+                       description="Bridges every loop of the running site (or --loop) to "
+                       "a Foxglove WebSocket server until Ctrl-C: one channel per key with "
+                       "its JSON Schema, the topics of the MCAP files, log time = plant "
+                       "time. In Foxglove: Open connection, Foxglove WebSocket, "
+                       "ws://localhost:PORT; layout deploy/foxglove/ddc-loop.json. "
+                       "Set-point requests published on ddc/<loop>/supervisor/request go "
+                       "through the supervisor; replies on ddc/<loop>/supervisor/reply.")
+    add_state_arg(p)
+    p.add_argument("--loop", action="append", default=None,
+                   help="loop to bridge, repeatable (default: every loop of the site)")
+    p.add_argument("--port", type=port_number, default=PORT,
+                   help=f"WebSocket port (default {PORT})")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to serve on (default 127.0.0.1: this machine only)")
+    p.set_defaults(run=run)
+
+
+def bridge_argv(info: dict, loops, port: int, host: str = "127.0.0.1") -> list[str]:
+    """The bridge's arguments (after ``python -m foxglove_bridge``) for ``loops`` of the
+    site of ``info``: a client of every router, with the operator's identity and
+    certificate where the site has them."""
+    argv = [a for lp in loops for a in ("--loop", lp)]
+    argv += ["--host", host, "--port", str(port), "--zmode", "client",
+             "--connect", ",".join(info.get("endpoints") or [info["endpoint"]])]
+    if info.get("auth_file"):
+        argv += ["--auth-file", info["auth_file"]]
+    if info.get("zenoh_config"):
+        argv += ["--zenoh-config", info["zenoh_config"]]
+    return argv
+
+
+def run(args) -> int:
+    from foxglove_bridge.cli import run as bridge
+    from .common import CliError
+    info = site_info(site_of(args))
+    loops = args.loop or info.get("loops") or [info["loop"]]
+    unknown = sorted(set(loops) - set(info.get("loops") or [info["loop"]]))
+    if unknown:
+        raise CliError(f"no loop {', '.join(unknown)} in this site "
+                       f"(loops: {', '.join(info.get('loops') or [info['loop']])})")
+    return bridge(bridge_argv(info, loops, args.port, args.host))

@@ -1,0 +1,222 @@
+"""The live Foxglove bridge through real processes: ``ddc up`` (behind the ACL), ``ddc
+foxglove``, and a client speaking Foxglove's WebSocket protocol (foxglove_bridge.client):
+channels with the schemas of schemas/, PV samples that validate, set-point requests that
+go through the supervisor, bad ones that never reach the controller."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jsonschema
+import pytest
+
+from foxglove_bridge.client import Client
+from schemas import codec, keys
+from zenoh_fixtures import free_port
+
+ROOT = Path(__file__).resolve().parents[1]
+DDC = [sys.executable, "-m", "ddc"]
+USERS = str(ROOT / "deploy" / "zenoh" / "users.txt")
+LOOP = "L1"
+
+
+def ddc(*args, timeout=120):
+    p = subprocess.run([*DDC, *args], capture_output=True, text=True, timeout=timeout)
+    return p.returncode, p.stdout, p.stderr
+
+
+def schema_file(kind: str) -> dict:
+    """The contract as written in schemas/, read independently of the codec."""
+    return json.loads((ROOT / "schemas" / f"{kind}.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def bridge(tmp_path_factory):
+    """A lockstep loop behind the ACL and ``ddc foxglove`` serving it: ``(url, state)``."""
+    state = tmp_path_factory.mktemp("fox") / "state"
+    code, out, err = ddc("up", "--state", str(state), "--lockstep", "--plant", "second-order",
+                         "--loop", LOOP, "--model", "1.3,28,0.3,0.2", "--users", USERS)
+    assert code == 0, out + err
+    port = free_port()
+    log = open(state / "foxglove-test.log", "w")
+    proc = subprocess.Popen([*DDC, "foxglove", "--state", str(state), "--port", str(port)],
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 30
+        while "serving" not in (state / "foxglove-test.log").read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, \
+                (state / "foxglove-test.log").read_text()
+            time.sleep(0.1)
+        yield f"ws://127.0.0.1:{port}", state
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=15)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            ddc("down", "--state", str(state))
+    assert proc.returncode == 0, (state / "foxglove-test.log").read_text()
+
+
+def topic(suffix: str) -> str:
+    return f"{keys.ROOT}/{LOOP}/{suffix}"
+
+
+def test_channels_are_the_keys_with_their_schemas(bridge):
+    url, _ = bridge
+    with Client(url) as c:
+        assert c.wait_for(lambda: c.info and len(c.channels) >= len(keys.TOPICS) + 1)
+        assert c.subprotocol == "foxglove.sdk.v1"
+        assert {"clientPublish", "time"} <= set(c.info["capabilities"])
+        expected = {topic(s): k for s, k in {**keys.TOPICS, **keys.FOXGLOVE_TOPICS}.items()}
+        assert set(c.by_topic) == set(expected)
+        for t, kind in expected.items():
+            ch = c.by_topic[t]
+            assert (ch["encoding"], ch["schemaName"], ch["schemaEncoding"]) == \
+                ("json", kind, "jsonschema")
+            assert json.loads(ch["schema"]) == schema_file(kind)
+
+
+def test_only_the_protocol_s_names_are_accepted(bridge):
+    from websockets.exceptions import InvalidStatus
+    url, _ = bridge
+    # The archived servers' name alone: the SDK refuses the handshake (HTTP 400).
+    with pytest.raises(InvalidStatus):
+        Client(url, subprotocols=["foxglove.websocket.v1"])
+
+
+def test_pv_samples_arrive_in_order_and_validate_with_plant_time(bridge):
+    url, _ = bridge
+    pv = []
+    with Client(url) as c:
+        assert c.wait_for(lambda: topic("pv") in c.by_topic)
+        c.subscribe([topic("pv"), topic("status/controller")])
+        check = jsonschema.Draft202012Validator(schema_file("pv_sample"))
+
+        def got(t, ns, payload):
+            if t == topic("pv"):
+                msg = json.loads(payload)
+                check.validate(msg)
+                pv.append((ns, msg))
+        assert c.wait_for(lambda: len(pv) >= 200, timeout=20, on_message=got)
+        assert c.times, "the server broadcasts the plant time"
+    for ns, msg in pv:
+        assert ns == round(msg["t"] * 1e9) and msg["loop"] == LOOP
+    seqs = [m["seq"] for _, m in pv]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+
+
+class Seen:
+    """Every reply and controller status a client receives, kept across waits."""
+
+    def __init__(self, c: Client) -> None:
+        self.c, self.replies, self.counters = c, [], []
+
+    def __call__(self, t, ns, payload) -> None:
+        if t == topic("supervisor/reply"):
+            self.replies.append(codec.decode("setpoint_reply", payload, LOOP))
+        elif t == topic("status/controller"):
+            self.counters.append(json.loads(payload)["counters"])
+
+    def reply(self, match, timeout: float = 15.0) -> dict:
+        found = lambda: [r for r in self.replies if match(r)]        # noqa: E731
+        assert self.c.wait_for(found, timeout=timeout, on_message=self), self.replies
+        return found()[0]
+
+    def received(self, timeout: float = 15.0) -> int:
+        """setpoints_received of a controller status newer than now."""
+        n = len(self.counters)
+        assert self.c.wait_for(lambda: len(self.counters) > n + 1, timeout, on_message=self)
+        return self.counters[-1].get("setpoints_received", 0)
+
+
+def test_requests_go_through_the_supervisor_and_bad_ones_never_reach_the_controller(bridge):
+    url, state = bridge
+    with Client(url) as c:
+        assert c.wait_for(lambda: topic("supervisor/reply") in c.by_topic)
+        c.subscribe([topic("supervisor/reply"), topic("status/controller"), topic("setpoint")])
+        seen = Seen(c)
+        before = seen.received()
+        c.advertise(1, topic("supervisor/request"))
+        c.advertise(2, topic("setpoint"))                 # straight onto the key: never
+        c.advertise(3, topic("supervisor/request"), encoding="cbor")
+        time.sleep(0.3)
+        bad = [(b'{"loop": "L1", "r": 0.6, "request_id": "x1", "extra": 1}', "schema"),
+               (b'{"loop": "other", "r": 0.6, "request_id": "x2"}', "wrong_loop"),
+               (b'not json', "not_json")]
+        for payload, _ in bad:
+            c.publish(1, payload)
+        c.publish(2, codec.encode("setpoint", {"loop": LOOP, "r": 0.6, "seq": 10**9}))
+        c.publish(3, b'{"loop": "L1", "r": 0.6, "request_id": "x3"}')
+        c.publish(1, b'{"loop": "L1", "r": 1e6, "request_id": "far"}')
+        far = seen.reply(lambda r: r.get("request_id") == "far")
+        assert (far["status"], far["category"]) == ("refused", "infeasible"), far
+        c.publish(1, b'{"loop": "L1", "r": 0.6, "request_id": "ok", "source": "test"}')
+        ok = seen.reply(lambda r: r.get("request_id") == "ok")
+        assert ok["status"] == "accepted" and ok["plan"]["t2"] > 0, ok
+        for rid, category in [("x1", "schema"), ("x2", "wrong_loop")]:
+            rep = seen.reply(lambda r: r.get("request_id") == rid or category in r["reason"])
+            assert (rep["status"], rep["category"]) == ("invalid", category), rep
+        cbor = seen.reply(lambda r: "cbor" in r["reason"])
+        assert (cbor["status"], cbor["category"]) == ("invalid", "not_json")
+        assert len(seen.replies) == 6, seen.replies      # 3 bad, cbor, far, ok: not the key
+        assert any("refused" in s["message"] for s in c.statuses)
+        time.sleep(1.0)
+        after = seen.received()
+    # Exactly the accepted request reached the controller; the supervisor saw no bad one.
+    assert after - before == 1
+    log = [json.loads(x) for x in (state / "requests" / f"{LOOP}.jsonl").read_text().splitlines()]
+    ids = [e.get("request_id") or (e.get("request") or {}).get("request_id") for e in log]
+    assert "ok" in ids and "far" in ids and not {"x1", "x2", "x3"} & set(ids), log
+    sources = [json.dumps(e) for e in log if "ok" in json.dumps(e)]
+    assert any("foxglove client" in s and "test" in s for s in sources), sources
+
+
+# -- the checks alone (foxglove_bridge.requests, pure) -----------------------------------
+
+from foxglove_bridge import requests  # noqa: E402
+
+TOPICS = requests.request_topics([LOOP, "L2"])
+
+
+def test_a_request_is_checked_and_signed_with_its_client():
+    req = requests.check(TOPICS, topic("supervisor/request"), "json",
+                         b'{"loop": "L1", "r": 0.7, "source": "' + b"s" * 128 + b'"}',
+                         "foxglove client 4")
+    assert req.loop == LOOP and req.msg["r"] == 0.7 and len(req.msg["request_id"]) == 16
+    assert req.msg["source"].startswith("foxglove client 4: sss")
+    assert len(req.msg["source"]) == requests.SOURCE_CHARS
+    codec.encode("setpoint_request", req.msg)                 # still a valid request
+
+
+@pytest.mark.parametrize("where, encoding, data, category, reply", [
+    ("ddc/L1/setpoint", "json", b'{"loop": "L1", "r": 1}', "topic", None),
+    ("ddc/L3/supervisor/request", "json", b'{"loop": "L3", "r": 1}', "topic", None),
+    ("ddc/L2/supervisor/request", "protobuf", b'\x08\x01', "encoding", "not_json"),
+    ("ddc/L2/supervisor/request", "json", b'{"loop": "L1", "r": 1}', "wrong_loop", "wrong_loop"),
+    ("ddc/L2/supervisor/request", "json", b'{"loop": "L2", "r": NaN}', "non_finite", "non_finite"),
+    ("ddc/L2/supervisor/request", "json", b'{"loop": "L2", "r": "1"}', "schema", "schema"),
+    ("ddc/L2/supervisor/request", "json", b'', "not_json", "not_json"),
+])
+def test_what_is_not_a_usable_request_is_rejected_with_a_reply(where, encoding, data,
+                                                               category, reply):
+    with pytest.raises(requests.Rejected) as e:
+        requests.check(TOPICS, where, encoding, data, "foxglove client 1")
+    assert e.value.category == category
+    if reply is None:
+        assert e.value.reply is None
+    else:
+        rep = e.value.reply
+        assert (rep["loop"], rep["status"], rep["category"]) == ("L2", "invalid", reply)
+        codec.encode("setpoint_reply", rep)
+
+
+def test_a_rejected_request_keeps_its_id_for_the_reply():
+    with pytest.raises(requests.Rejected) as e:
+        requests.check(TOPICS, topic("supervisor/request"), "json",
+                       b'{"loop": "L1", "r": 1, "request_id": "abc", "x": 0}', "c")
+    assert e.value.reply["request_id"] == "abc"
