@@ -435,6 +435,8 @@ def progress_text(p: dict) -> str:
         tail = "set points accepted once the fit is adopted"
     elif left is not None:
         tail = f"set points accepted in ~{_wait(left, speed)}"
+    elif (p.get("accept_at_least") or 0.0) > 0:
+        tail = f"set points accepted in at least {_wait(p['accept_at_least'], speed)}"
     else:
-        tail = f"set points accepted in at least {_wait(p.get('accept_at_least') or 0.0, speed)}"
+        tail = "set points accepted once the step has settled"
     return f"identifying: {head}; {tail}"

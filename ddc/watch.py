@@ -3,9 +3,10 @@
 The trend is PV, SP and MV side by side over one time axis (three aligned sparklines,
 PV and SP on one scale) long enough to show a whole transient of the loop's plant: 1.5
 times the plan's t5 of the current or last transient, else twice the model's lags and
-dead time, else the identification step's expected length, else 200 sample periods.
+dead time, else 200 sample periods; a step test's, 1.5 times its expected length.
 Through a transient the axis runs to just past its t5, so the trend fills in towards
-the marks ``0`` (the change), ``2``, ``4`` and ``5`` (t2, t4, t5) under it.
+the marks ``0`` (the change), ``2``, ``4`` and ``5`` (t2, t4, t5) under it (a step
+test: ``0`` at the step and ``|`` at its expected end).
 
 :func:`render` is pure (plain data in, text out); :func:`run` only gathers the data.
 """
@@ -31,6 +32,8 @@ WIDTH = 72
 T5_SPAN = 1.5
 #: ... and ends this many times t5 after its change while it is the latest.
 T5_END = 1.1
+#: The time axis's marks after the change's ``0``, by the key of their time.
+MARKS = (("2", "t2"), ("4", "t4"), ("5", "t5"), ("|", "t_end"))
 #: Samples kept (the longest window: a step test of 20,000 sample periods).
 KEEP = 20000
 
@@ -64,26 +67,40 @@ def sparkline(values, width: int = 60, lo: float | None = None,
                    for x in v)
 
 
+def _length(transient: dict) -> float | None:
+    """A transient's length after its change, s: its t5, or a step test's expected
+    length (``t_end``)."""
+    return transient.get("t5") or transient.get("t_end")
+
+
 def window(now: float, scale: float, transient: dict | None) -> tuple[float, float]:
     """The trend's plant-time span ``(lo, hi)``, s: ``scale`` s long, ending now, or
-    while the transient (``{"t_start", "t5"}``, s) is still to end, just past its t5."""
+    while the transient (``{"t_start", "t5"}``, s; a step test's ``t_end`` for t5) is
+    still to end, just past its end."""
     hi = now
-    if transient:
-        hi = max(now, transient["t_start"] + T5_END * transient["t5"])
+    if transient and _length(transient):
+        hi = max(now, transient["t_start"] + T5_END * _length(transient))
     return hi - scale, hi
 
 
 def trend_scale(ctl: dict | None, transient: dict | None, dt: float) -> float:
     """How much plant time (s) the trend shows (see the module docstring)."""
-    if transient and transient.get("t5"):
-        return T5_SPAN * transient["t5"]
+    if transient and _length(transient):
+        return T5_SPAN * _length(transient)
     m = ((ctl or {}).get("models") or {}).get("up") or {}
     if m.get("T"):
         return 2.0 * m["T"] * (1.0 + m.get("b", 0.0) + m.get("d", 0.0))
-    ident = (ctl or {}).get("identification") or {}
-    if ident.get("expected") and ident.get("phase") in ("step", "step_back"):
-        return T5_END * ident["expected"]
     return 200.0 * dt
+
+
+def step_view(ctl: dict | None) -> dict | None:
+    """The step test under way as a transient for the trend (``{"t_start", "t_end"}``:
+    the step and its expected end, s), None when none runs or its length is unknown."""
+    ident = (ctl or {}).get("identification") or {}
+    if ident.get("phase") not in ("step", "step_back") or not ident.get("expected") \
+            or ctl.get("t") is None:
+        return None
+    return {"t_start": ctl["t"] - ident["elapsed"], "t_end": ident["expected"]}
 
 
 def columns(trend, lo: float, hi: float, width: int = WIDTH) -> list[tuple | None]:
@@ -117,13 +134,13 @@ def column_of(t: float, lo: float, hi: float, width: int = WIDTH) -> int | None:
 def time_axis(lo: float, hi: float, transient: dict | None, width: int = WIDTH) -> str:
     """The axis under the trend: ``0`` at the change and ``2``, ``4``, ``5`` at its t2,
     t4 and t5 (``transient``: ``{"t_start", "t2", "t4", "t5"}``, times after the
-    change, s), dots elsewhere."""
+    change, s; a step test's expected end ``t_end`` is ``|``), dots elsewhere."""
     axis = ["·"] * width
     if transient:
         t0 = transient["t_start"]
-        for mark, t in (("0", t0), ("2", t0 + transient["t2"]), ("4", t0 + transient["t4"]),
-                        ("5", t0 + transient["t5"])):
-            c = column_of(t, lo, hi, width)
+        marks = [("0", 0.0)] + [(m, transient[k]) for m, k in MARKS if k in transient]
+        for mark, after in marks:
+            c = column_of(t0 + after, lo, hi, width)
             if c is not None:
                 axis[c] = mark
     return "".join(axis)
@@ -174,8 +191,9 @@ def render(loop: str, desc: dict, ctl: dict | None, plant: dict | None, trend,
         lines.append("  supervisor: no status")
     if sup:
         lines.append(_supervisor_line(sup, pu))
-    scale = trend_scale(ctl, transient, float(desc.get("dt") or 1.0))
-    lines += trend_lines(list(trend), transient, scale, desc, width)
+    shown = step_view(ctl) or transient
+    scale = trend_scale(ctl, shown, float(desc.get("dt") or 1.0))
+    lines += trend_lines(list(trend), shown, scale, desc, width)
     return "\n".join(lines)
 
 

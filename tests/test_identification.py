@@ -252,6 +252,8 @@ def test_progress_in_words():
     assert progress_text(p) == ("identifying: step test, 41 s plant time, its length not "
                                 "known yet; set points accepted in at least 159 s plant time")
     assert "once the fit is adopted" in progress_text({**p, "phase": "fitting", "accept_in": 0.0})
+    assert progress_text({**p, "elapsed": 250.0, "accept_at_least": 0.0}).endswith(
+        "set points accepted once the step has settled")
 
 
 def test_the_status_carries_the_progress_and_validates_with_and_without_it():

@@ -1,7 +1,7 @@
 """ddc watch's frame (ddc.watch.render and its parts): pure functions on hand-built
 statuses and samples, no Zenoh."""
 from ddc.watch import (BARS, T5_END, T5_SPAN, WIDTH, column_of, columns, render, sparkline,
-                       time_axis, transient_from_status, trend_scale, window)
+                       step_view, time_axis, transient_from_status, trend_scale, window)
 
 DESC = {"name": "water-tank", "pv_units": "degF", "mv_units": "kW", "mv_min": 0.0,
         "mv_max": 2.0, "dt": 1.0}
@@ -29,7 +29,7 @@ def trend_rows(frame: str) -> dict:
         head = line[:5].strip()
         if head in ("PV", "SP", "MV") and len(line) >= 5 + WIDTH:
             rows[head] = body
-        elif line.startswith("     ") and set(body) <= set("·0245"):
+        elif line.startswith("     ") and set(body) <= set("·0245|"):
             rows["axis"] = body
     return rows
 
@@ -53,13 +53,28 @@ def test_the_window_covers_the_whole_transient_and_runs_past_t5_while_it_is_on()
     lo, hi = window(130.0, scale, TR)                # 30 s into it: the axis runs on
     assert hi == 100.0 + T5_END * 150.0 and lo == hi - scale and lo < 100.0
     assert window(500.0, scale, TR) == (500.0 - scale, 500.0)    # long after: now
-    # Before any plan: the model's lags and dead time, else the step's expected
-    # length, else 200 sample periods; never a fixed number of samples.
+    # Before any plan: the model's lags and dead time, else 200 sample periods; never
+    # a fixed number of samples.
     model = {"models": {"up": {"Kp": 1.0, "T": 100.0, "b": 0.5, "d": 0.1}}}
     assert trend_scale(model, None, 1.0) == 2 * 100.0 * 1.6
-    ident = {"identification": {"phase": "step", "expected": 1000.0}}
-    assert trend_scale(ident, None, 1.0) == T5_END * 1000.0
     assert trend_scale(None, None, 0.5) == 100.0
+
+
+def test_a_step_test_is_shown_whole_from_the_step_to_its_expected_end():
+    ctl = {"t": 500.0, "mode": "STEP_TEST", "identification": {
+        "phase": "step", "elapsed": 400.0, "expected": 1000.0, "accept_in": 600.0,
+        "accept_at_least": 0.0}}
+    view = step_view(ctl)
+    assert view == {"t_start": 100.0, "t_end": 1000.0}
+    lo, hi = window(500.0, trend_scale(ctl, view, 1.0), view)
+    assert (lo, hi) == (100.0 + T5_END * 1000.0 - T5_SPAN * 1000.0, 100.0 + T5_END * 1000.0)
+    axis = time_axis(lo, hi, view)
+    assert axis.index("0") == column_of(100.0, lo, hi)
+    assert axis.index("|") == column_of(1100.0, lo, hi)
+    frame = render("L", DESC, ctl, None, [(t, 1.0, 1.0, 0.5) for t in range(0, 501)])
+    assert trend_rows(frame)["axis"] == axis
+    assert step_view({**ctl, "identification": {**ctl["identification"], "expected": None}}) \
+        is None
 
 
 def test_columns_hold_the_last_sample_and_leave_the_future_blank():
