@@ -120,6 +120,7 @@ class Identification:
         self._seen: tuple | None = None     # (phase, generation) _since belongs to
         self._points: list[tuple[float, float]] = []   # (t, pv) of the step under way
         self._first_len: float | None = None           # the first step's length, s
+        self._est: tuple | None = None      # (the step's first point, elapsed, estimate)
 
     # -- what the service asks ----------------------------------------------------------
 
@@ -291,7 +292,12 @@ class Identification:
             pts.append((t, pv))
         t0, c0 = pts[0]
         elapsed = max(0.0, t - t0)
-        expected = expected_step(pts, STEP_MIN * self.dt, STEP_MAX * self.dt)
+        # Estimated again once the step has gone on by 2 % (a few hundred estimates a
+        # step, however often the status goes out: lockstep sends hundreds a second).
+        if self._est is None or self._est[0] is not pts[0] or elapsed >= 1.02 * self._est[1]:
+            self._est = (pts[0], elapsed,
+                         expected_step(pts, STEP_MIN * self.dt, STEP_MAX * self.dt))
+        expected = self._est[2]
         if expected is None and self.phase is Phase.STEP_BACK:
             expected = self._first_len
         after = 0.0 if self.phase is Phase.STEP_BACK else self._after_first
