@@ -3,10 +3,14 @@
 line ``ddc up --foxglove`` starts in the background."""
 from __future__ import annotations
 
+import time
+
 from .sitecmd import add_state_arg, site_info, site_of
 
 #: Foxglove's conventional WebSocket port.
 PORT = 8765
+#: The bridge's process name in a site (ddc up --foxglove).
+FOXGLOVE = "foxglove"
 
 
 def add_parser(sub) -> None:
@@ -41,6 +45,37 @@ def bridge_argv(info: dict, loops, port: int, host: str = "127.0.0.1") -> list[s
     if info.get("zenoh_config"):
         argv += ["--zenoh-config", info["zenoh_config"]]
     return argv
+
+
+def log_size(site) -> int:
+    """The size of the bridge's log now, bytes (the log is appended to)."""
+    try:
+        return (site.logs / f"{FOXGLOVE}.log").stat().st_size
+    except OSError:
+        return 0
+
+
+def wait_serving(site, proc, argv: list[str], since: int, timeout: float) -> str | None:
+    """Wait until the bridge process ``proc`` (command line ``argv``) says in its log,
+    after byte ``since``, that it serves its port: None then, ``"exited"`` if it exits
+    first (the port taken, say), else ``"not serving"`` after ``timeout`` s.  Its start
+    line is the sign, not a probe connection: that would leave a failed handshake in
+    the log."""
+    port = argv[argv.index("--port") + 1]
+    line = f":{port} for loop(s) ".encode()
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            return "exited"
+        try:
+            with open(site.logs / f"{FOXGLOVE}.log", "rb") as f:
+                f.seek(since)
+                if line in f.read():
+                    return None
+        except OSError:
+            pass
+        time.sleep(0.1)
+    return "not serving"
 
 
 def run(args) -> int:

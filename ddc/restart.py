@@ -18,6 +18,7 @@ import time
 from .common import CliError, positive
 from .sitecmd import (add_state_arg, connect, hosted_loops, pick_loop, present_tokens,
                       processes, site_info, site_of, tokens_of)
+from .foxglove import FOXGLOVE, log_size, wait_serving
 from .state import WATCHDOG, is_router
 
 PLANT_NOTE = ("the plant simulator restarts from rest at its initial state; it cannot "
@@ -70,8 +71,12 @@ def run(args) -> int:
     with site.lock(name):
         old = site.pid(name) if site.is_running(name) else None
         notes = site.stop(name, timeout=args.timeout)
+        since = log_size(site)
         p = site.start(name, argv)
         _wait_alive(site, info, name, p, args.wait)
+        if name == FOXGLOVE and wait_serving(site, p, argv, since, args.wait):
+            raise CliError(f"{name} (pid {p.pid}) does not serve: "
+                           + (" | ".join(site.tail(name, 2)) or "no output"), code=1)
     how = ("was not running" if old is None else
            f"was pid {old}, " + ("killed" if notes else "stopped"))
     note = f"; {PLANT_NOTE}" if name.partition("-")[0] == "plant" else ""

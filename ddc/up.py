@@ -16,7 +16,6 @@ site file says its clock itself (``[site] clock``, lockstep when absent:
 """
 from __future__ import annotations
 
-import argparse
 import os
 import shutil
 import time
@@ -24,10 +23,12 @@ from pathlib import Path
 
 from plant_sim.catalog import plant_names
 from runtime import acl, sitefile
+from runtime.cli import integer
 from schemas import keys
 
 from . import routers
 from .common import CliError, model_arg, positive
+from .foxglove import FOXGLOVE, bridge_argv, log_size, wait_serving
 from .sitecmd import add_state_arg, alive_by_loop, connect, present_tokens, site_of
 
 #: The single-loop flags (not allowed beside --config, where the site file says it all).
@@ -106,20 +107,19 @@ def add_parser(sub) -> None:
                    help="also start the watchdog: a process that dies is started again "
                         "with its recorded command line, with back-off (site key "
                         "supervise; python -m ddc.watchdog, log logs/watchdog.log)")
+    p.add_argument("--foxglove", nargs="?", type=_port, const=8765, default=None,
+                   metavar="PORT",
+                   help="also serve the loops live to Foxglove on ws://127.0.0.1:PORT "
+                        "(default 8765; site key foxglove; the bridge of ddc foxglove, as "
+                        "the operator, log logs/foxglove.log)")
     p.add_argument("--supervisor-args", default=None,
                    help="extra arguments for the supervisor, quoted (single loop only)")
     p.set_defaults(run=run)
 
 
-def _count(text: str) -> int:
-    """A router count, 1-16 (argparse type)."""
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if not 1 <= n <= 16:
-        raise argparse.ArgumentTypeError(f"expected 1 to 16 routers, got {text!r}")
-    return n
+#: argparse types: a router count, a TCP port.
+_count = integer(1, 16, "a router count")
+_port = integer(1, 65535, "a port")
 
 
 def _one_loop(args) -> sitefile.SiteSpec:
@@ -326,22 +326,32 @@ def run(args) -> int:
     requests = str(site.dir / "requests")
     cmds = commands(site_spec, site_file, runs, requests, zargs,
                     (args.supervisor_args or "").split())
-    if auth:
-        _add_auth_files(cmds, auth, loops, per_loop)
-    for name, argv in cmds.items() if tls else ():     # each role presents its certificate
-        argv += ["--zenoh-config", tls_files[name.partition("-")[0]]]
+    _add_identities(cmds, auth, loops, per_loop, tls_files)
     operator = {"endpoint": eps[0], "endpoints": eps, "auth_file": auth and auth["operator"],
                 "zenoh_config": tls_files.get("operator")}
+    fox = _foxglove_port(args, site_spec)
+    if fox:                   # after the services: it serves what they publish
+        cmds[FOXGLOVE] = ["-m", "foxglove_bridge", *bridge_argv(operator, loops, fox)]
     _write_site_info(site, site_spec, site_file, operator, tls, runs,
                      {**router_cmds, **cmds})
     procs = _start_services(site, router_cmds, cmds, operator, loops,
-                            set(_services(site_spec)), args.timeout)
+                            set(_services(site_spec)), args.timeout, fox)
     _print_started(site, site_spec, eps, [*router_cmds, *cmds], procs, runs, requests,
-                   clock_text(site_spec, _clock_defaulted(args)))
+                   clock_text(site_spec, _clock_defaulted(args)), fox)
     if getattr(args, "supervise", False) or site_spec.supervise:
         from .watchdog import start_watchdog
         start_watchdog(site, args.timeout)       # stops the site if it cannot start
     return 0
+
+
+def _add_identities(cmds: dict[str, list[str]], auth: dict[str, str] | None,
+                    loops: list[str], per_loop: bool, tls_files: dict[str, str]) -> None:
+    """Give each service process its identity's credentials (``auth``, with ``--users``)
+    and its role's certificate (``tls_files``, with TLS), in place."""
+    if auth:
+        _add_auth_files(cmds, auth, loops, per_loop)
+    for name, argv in cmds.items() if tls_files else ():
+        argv += ["--zenoh-config", tls_files[name.partition("-")[0]]]
 
 
 def _access(users_file: str | None, auth_dir: Path, eps: list[str], loops: list[str],
@@ -414,10 +424,13 @@ def _add_auth_files(cmds: dict[str, list[str]], auth: dict[str, str], loops: lis
 
 
 def _start_services(site, router_cmds: dict[str, list[str]], cmds: dict[str, list[str]],
-                    operator: dict, loops: list[str], want: set[str], timeout: float) -> dict:
+                    operator: dict, loops: list[str], want: set[str], timeout: float,
+                    foxglove: int | None = None) -> dict:
     """Start the routers, then (once every one answers) every service process, and wait
-    until every service of every loop is alive; ``{process name: Popen}``.  On any
-    failure everything started is stopped again."""
+    until every service of every loop is alive, and the Foxglove bridge serves on port
+    ``foxglove`` (None: none); ``{process name: Popen}``.  On any failure everything
+    started is stopped again."""
+    since = log_size(site)
     procs = {name: site.start(name, argv) for name, argv in router_cmds.items()}
     try:
         session = _connect_router(site, procs, operator, timeout)
@@ -426,6 +439,9 @@ def _start_services(site, router_cmds: dict[str, list[str]], cmds: dict[str, lis
             procs[name] = site.start(name, argv)
         missing = _wait_alive(session, loops, want, timeout, procs)
         session.close()
+        if not missing and foxglove:
+            why = wait_serving(site, procs[FOXGLOVE], cmds[FOXGLOVE], since, timeout)
+            missing = {"exited": {FOXGLOVE}} if why == "exited" else {FOXGLOVE: {why}} if why else {}
         if missing:
             when = ("during start-up" if "exited" in missing
                     else f"not alive after {timeout:g} s")
@@ -434,6 +450,11 @@ def _start_services(site, router_cmds: dict[str, list[str]], cmds: dict[str, lis
         site.stop_all(timeout=5.0)
         raise
     return procs
+
+
+def _foxglove_port(args, site_spec) -> int | None:
+    """The Foxglove bridge's port: ``--foxglove``, else the site file's, else None."""
+    return getattr(args, "foxglove", None) or site_spec.foxglove
 
 
 def _connect_router(site, started: dict, operator: dict, timeout: float):
@@ -460,7 +481,7 @@ def _connect_router(site, started: dict, operator: dict, timeout: float):
 
 
 def _print_started(site, site_spec, eps: list[str], names: list[str], procs: dict, runs: str,
-                   requests: str, clock: str) -> None:
+                   requests: str, clock: str, foxglove: int | None = None) -> None:
     loops = [lp.name for lp in site_spec.loops]
     what = (f"loop {loops[0]} on {site_spec.loops[0].plant}" if len(loops) == 1 else
             f"site {site_spec.name}: {len(loops)} loops in {len(names) - len(eps)} service "
@@ -470,6 +491,9 @@ def _print_started(site, site_spec, eps: list[str], names: list[str], procs: dic
     for name in names:
         print(f"  {name:<18} pid {procs[name].pid:<8} log {site.logs / (name + '.log')}")
     print(f"  transients -> {runs}; set-point requests -> {requests}")
+    if foxglove:
+        print(f"  live in Foxglove: ws://127.0.0.1:{foxglove} (Open connection, Foxglove "
+              "WebSocket; layout deploy/foxglove/ddc-loop.json)")
 
 
 def _wait_alive(session, loops, want, timeout, procs) -> dict[str, set[str]]:

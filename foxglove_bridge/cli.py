@@ -15,23 +15,16 @@ import sys
 import threading
 
 from runtime import session
-from runtime.cli import CliError, loop_name, Parser, run_main, Usage, stop_on_signals
+from runtime.cli import (CliError, integer, loop_name, Parser, run_main, Usage,
+                         stop_on_signals)
 
 PROG = "python -m foxglove_bridge"
 #: Foxglove's conventional WebSocket port.
 PORT = 8765
 
 
-def port_number(text: str) -> int:
-    """An argparse type: a TCP port, 0 (any free one) to 65535."""
-    import argparse
-    try:
-        n = int(text)
-    except ValueError:
-        n = -1
-    if not 0 <= n <= 65535:
-        raise argparse.ArgumentTypeError(f"expected a port 0-65535, got {text!r}")
-    return n
+#: An argparse type: a TCP port, 0 (any free one) to 65535.
+port_number = integer(0, 65535, "a port")
 
 
 def build_parser() -> Parser:

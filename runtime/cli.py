@@ -88,6 +88,21 @@ positive = number(lambda v: v > 0, " > 0")
 nonnegative = number(lambda v: v >= 0, " >= 0")
 
 
+def integer(lo: int, hi: int, what: str):
+    """An argparse type: an integer ``lo``..``hi``; the error says ``expected WHAT
+    LO-HI``."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            n = lo - 1
+        if not lo <= n <= hi:
+            raise ValueError(f"expected {what} {lo}-{hi}, got {text!r}")
+        return n
+    parse.__name__ = what
+    return arg_type(parse)
+
+
 def parse_range(text: str, what: str = "PV range") -> tuple[float, float]:
     """``"LO:HI"`` -> ``(lo, hi)``, finite with ``lo < hi`` (ValueError naming ``what``)."""
     parts = str(text).split(":")

@@ -12,6 +12,8 @@ Example (deploy/site.example.toml is a complete one)::
     # connect = "tcp/127.0.0.1:7447"   # the router; ddc up picks a free loopback port
     routers = 1                    # meshed routers (ddc up --routers N): the next ports
     tls = false                    # routers on tls/ with mutual TLS (ddc up --tls)
+    # foxglove = 8765              # also the live Foxglove bridge on this port (true:
+                                   # 8765; ddc up --foxglove); default false
 
     [defaults]                     # any loop key: every loop starts from these
     plant = "water-tank"
@@ -209,6 +211,7 @@ class SiteSpec:
     supervise: bool = False             # ddc up starts the watchdog (ddc.watchdog)
     routers: int = 1                    # meshed routers ddc up starts
     tls: bool = False                   # the routers listen on tls/ with mutual TLS
+    foxglove: int | None = None         # ddc up starts the Foxglove bridge on this port
 
     def loop(self, name: str) -> LoopSpec:
         for lp in self.loops:
@@ -286,14 +289,14 @@ def from_dict(doc: dict, path: str = "<site>") -> SiteSpec:
         specs.append(spec)
     return SiteSpec(path, head["name"], head["clock"], head["speed"], head["processes"],
                     head["record"], head["connect"], specs, supervise=head["supervise"],
-                    routers=head["routers"], tls=head["tls"])
+                    routers=head["routers"], tls=head["tls"], foxglove=head["foxglove"])
 
 
 def _site_table(site: dict, path: str) -> dict:
     """The checked keys of ``[site]`` with their defaults (SiteError naming the bad one)."""
     where = f"{path} [site]"
     extra = set(site) - {"name", "clock", "speed", "processes", "record", "connect", "supervise",
-                         "routers", "tls"}
+                         "routers", "tls", "foxglove"}
     if extra:
         raise SiteError(f"{where}: unknown key(s) {', '.join(sorted(extra))}")
     # In this order: a file of several bad keys is told of the first one only.
@@ -304,13 +307,14 @@ def _site_table(site: dict, path: str) -> dict:
     supervise = _site_flag(site, "supervise", False, where)
     routers = _site_routers(site, where)
     tls = _site_flag(site, "tls", False, where)
+    foxglove = _site_foxglove(site, where)
     connect = _site_connect(site, where)
     name = site.get("name", Path(path).stem)
     if not isinstance(name, str) or not name.strip():
         raise SiteError(f"{where}: name must be a non-empty string")
     return {"name": name, "clock": clock, "speed": speed, "processes": processes,
             "record": record, "connect": connect, "supervise": supervise,
-            "routers": routers, "tls": tls}
+            "routers": routers, "tls": tls, "foxglove": foxglove}
 
 
 def _site_choice(site: dict, key: str, default: str, choices: tuple[str, ...],
@@ -320,6 +324,23 @@ def _site_choice(site: dict, key: str, default: str, choices: tuple[str, ...],
     if value not in choices:
         raise SiteError(f"{where}: {key} must be one of {', '.join(choices)} (got {value!r})")
     return value
+
+
+#: The Foxglove WebSocket port of ``foxglove = true``.
+FOXGLOVE_PORT = 8765
+
+
+def _site_foxglove(site: dict, where: str) -> int | None:
+    """``[site] foxglove``: a port 1-65535, true (:data:`FOXGLOVE_PORT`) or false (None)."""
+    value = site.get("foxglove", False)
+    if value is True:
+        return FOXGLOVE_PORT
+    if value is False:
+        return None
+    if isinstance(value, int) and 1 <= value <= 65535:
+        return value
+    raise SiteError(f"{where}: foxglove must be a port 1-65535, true or false "
+                    f"(got {value!r})")
 
 
 def _site_flag(site: dict, key: str, default: bool, where: str) -> bool:

@@ -22,7 +22,8 @@ def test_units_name_only_entry_points_that_exist():
                 m = re.search(r"python -m ([\w.]+)", line)
                 assert m, line
                 mods.add(m.group(1))
-    assert mods == {"runtime.router", "plant_sim", "controller", "supervisor", "recorder"}
+    assert mods == {"runtime.router", "plant_sim", "controller", "supervisor", "recorder",
+                    "foxglove_bridge"}
     for mod in mods:
         p = subprocess.run([sys.executable, "-m", mod, "--help"], capture_output=True, text=True, timeout=60)
         assert p.returncode == 0 and "usage" in p.stdout.lower(), (mod, p.stderr)
@@ -95,7 +96,7 @@ def test_every_unit_restarts_on_failure_as_the_watchdog_without_a_fast_loop():
     at most the starts the watchdog's back-off makes in its reset window."""
     from ddc import backoff
     services = [u for u in units() if u.suffix == ".service"]
-    assert len(services) == 9                              # the router, 4 per loop, 4 per group
+    assert len(services) == 10       # the router, 4 per loop and its Foxglove bridge, 4 per group
     burst = 1 + _restarts_within(backoff.RESET_AFTER)        # the first start and 5
     assert burst == 6
     for u in services:

@@ -128,10 +128,19 @@ class Seen:
         return found()[0]
 
     def received(self, timeout: float = 15.0) -> int:
-        """setpoints_received of a controller status newer than now."""
+        """setpoints_received of the next controller status."""
         n = len(self.counters)
-        assert self.c.wait_for(lambda: len(self.counters) > n + 1, timeout, on_message=self)
+        assert self.c.wait_for(lambda: len(self.counters) > n, timeout, on_message=self)
         return self.counters[-1].get("setpoints_received", 0)
+
+    def count_reaches(self, n: int, timeout: float = 15.0) -> int:
+        """The largest setpoints_received once it reaches ``n`` and 2 s more of statuses
+        came (a slow client reads the server's backlog: what it reads may be seconds
+        old, so it waits for the count rather than for time)."""
+        value = lambda: max([c.get("setpoints_received", 0) for c in self.counters] or [0])  # noqa: E731
+        self.c.wait_for(lambda: value() >= n, timeout, on_message=self)
+        self.c.wait_for(lambda: False, 2.0, on_message=self)
+        return value()
 
 
 def test_requests_go_through_the_supervisor_and_bad_ones_never_reach_the_controller(bridge):
@@ -165,10 +174,9 @@ def test_requests_go_through_the_supervisor_and_bad_ones_never_reach_the_control
         assert (cbor["status"], cbor["category"]) == ("invalid", "not_json")
         assert len(seen.replies) == 6, seen.replies      # 3 bad, cbor, far, ok: not the key
         assert any("refused" in s["message"] for s in c.statuses)
-        time.sleep(1.0)
-        after = seen.received()
+        after = seen.count_reaches(before + 1)
     # Exactly the accepted request reached the controller; the supervisor saw no bad one.
-    assert after - before == 1
+    assert after - before == 1, (before, after, seen.counters[-3:])
     log = [json.loads(x) for x in (state / "requests" / f"{LOOP}.jsonl").read_text().splitlines()]
     ids = [e.get("request_id") or (e.get("request") or {}).get("request_id") for e in log]
     assert "ok" in ids and "far" in ids and not {"x1", "x2", "x3"} & set(ids), log
@@ -220,3 +228,66 @@ def test_a_rejected_request_keeps_its_id_for_the_reply():
         requests.check(TOPICS, topic("supervisor/request"), "json",
                        b'{"loop": "L1", "r": 1, "request_id": "abc", "x": 0}', "c")
     assert e.value.reply["request_id"] == "abc"
+
+
+# -- ddc up --foxglove and the site-file key ---------------------------------------------
+
+def test_ddc_up_foxglove_serves_the_site_and_status_restart_down_know_it(tmp_path):
+    state, port = tmp_path / "state", free_port()
+    code, out, err = ddc("up", "--state", str(state), "--lockstep", "--plant",
+                         "second-order", "--loop", LOOP, "--model", "1.3,28,0.3,0.2",
+                         "--foxglove", str(port))
+    try:
+        assert code == 0 and f"ws://127.0.0.1:{port}" in out, out + err
+        with Client(f"ws://127.0.0.1:{port}") as c:
+            assert c.wait_for(lambda: topic("pv") in c.by_topic)
+            c.subscribe([topic("pv")])
+            got = []
+            assert c.wait_for(lambda: got, on_message=lambda t, ns, p: got.append(p))
+        code, out, err = ddc("status", "--state", str(state), "--json")
+        assert code == 0 and json.loads(out)["process_status"]["foxglove"]["alive"], out + err
+        pid = int((state / "pids" / "foxglove.pid").read_text())
+        code, out, err = ddc("restart", "foxglove", "--state", str(state))
+        assert code == 0, out + err
+        with Client(f"ws://127.0.0.1:{port}") as c:     # served again, by a new process
+            assert c.wait_for(lambda: topic("pv") in c.by_topic)
+        assert int((state / "pids" / "foxglove.pid").read_text()) != pid
+    finally:
+        code, out, err = ddc("down", "--state", str(state))
+    assert code == 0 and "foxglove" in out, out + err
+    assert not list((state / "pids").glob("*.pid"))
+
+
+def test_ddc_up_with_the_foxglove_port_taken_fails_in_one_line_and_leaves_nothing(tmp_path):
+    import socket
+    state = tmp_path / "state"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        code, out, err = ddc("up", "--state", str(state), "--lockstep", "--plant",
+                             "second-order", "--model", "1.3,28,0.3,0.2",
+                             "--foxglove", str(port))
+    assert code == 1 and len(err.strip().splitlines()) == 1, out + err
+    assert "foxglove" in err and "Address already in use" in err, err
+    assert not list((state / "pids").glob("*.pid"))
+
+
+@pytest.mark.parametrize("value, port", [("true", 8765), ("9000", 9000), ("false", None)])
+def test_the_site_file_key_foxglove(value, port):
+    from runtime import sitefile
+    site = sitefile.parse(f'[site]\nfoxglove = {value}\n[[loop]]\nname = "a"\nplant = "water-tank"\n', "s.toml")
+    assert site.foxglove == port
+
+
+@pytest.mark.parametrize("value", ['"8765"', "0", "70000", "1.5"])
+def test_a_bad_site_file_key_foxglove_names_it(value):
+    from runtime import sitefile
+    with pytest.raises(sitefile.SiteError, match="foxglove must be a port"):
+        sitefile.parse(f'[site]\nfoxglove = {value}\n[[loop]]\nname = "a"\nplant = "water-tank"\n', "s.toml")
+
+
+@pytest.mark.parametrize("args", [["--foxglove", "0"], ["--foxglove", "x"]])
+def test_a_bad_foxglove_port_is_one_line(args, tmp_path):
+    code, out, err = ddc("up", "--state", str(tmp_path / "s"), "--lockstep", *args)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "port" in err, err

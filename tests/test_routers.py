@@ -278,7 +278,7 @@ def test_site_file_routers_and_tls_keys(text, words):
 
 def test_ddc_up_refuses_a_bad_router_count_in_one_line(tmp_path):
     code, out, err = ddc("up", "--state", str(tmp_path / "s"), "--routers", "0")
-    assert code == 2 and "1 to 16 routers" in err and "Traceback" not in err, err
+    assert code == 2 and "router count 1-16" in err and "Traceback" not in err, err
 
 
 # -- the one-router acceptance ----------------------------------------------------
