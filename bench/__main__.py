@@ -1,6 +1,7 @@
 """``python -m bench`` (``make bench``): every benchmark of the project, each suite's own
 table as it runs, then ONE table of every headline figure beside its anchor measured in
-the same run, and bench/results.json.  Takes about 5 minutes on the 2-core machine."""
+the same run, and bench/results.json.  Takes about 15 minutes on the 2-core machine,
+9-10 of them the Foxglove bridge's A B A B windows of 60 s (bench.foxglove_bench)."""
 from __future__ import annotations
 
 import importlib
@@ -13,7 +14,7 @@ from pathlib import Path
 SUITES = ("bench.method_bench", "bench.plant_bench", "bench.sim_bench", "bench.loop_bench",
           "bench.loops_bench", "bench.codec_bench", "bench.startup_bench",
           "bench.robust_bench", "bench.mintime_bench", "bench.classfit_bench",
-          "bench.classes_bench")
+          "bench.classes_bench", "bench.foxglove_bench")
 
 
 def _generic(rows: list[dict]) -> list[tuple]:

@@ -59,12 +59,13 @@ def site_text(n: int, processes: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _ddc(*args, timeout=300):
+def run_ddc(*args, timeout=300):
+    """``ddc ARGS...`` as a child process of this Python, output captured."""
     return subprocess.run([sys.executable, "-m", "ddc", *args], capture_output=True,
                           text=True, timeout=timeout, cwd=ROOT)
 
 
-def _cpu(pid: int) -> float:
+def cpu_seconds(pid: int) -> float:
     """CPU seconds (user + system, all threads) of ``pid`` so far."""
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
@@ -82,7 +83,7 @@ def _pss(pid: int) -> float:
     return 0.0
 
 
-class _Watch:
+class StatusWatch:
     """The latest plant status of every loop."""
 
     def __init__(self, session, loops) -> None:
@@ -110,7 +111,7 @@ class _Watch:
             s.undeclare()
 
 
-def _p99(first: dict, last: dict, name: str) -> float:
+def window_p99(first: dict, last: dict, name: str) -> float:
     """Upper edge (s) of the histogram bin holding the 99th percentile of what happened
     between two plant statuses (the difference of their cumulative histograms)."""
     from plant_sim.timing import LATENCY_BINS
@@ -135,7 +136,7 @@ def measure(n: int, seconds: float, processes: str = "shared", settle: float = 3
     cfg, state = tmp / "site.toml", tmp / "state"
     cfg.write_text(site_text(n, processes))
     t0 = time.monotonic()
-    p = _ddc("up", "--config", str(cfg), "--state", str(state), "--timeout", "240")
+    p = run_ddc("up", "--config", str(cfg), "--state", str(state), "--timeout", "240")
     if p.returncode != 0:
         raise RuntimeError(f"ddc up failed for {n} loops: {p.stderr.strip()}")
     up_s = time.monotonic() - t0
@@ -144,7 +145,7 @@ def measure(n: int, seconds: float, processes: str = "shared", settle: float = 3
         pids = {f.stem: int(f.read_text()) for f in (state / "pids").glob("*.pid")}
         w = _window(info, pids, seconds, settle)
     finally:
-        _ddc("down", "--state", str(state))
+        run_ddc("down", "--state", str(state))
         shutil.rmtree(tmp, ignore_errors=True)
     return {"loops": n, "processes": processes, "n_processes": len(pids), "up_s": up_s,
             **_figures(n, info["loops"], pids, w)}
@@ -158,11 +159,11 @@ def _window(info: dict, pids: dict, seconds: float, settle: float) -> dict:
 
     loops = info["loops"]
     session = open_session(Settings("client", connect=[info["endpoint"]]))
-    watch = _Watch(session, loops)
+    watch = StatusWatch(session, loops)
     try:
         time.sleep(settle)
         first = watch.snapshot()
-        cpu0 = {k: _cpu(p) for k, p in pids.items()}
+        cpu0 = {k: cpu_seconds(p) for k, p in pids.items()}
         w0 = time.monotonic()
         refused = 0
         for i, lp in enumerate(loops):
@@ -172,7 +173,7 @@ def _window(info: dict, pids: dict, seconds: float, settle: float) -> dict:
             time.sleep(max(0.0, w0 + (i + 1) * seconds / 5 / len(loops) - time.monotonic()))
         time.sleep(max(0.0, w0 + seconds - time.monotonic()))
         window = time.monotonic() - w0
-        cpu1 = {k: _cpu(p) for k, p in pids.items()}
+        cpu1 = {k: cpu_seconds(p) for k, p in pids.items()}
         rss = sum(_pss(p) for p in pids.values())
         time.sleep(1.1)                       # a status sent after the window
         last = watch.snapshot()
@@ -193,8 +194,8 @@ def _figures(n: int, loops: list, pids: dict, w: dict) -> dict:
     def delta(name):
         return sum(last[lp]["counters"].get(name, 0) - first[lp]["counters"].get(name, 0)
                    for lp in loops)
-    lat = [_p99(first[lp], last[lp], "lateness_hist") for lp in loops]
-    mvl = [_p99(first[lp], last[lp], "mv_latency_hist") for lp in loops]
+    lat = [window_p99(first[lp], last[lp], "lateness_hist") for lp in loops]
+    mvl = [window_p99(first[lp], last[lp], "mv_latency_hist") for lp in loops]
     cpu = sum(w["cpu"].values())
     # Steps due between the two status snapshots of each loop (their own wall clocks).
     due = sum((last[lp]["wall_time"] - first[lp]["wall_time"]) / PERIOD for lp in loops)
