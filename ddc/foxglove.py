@@ -3,6 +3,7 @@
 line ``ddc up --foxglove`` starts in the background."""
 from __future__ import annotations
 
+import argparse
 import time
 
 from .sitecmd import add_state_arg, site_info, site_of
@@ -30,14 +31,32 @@ def add_parser(sub) -> None:
                    help=f"WebSocket port (default {PORT})")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to serve on (default 127.0.0.1: this machine only)")
+    p.add_argument("--requests", action=argparse.BooleanOptionalAction, default=None,
+                   help="accept set-point requests from Foxglove (sent to the supervisor as "
+                        "the operator). Default: yes on a site without access control "
+                        "served on loopback (nobody can ask who could not already), no "
+                        "behind the ACL (ddc up --users: anyone reaching the port would "
+                        "ask as the operator)")
     p.set_defaults(run=run)
 
 
-def bridge_argv(info: dict, loops, port: int, host: str = "127.0.0.1") -> list[str]:
+def requests_by_default(info: dict, host: str) -> bool:
+    """Whether the bridge takes set-point requests unless told: only where it widens
+    nothing -- a site with no access control (any local process may already ask over
+    Zenoh), served on loopback.  Behind the ACL anyone reaching the WebSocket would ask
+    as the operator, whose credentials are the site owner's alone."""
+    return not info.get("auth_file") and host in ("127.0.0.1", "localhost", "::1")
+
+
+def bridge_argv(info: dict, loops, port: int, host: str = "127.0.0.1",
+                requests: bool | None = None) -> list[str]:
     """The bridge's arguments (after ``python -m foxglove_bridge``) for ``loops`` of the
     site of ``info``: a client of every router, with the operator's identity and
-    certificate where the site has them."""
+    certificate where the site has them, taking set-point requests if ``requests``
+    (None: :func:`requests_by_default`)."""
     argv = [a for lp in loops for a in ("--loop", lp)]
+    if requests_by_default(info, host) if requests is None else requests:
+        argv.append("--requests")
     argv += ["--host", host, "--port", str(port), "--zmode", "client",
              "--connect", ",".join(info.get("endpoints") or [info["endpoint"]])]
     if info.get("auth_file"):
@@ -87,4 +106,4 @@ def run(args) -> int:
     if unknown:
         raise CliError(f"no loop {', '.join(unknown)} in this site "
                        f"(loops: {', '.join(info.get('loops') or [info['loop']])})")
-    return bridge(bridge_argv(info, loops, args.port, args.host))
+    return bridge(bridge_argv(info, loops, args.port, args.host, args.requests))

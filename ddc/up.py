@@ -16,6 +16,7 @@ site file says its clock itself (``[site] clock``, lockstep when absent:
 """
 from __future__ import annotations
 
+import argparse
 import os
 import shutil
 import time
@@ -80,6 +81,13 @@ def add_parser(sub) -> None:
                    help="unmeasured load of the plant, repeatable: step:N:OFFSET:SIZE (a "
                         "step of SIZE load units OFFSET >= 0 s after the N-th set point the "
                         "plant sees) or walk:SD (load units per sqrt(s))")
+    _add_site_options(p)
+    p.set_defaults(run=run)
+
+
+def _add_site_options(p) -> None:
+    """The options of where the site keeps its files, how it connects and who may do
+    what, and what it runs beside the loops."""
     p.add_argument("--runs", metavar="DIR", help="transient MCAP files (default STATE/runs)")
     p.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one); "
                    "with --routers N: PORT, PORT+1, ...")
@@ -112,9 +120,12 @@ def add_parser(sub) -> None:
                    help="also serve the loops live to Foxglove on ws://127.0.0.1:PORT "
                         "(default 8765; site key foxglove; the bridge of ddc foxglove, as "
                         "the operator, log logs/foxglove.log)")
+    p.add_argument("--foxglove-requests", action=argparse.BooleanOptionalAction,
+                   default=None,
+                   help="with --foxglove: take set-point requests from Foxglove (default: "
+                        "yes without --users, no behind the ACL: see ddc foxglove --help)")
     p.add_argument("--supervisor-args", default=None,
                    help="extra arguments for the supervisor, quoted (single loop only)")
-    p.set_defaults(run=run)
 
 
 #: argparse types: a router count, a TCP port.
@@ -331,7 +342,8 @@ def run(args) -> int:
                 "zenoh_config": tls_files.get("operator")}
     fox = _foxglove_port(args, site_spec)
     if fox:                   # after the services: it serves what they publish
-        cmds[FOXGLOVE] = ["-m", "foxglove_bridge", *bridge_argv(operator, loops, fox)]
+        cmds[FOXGLOVE] = ["-m", "foxglove_bridge", *bridge_argv(
+            operator, loops, fox, requests=getattr(args, "foxglove_requests", None))]
     _write_site_info(site, site_spec, site_file, operator, tls, runs,
                      {**router_cmds, **cmds})
     procs = _start_services(site, router_cmds, cmds, operator, loops,

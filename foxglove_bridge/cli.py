@@ -11,8 +11,10 @@ the port taken, unreadable certificate), 2 unusable arguments.
 """
 from __future__ import annotations
 
+import logging
+import re
 import sys
-import threading
+import time
 
 from runtime import session
 from runtime.cli import (CliError, integer, loop_name, Parser, run_main, Usage,
@@ -37,6 +39,11 @@ def build_parser() -> Parser:
                    help="address to serve on (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=port_number, default=PORT,
                    help=f"WebSocket port (default {PORT}; 0: any free port)")
+    p.add_argument("--requests", action="store_true",
+                   help="accept set-point requests Foxglove clients publish (the "
+                        "clientPublish capability), sent to the supervisor with this "
+                        "bridge's Zenoh identity: anyone who reaches the port may then ask "
+                        "as that identity (default: view only)")
     p.add_argument("--tls-cert", metavar="PEM", help="serve wss:// with this certificate")
     p.add_argument("--tls-key", metavar="PEM", help="the certificate's PKCS#8 key")
     session.add_arguments(p, role="connect")
@@ -78,29 +85,60 @@ def _serve(zs, loops, args, tls, stop, zsettings) -> int:
     import zenoh
     from schemas import keys
     from .service import Bridge, CHANNEL, run_bridge, say
-    bridge = Bridge(loops, zs)
+    _sdk_log()
+    bridge = Bridge(loops, zs, accept_requests=args.requests)
     try:
         port = bridge.start(args.host, args.port, tls)
     except Exception as e:                     # the SDK's error: port taken, bad PEM
         raise CliError(f"cannot serve on {args.host}:{args.port}: {e}", 1) from None
-    subs = []
-    worker = threading.Thread(target=bridge.work, args=(stop,), name="requests", daemon=True)
+    subs, workers = [], []
     try:
         for lp in loops:
-            subs.append(zs.declare_subscriber(keys.loop_all(lp), zenoh.handlers.FifoChannel(CHANNEL)))
-        worker.start()
+            # A ring, not a FIFO: a viewer falling behind loses its oldest samples
+            # rather than stall the session its supervisor queries share.
+            subs.append(zs.declare_subscriber(keys.loop_all(lp),
+                                              zenoh.handlers.RingChannel(CHANNEL)))
+        workers = bridge.workers(stop) if args.requests else []
         scheme = "wss" if tls else "ws"
         say(f"serving {scheme}://{args.host}:{port} for loop(s) {', '.join(loops)}; "
+            f"{'set-point requests accepted' if args.requests else 'view only'}; "
             f"zenoh {zsettings.mode} {', '.join(zsettings.connect or zsettings.listen)}")
         run_bridge(bridge, subs, stop)
     finally:
         stop.set()
         session.undeclare(*subs)
         bridge.stop()
-        if worker.is_alive():
-            worker.join(timeout=bridge.reply_timeout + 1)
+        for w in workers:
+            w.join(timeout=bridge.reply_timeout + 1)
         say(f"stopped: {bridge.summary()}")
     return 0
+
+
+class _Paced(logging.Filter):
+    """At most one SDK log line of a kind (its text without numbers) per second: a
+    client can make the SDK warn once per frame it sends."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._last: dict[str, float] = {}
+
+    def filter(self, record) -> bool:
+        kind = re.sub(r"\d+", "#", record.getMessage())[:120]
+        now = time.monotonic()
+        if now - self._last.get(kind, -1e9) < 1.0:
+            return False
+        self._last[kind] = now
+        return True
+
+
+def _sdk_log() -> None:
+    """The SDK's warnings on stderr as ``foxglove-sdk: ...`` lines, paced."""
+    import foxglove
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("foxglove-sdk: %(message)s"))
+    handler.addFilter(_Paced())
+    logging.getLogger().addHandler(handler)
+    foxglove.set_log_level("WARNING")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,9 +25,10 @@ SOURCE_CHARS = 128
 
 #: Why a client message was not forwarded (the bridge's counters; a reply says it too).
 #: ``topic``: published on a topic that is not a bridged loop's request topic;
-#: ``encoding``: a client channel not in JSON; ``queue_full``: more requests waiting than
-#: the bridge holds; the rest are :data:`schemas.codec.CATEGORIES`.
-CATEGORIES = ("topic", "encoding", "queue_full", *codec.CATEGORIES)
+#: ``encoding``: a client channel not in JSON; ``rate``: a client sending faster than
+#: its allowance; ``queue_full``: more requests waiting than the bridge holds; ``stale``:
+#: waited too long to be sent; the rest are :data:`schemas.codec.CATEGORIES`.
+CATEGORIES = ("topic", "encoding", "rate", "queue_full", "stale", *codec.CATEGORIES)
 
 
 class Rejected(ValueError):
@@ -112,9 +113,69 @@ def check(topics: dict[str, str], topic: str, encoding: str, data: bytes,
     return Request(loop, msg)
 
 
+def busy(req: Request, reason: str) -> dict:
+    """The ``setpoint_reply`` of a checked request the bridge does not send (too many
+    waiting, too many from one client, waited too long)."""
+    return {"loop": req.loop, "status": "refused", "category": "bridge_busy",
+            "reason": reason[:1000], "request_id": req.msg["request_id"], "r": req.msg["r"]}
+
+
+class Allowance:
+    """How many requests each client may send: a token bucket per client.
+
+    Parameters
+    ----------
+    rate : float
+        Requests per second a client may keep sending.
+    burst : int
+        Requests a client may send at once after a quiet spell.
+
+    Time is injected (``now``, s, monotonic): pure.
+    """
+
+    def __init__(self, rate: float = 2.0, burst: int = 5) -> None:
+        self.rate, self.burst = float(rate), float(burst)
+        self._buckets: dict[object, tuple[float, float]] = {}
+
+    def take(self, client, now: float) -> bool:
+        """Whether ``client`` may send one more request at ``now`` (and count it)."""
+        tokens, last = self._buckets.get(client, (self.burst, now))
+        tokens = min(self.burst, tokens + (now - last) * self.rate)
+        ok = tokens >= 1.0
+        self._buckets[client] = (tokens - 1.0 if ok else tokens, now)
+        return ok
+
+    def forget(self, client) -> None:
+        """Drop a client that left."""
+        self._buckets.pop(client, None)
+
+
+class Notices:
+    """At most one status message per loop and ``period`` s, saying how many more were
+    held back (a flood of bad requests must not fill the clients' control queues: the
+    SDK disconnects a client whose queue fills).  Pure: time injected."""
+
+    def __init__(self, period: float = 1.0) -> None:
+        self.period = float(period)
+        self._last: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+
+    def text(self, loop: str, message: str, now: float) -> str | None:
+        """The status to show now for ``message`` on ``loop``, or None (held back)."""
+        last = self._last.get(loop)
+        if last is not None and now - last < self.period:
+            self._held[loop] = self._held.get(loop, 0) + 1
+            return None
+        self._last[loop] = now
+        held = self._held.pop(loop, 0)
+        return message + (f" (and {held} more since the last)" if held else "")
+
+
 def _request_id(data: bytes) -> str | None:
     """The ``request_id`` of a request that failed its checks, if one can be read (so
     the client can match the reply to what it sent)."""
+    if len(data) > codec.MAX_PAYLOAD:            # not parsed: it would hold the GIL
+        return None
     try:
         rid = json.loads(data).get("request_id")
     except (ValueError, AttributeError, TypeError, RecursionError):

@@ -10,15 +10,19 @@ also has the ``time`` capability and broadcasts the plant time with each PV samp
 Foxglove's clock is the plant's; several loops each run their own clock, so then it
 does not.
 
-Set-point requests a client publishes (``clientPublish``) are checked
+With ``accept_requests``, set-point requests a client publishes (``clientPublish``) are checked
 (:mod:`foxglove_bridge.requests`), queued and sent one at a time by a worker thread to
 the loop's supervisor queryable, with this bridge's Zenoh identity (the operator's
 behind the site's ACL); every reply is logged on ``ddc/<loop>/supervisor/reply``, and a
-refusal is also shown to the clients as a status message.
+refusal is also shown to the clients as a status message (one a second per loop at
+most).  Each client may send 2 requests a second (5 at once), each loop's requests wait
+for its own worker, at most 64, and one that waited longer than a reply may take is not
+sent at all.  Otherwise the server is view only.
 
-Threads: Zenoh fills the subscribers' channels; the caller's thread
-(:meth:`Bridge.run`) drains them and logs; the SDK calls the listener on its own
-thread, which only checks and queues; the worker asks the supervisor.
+Threads: Zenoh fills the subscribers' channels (rings: a bridge falling behind loses
+its oldest samples, never stalls the session); the caller's thread
+(:func:`run_bridge`) drains them and logs; the SDK calls the listener on its own
+thread, which only checks and queues; one worker per loop asks its supervisor.
 """
 from __future__ import annotations
 
@@ -41,8 +45,12 @@ from . import requests
 POLL = 0.01
 #: Samples each loop's subscriber channel holds (backpressure on this session alone).
 CHANNEL = 65536
-#: Requests waiting for the supervisor at most; one more is refused (bridge_busy).
+#: Requests waiting for a loop's supervisor at most; one more is refused (bridge_busy).
 QUEUE = 64
+#: Requests per second one client may keep sending, and at once after a quiet spell.
+RATE, BURST = 2.0, 5
+#: Fewest wall s between two status notices of refused requests, per loop.
+NOTICE_PERIOD = 1.0
 #: Longest wait for a supervisor's reply, wall s (the operator command's default).
 REPLY_TIMEOUT = 5.0
 #: Fewest wall s between two log lines about the same kind of rejection.
@@ -68,9 +76,13 @@ class Bridge:
         Open session: the subscriptions and the supervisor queries use it.
     reply_timeout : float
         Longest wait for a supervisor's reply, wall s.
+    accept_requests : bool
+        Whether clients may publish set-point requests (the ``clientPublish``
+        capability); without it the server is view only.
     """
 
-    def __init__(self, loops, session, reply_timeout: float = REPLY_TIMEOUT) -> None:
+    def __init__(self, loops, session, reply_timeout: float = REPLY_TIMEOUT,
+                 accept_requests: bool = False) -> None:
         import foxglove
         self.loops = [keys.check_loop(lp) for lp in loops]
         self.session = session
@@ -85,16 +97,21 @@ class Bridge:
                     topic, schema=_schema(kind), message_encoding="json",
                     context=self.context)
         self.request_topics = requests.request_topics(self.loops)
-        self.counters = Counter(received=0, logged=0, rejected=0, ignored=0, requests=0,
-                                forwarded=0, subscriptions=0)
+        self.counters = Counter(received=0, logged=0, rejected=0, ignored=0,
+                                client_messages=0, forwarded=0, subscriptions=0)
         self.replies = Counter()
         self.rejections = Rejections((), (*codec.CATEGORIES, "error"), REJECT_LOG_PERIOD)
         self.client_rejections = Rejections((), requests.CATEGORIES, REJECT_LOG_PERIOD)
         self._t = dict.fromkeys(self.loops, 0.0)
+        self._pv_t = dict.fromkeys(self.loops, 0.0)
         self._client_channels: dict[tuple[int, int], tuple[str, str]] = {}
         self._lock = threading.Lock()
-        self._queue: queue.Queue = queue.Queue(QUEUE)
+        self._queues = {lp: queue.Queue(QUEUE) for lp in self.loops}
+        self._allowance = requests.Allowance(RATE, BURST)
+        self._paced: dict[str, tuple[float | None, int]] = {}
+        self._notices = requests.Notices(NOTICE_PERIOD)
         self._clock = len(self.loops) == 1
+        self.accepts_requests = bool(accept_requests)
         self.server = None
 
     # -- the server ----------------------------------------------------------------------
@@ -103,7 +120,8 @@ class Bridge:
         """Start the WebSocket server on ``host:port`` (0: a free port); the port bound."""
         import foxglove
         from foxglove.websocket import Capability
-        caps = [Capability.ClientPublish] + ([Capability.Time] if self._clock else [])
+        caps = (([Capability.ClientPublish] if self.accepts_requests else [])
+                + ([Capability.Time] if self._clock else []))
         cert, key = tls or (None, None)
         self.server = foxglove.start_server(
             name=f"timeopt-ddc {', '.join(self.loops)}", host=host, port=port,
@@ -135,12 +153,23 @@ class Bridge:
         if t is None:
             t = self._t[loop]
         else:
+            if kind == "pv_sample":      # the plant's own clock: other kinds lag it
+                if t < self._pv_t[loop] and self.server is not None:
+                    self._clock_back(loop, t)
+                self._pv_t[loop] = t
             self._t[loop] = t
         ns = requests.log_time(t)
         channel.log(bytes(data), log_time=ns)
         self.counters["logged"] += 1
         if self._clock and kind == "pv_sample" and self.server is not None:
             self.server.broadcast_time(ns)
+
+    def _clock_back(self, loop: str, t: float) -> None:
+        """The plant's clock went back (a restarted plant starts at 0): a new session,
+        so the clients drop what they hold instead of drawing back to the start."""
+        say(f"{loop}: plant time went back from {self._pv_t[loop]:.6g} s to {t:.6g} s (a "
+            "plant restart): clients told to start afresh")
+        self.server.clear_session()
 
     def _reject(self, key: str, category: str, reason: str) -> None:
         self.counters["rejected"] += 1
@@ -165,30 +194,40 @@ class Bridge:
     def advertised(self, client: int, channel: int, topic: str, encoding: str) -> None:
         with self._lock:
             self._client_channels[(client, channel)] = (topic, encoding)
-        say(f"client {client} advertises {topic} ({encoding})")
+        self._say_paced("advertise", f"client {client} advertises {topic!r} ({encoding!r})")
 
     def unadvertised(self, client: int, channel: int) -> None:
         with self._lock:
             self._client_channels.pop((client, channel), None)
+            if not any(c == client for c, _ in self._client_channels):
+                self._allowance.forget(client)
 
     def client_message(self, client: int, channel: int, data: bytes) -> None:
-        """A message a client published: check it and queue it for the supervisor, or
-        reply why not."""
+        """A message a client published: check it and queue it for its loop's
+        supervisor, or reply why not."""
+        now = time.monotonic()
         with self._lock:
-            self.counters["requests"] += 1
+            self.counters["client_messages"] += 1
             topic, encoding = self._client_channels.get((client, channel), ("?", "?"))
         who = f"foxglove client {client}"
         try:
             req = requests.check(self.request_topics, topic, encoding, data, who)
-            self._queue.put_nowait(req)
         except requests.Rejected as e:
             self._refuse(e.category, str(e), e.reply)
+            return
+        with self._lock:
+            allowed = self._allowance.take(client, now)
+        if not allowed:
+            self._refuse("rate", f"{who}: more than {self._allowance.rate:g} requests/s",
+                         requests.busy(req, f"more than {self._allowance.rate:g} requests "
+                                       "per second from this client: ask again"))
+            return
+        try:
+            self._queues[req.loop].put_nowait((now, req))
         except queue.Full:
             self._refuse("queue_full", f"{who}: {QUEUE} requests already wait",
-                         {"loop": req.loop, "status": "refused", "category": "bridge_busy",
-                          "reason": f"the bridge holds {QUEUE} requests waiting for the "
-                                    "supervisor already: ask again",
-                          "request_id": req.msg["request_id"], "r": req.msg["r"]})
+                         requests.busy(req, f"the bridge holds {QUEUE} requests waiting for "
+                                       "the supervisor already: ask again"))
 
     def _refuse(self, category: str, reason: str, reply: dict | None) -> None:
         with self._lock:
@@ -199,8 +238,8 @@ class Bridge:
             self._reply(reply)
 
     def _reply(self, rep: dict) -> None:
-        """Log ``rep`` (a setpoint_reply) on its loop's reply topic; a rejection also as a
-        status message to the clients."""
+        """Log ``rep`` (a setpoint_reply) on its loop's reply topic; a refusal also as a
+        status message to the clients, at most one a second per loop."""
         loop = rep["loop"]
         try:
             data = codec.encode("setpoint_reply", rep)
@@ -210,36 +249,75 @@ class Bridge:
         with self._lock:
             self.replies[rep["status"]] += 1
             t = self._t.get(loop, 0.0)
+            note = None if rep["status"] in ("accepted", "previewed", "invalid") else \
+                self._notices.text(loop, f"{loop}: set point {rep.get('r', '?')} "
+                                   f"{rep['status']}: {rep['reason']}"[:500], time.monotonic())
         self.channels[keys.supervisor_reply(loop)].log(data, log_time=requests.log_time(t))
-        if rep["status"] not in ("accepted", "previewed") and self.server is not None:
+        if note and self.server is not None:
             from foxglove import StatusLevel
-            self.server.publish_status(f"{loop}: set point {rep.get('r', '?')} "
-                                       f"{rep['status']}: {rep['reason']}"[:500],
-                                       StatusLevel.Warning)
+            # One id per loop: the app replaces the loop's notice rather than piling up.
+            self.server.publish_status(note, StatusLevel.Warning, id=f"ddc-{loop}-setpoint")
 
-    def work(self, stop: threading.Event) -> None:
-        """The worker thread: send each queued request to its supervisor until ``stop``."""
+    def workers(self, stop: threading.Event) -> list[threading.Thread]:
+        """One started worker thread per loop (a loop's slow supervisor holds up only its
+        own requests), each until ``stop``."""
+        out = []
+        for lp in self.loops:
+            w = threading.Thread(target=self.work, args=(lp, stop), name=f"requests-{lp}",
+                                 daemon=True)
+            w.start()
+            out.append(w)
+        return out
+
+    def work(self, loop: str, stop: threading.Event) -> None:
+        """Send each request queued for ``loop`` to its supervisor until ``stop``; one
+        that waited longer than a reply may take is not sent (it would be applied long
+        after the click)."""
+        q = self._queues[loop]
         while not stop.is_set():
             try:
-                req = self._queue.get(timeout=0.1)
+                queued, req = q.get(timeout=0.1)
             except queue.Empty:
                 continue
-            try:
-                rep = ask(self.session, req.msg, self.reply_timeout)
-            except Exception as e:             # the session closing under us, a bug
-                rep = requests.invalid(req.loop, "internal", f"{type(e).__name__}: {e}",
-                                       req.msg["request_id"])
-            rep.setdefault("request_id", req.msg["request_id"])
-            with self._lock:
-                self.counters["forwarded"] += 1
-            say(f"{req.loop}: {req.msg['source']} asked r {req.msg['r']:g}: "
-                f"{rep['status']}" + (f" ({rep.get('reason')})" if rep.get("reason") else ""))
-            self._reply(rep)
+            waited = time.monotonic() - queued
+            if waited > self.reply_timeout:
+                self._refuse("stale", f"{loop}: a request waited {waited:.1f} s",
+                             requests.busy(req, f"waited {waited:.1f} s in the bridge "
+                                           "behind others: not sent, ask again"))
+                continue
+            self._ask(req)
+
+    def _ask(self, req) -> None:
+        try:
+            rep = ask(self.session, req.msg, self.reply_timeout)
+        except Exception as e:                 # the session closing under us, a bug
+            rep = requests.invalid(req.loop, "internal", f"{type(e).__name__}: {e}",
+                                   req.msg["request_id"])
+        rep.setdefault("request_id", req.msg["request_id"])
+        with self._lock:
+            self.counters["forwarded"] += 1
+        self._say_paced(req.loop, f"{req.loop}: {req.msg['source']!r} asked r "
+                        f"{req.msg['r']:g}: {rep['status']} ({rep.get('reason', '')!r})")
+        self._reply(rep)
+
+    def _say_paced(self, kind: str, text: str) -> None:
+        """Log ``text``, at most one line of ``kind`` per :data:`REJECT_LOG_PERIOD` (a
+        client may send a lot), saying how many were left out.  Client strings go in
+        as repr(): they cannot forge log lines."""
+        now = time.monotonic()
+        with self._lock:
+            last, held = self._paced.get(kind, (None, 0))
+            if last is not None and now - last < REJECT_LOG_PERIOD:
+                self._paced[kind] = (last, held + 1)
+                return
+            self._paced[kind] = (now, 0)
+        say(text + (f" ({held} more like it not logged)" if held else ""))
 
     def summary(self) -> str:
         c, r = self.counters, self.replies
         return (f"{c['logged']} messages logged, {c['rejected']} rejected, "
-                f"{c['requests']} client requests ({c['forwarded']} forwarded; replies "
+                f"{c['client_messages']} client messages ({c['forwarded']} requests "
+                "forwarded; replies "
                 + (", ".join(f"{k} {v}" for k, v in sorted(r.items())) or "none") + ")")
 
 

@@ -21,15 +21,28 @@ def ask(session, req: dict, timeout: float = 5.0) -> dict:
     Returns
     -------
     dict
-        The decoded ``setpoint_reply``; ``invalid`` when the reply does not decode,
-        ``refused`` when no supervisor answered within ``timeout``.
+        The decoded ``setpoint_reply``; ``invalid`` when the reply does not decode;
+        ``unanswered`` when a supervisor took the request but its answer did not come
+        within ``timeout`` (it may yet apply it); ``refused`` when no supervisor
+        answered at all (nobody took it).
     """
     loop = req["loop"]
     for reply in session.get(keys.supervisor_request(loop),
                              payload=codec.encode("setpoint_request", req), timeout=timeout):
+        if reply.ok is None:                      # Zenoh's own error reply: the timeout
+            return {"loop": loop, "status": "unanswered", "reason": (
+                f"the supervisor did not answer within {timeout:g} s ({_err(reply)}): it "
+                "may still apply the set point; `ddc status` shows the set point in force")}
         try:
             return codec.decode("setpoint_reply", reply.ok.payload.to_bytes(), loop=loop)
-        except (codec.WireError, AttributeError, ValueError) as e:
+        except (codec.WireError, ValueError) as e:
             return {"loop": loop, "status": "invalid", "reason": f"unreadable reply: {e}"}
     return {"loop": loop, "status": "refused",
             "reason": f"no supervisor answered for loop {loop!r} within {timeout:g} s"}
+
+
+def _err(reply) -> str:
+    try:
+        return reply.err.payload.to_string()[:200]
+    except Exception:
+        return "no reply"

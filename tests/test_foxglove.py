@@ -42,8 +42,8 @@ def bridge(tmp_path_factory):
     assert code == 0, out + err
     port = free_port()
     log = open(state / "foxglove-test.log", "w")
-    proc = subprocess.Popen([*DDC, "foxglove", "--state", str(state), "--port", str(port)],
-                            stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen([*DDC, "foxglove", "--state", str(state), "--port", str(port),
+                             "--requests"], stdout=log, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 30
         while "serving" not in (state / "foxglove-test.log").read_text():
@@ -103,9 +103,12 @@ def test_pv_samples_arrive_in_order_and_validate_with_plant_time(bridge):
                 check.validate(msg)
                 pv.append((ns, msg))
         assert c.wait_for(lambda: len(pv) >= 200, timeout=20, on_message=got)
-        assert c.times, "the server broadcasts the plant time"
     for ns, msg in pv:
         assert ns == round(msg["t"] * 1e9) and msg["loop"] == LOOP
+    # The server's clock is the plant's: each time frame is a PV sample's log time.
+    stamps = {ns for ns, _ in pv}
+    within = [t for t in c.times if pv[0][0] <= t <= pv[-1][0]]
+    assert len(within) >= 100 and set(within) <= stamps
     seqs = [m["seq"] for _, m in pv]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
 
@@ -182,6 +185,53 @@ def test_requests_go_through_the_supervisor_and_bad_ones_never_reach_the_control
     assert "ok" in ids and "far" in ids and not {"x1", "x2", "x3"} & set(ids), log
     sources = [json.dumps(e) for e in log if "ok" in json.dumps(e)]
     assert any("foxglove client" in s and "test" in s for s in sources), sources
+
+
+def test_a_flood_of_requests_is_paced_and_disconnects_nobody(bridge):
+    """Bad and refused requests as fast as a client can send: the other client keeps
+    reading PV, status notices stay few, the supervisor sees at most the allowance."""
+    url, state = bridge
+    log = state / "requests" / f"{LOOP}.jsonl"
+    before = len(log.read_text().splitlines())
+    with Client(url) as flood, Client(url) as viewer:
+        assert viewer.wait_for(lambda: topic("pv") in viewer.by_topic)
+        assert flood.wait_for(lambda: topic("pv") in flood.by_topic)
+        viewer.subscribe([topic("pv")])
+        flood.advertise(5, topic("supervisor/request"))
+        time.sleep(0.3)
+        start = time.monotonic()
+        for i in range(1500):
+            flood.publish(5, b"not json" if i % 2 else
+                          b'{"loop": "L1", "r": 1e6, "request_id": "f%d"}' % i)
+        sent_s = time.monotonic() - start
+        got = []
+        assert viewer.wait_for(lambda: len(got) >= 50, timeout=10,
+                               on_message=lambda t, ns, p: got.append(p))
+        flood.wait_for(lambda: False, 2.0)
+    forwarded = len(log.read_text().splitlines()) - before
+    # The allowance: a burst of 5, then 2 a second.
+    assert 1 <= forwarded <= 5 + 2 * (sent_s + 3), forwarded
+    assert len(flood.statuses) <= 3 + sent_s + 3, flood.statuses
+
+
+def test_behind_the_acl_ddc_foxglove_is_view_only_unless_told(bridge):
+    _, state = bridge
+    port = free_port()
+    out = state / "foxglove-view.log"
+    proc = subprocess.Popen([*DDC, "foxglove", "--state", str(state), "--port", str(port)],
+                            stdout=open(out, "w"), stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 30
+        while "serving" not in out.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, out.read_text()
+            time.sleep(0.1)
+        assert "view only" in out.read_text()
+        with Client(f"ws://127.0.0.1:{port}") as c:
+            assert c.wait_for(lambda: c.info)
+            assert "clientPublish" not in c.info["capabilities"]
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=15)
 
 
 # -- the checks alone (foxglove_bridge.requests, pure) -----------------------------------
@@ -291,3 +341,66 @@ def test_a_bad_site_file_key_foxglove_names_it(value):
 def test_a_bad_foxglove_port_is_one_line(args, tmp_path):
     code, out, err = ddc("up", "--state", str(tmp_path / "s"), "--lockstep", *args)
     assert code == 2 and len(err.strip().splitlines()) == 1 and "port" in err, err
+
+
+def test_the_allowance_of_a_client():
+    a = requests.Allowance(rate=2.0, burst=5)
+    assert [a.take("c", 0.0) for _ in range(6)] == [True] * 5 + [False]
+    assert a.take("other", 0.0)                          # each client its own
+    assert not a.take("c", 0.4) and a.take("c", 0.5)     # 2 a second
+    a.forget("c")
+    assert all(a.take("c", 0.6) for _ in range(5))
+
+
+def test_notices_are_paced_per_loop_and_say_what_was_held_back():
+    n = requests.Notices(period=1.0)
+    assert n.text("a", "x", 0.0) == "x" and n.text("b", "y", 0.1) == "y"
+    assert n.text("a", "x2", 0.5) is None and n.text("a", "x3", 0.9) is None
+    assert n.text("a", "x4", 1.0) == "x4 (and 2 more since the last)"
+
+
+class _Reply:
+    def __init__(self, ok=None, err=None):
+        self.ok, self.err = ok, err
+
+
+class _Payload:
+    def __init__(self, data: bytes):
+        self.data = data
+
+    def to_bytes(self):
+        return self.data
+
+    def to_string(self):
+        return self.data.decode()
+
+
+class _Sample:
+    def __init__(self, data: bytes):
+        self.payload = _Payload(data)
+
+
+class _Session:
+    def __init__(self, replies):
+        self.replies = replies
+
+    def get(self, key, payload, timeout):
+        assert key == keys.supervisor_request(LOOP)
+        codec.decode("setpoint_request", payload.encode() if isinstance(payload, str)
+                     else payload, LOOP)
+        return iter(self.replies)
+
+
+def test_ask_tells_a_late_answer_from_a_refusal():
+    from supervisor.client import ask
+    req = {"loop": LOOP, "r": 0.6, "request_id": "q"}
+    late = ask(_Session([_Reply(err=_Sample(b"Timeout"))]), req, 0.5)
+    assert late["status"] == "unanswered" and "may still apply" in late["reason"]
+    codec.encode("setpoint_reply", late)
+    nobody = ask(_Session([]), req, 0.5)
+    assert nobody["status"] == "refused" and "no supervisor answered" in nobody["reason"]
+    ok = ask(_Session([_Reply(ok=_Sample(codec.encode("setpoint_reply", {
+        "loop": LOOP, "status": "accepted", "reason": "r", "seq": 3})))]), req, 0.5)
+    assert ok["status"] == "accepted" and ok["seq"] == 3
+    bad = ask(_Session([_Reply(ok=_Sample(b"{}"))]), req, 0.5)
+    assert bad["status"] == "invalid"
