@@ -158,7 +158,7 @@ def trend_lines(trend, transient: dict | None, scale: float, desc: dict,
     sp = [None if c is None else c[2] for c in cols]
     mv = [None if c is None else c[3] for c in cols]
     both = [x for x in pv + sp if x is not None]
-    plo, phi = (min(both), max(both)) if both else (0.0, 1.0)
+    plo, phi = _pv_scale(both)
     mvs = [x for x in mv if x is not None]
     mlo = desc.get("mv_min", min(mvs) if mvs else 0.0)
     mhi = desc.get("mv_max", max(mvs) if mvs else 1.0)
@@ -167,6 +167,27 @@ def trend_lines(trend, transient: dict | None, scale: float, desc: dict,
             f"  SP {sparkline(sp, width, plo, phi)}",
             f"  MV {sparkline(mv, width, mlo, mhi)}  {mlo:.4g} .. {mhi:.4g} {mu}",
             f"     {time_axis(lo, hi, transient, width)}  t {lo:.5g} .. {hi:.5g} s"]
+
+
+#: The PV scale spans at least this fraction of the PV's magnitude: a PV at rest
+#: (71 degF +- 1e-6) draws flat, not rounding differences blown up to full height.
+MIN_SPAN = 1e-3
+
+
+def _pv_scale(values) -> tuple[float, float]:
+    """``(lo, hi)`` of the PV and SP trend: their range, widened about its middle to at
+    least :data:`MIN_SPAN` of their magnitude."""
+    if not values:
+        return 0.0, 1.0
+    lo, hi = min(values), max(values)
+    least = MIN_SPAN * max(abs(lo), abs(hi)) or MIN_SPAN
+    if hi - lo < least:
+        # The middle falls inside a bar, not on the edge between two (where 1e-9 of
+        # jitter would flip it).
+        mid = (lo + hi) / 2
+        lo = mid - 0.45 * least
+        hi = lo + least
+    return lo, hi
 
 
 def render(loop: str, desc: dict, ctl: dict | None, plant: dict | None, trend,

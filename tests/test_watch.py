@@ -129,3 +129,12 @@ def test_identification_progress_and_the_plants_speed_are_shown():
 def test_sparkline_scale():
     assert sparkline([0.0, 1.0, None, 0.5], lo=0.0, hi=1.0) == BARS[0] + BARS[-1] + " " + BARS[4]
     assert sparkline([None, None]) == "  "
+
+
+def test_a_pv_at_rest_draws_flat_not_its_rounding_blown_up():
+    from ddc.watch import _pv_scale, sparkline
+    at_rest = [71.0 + 1e-9 * (-1) ** i for i in range(20)]
+    lo, hi = _pv_scale(at_rest)
+    assert hi - lo >= 71e-3 and len(set(sparkline(at_rest, 20, lo, hi))) == 1
+    moving = [70.0 + 0.1 * i for i in range(20)]      # a real change keeps its own range
+    assert _pv_scale(moving) == (min(moving), max(moving))
