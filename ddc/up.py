@@ -122,8 +122,9 @@ def _add_site_options(p) -> None:
                         "the operator, log logs/foxglove.log)")
     p.add_argument("--foxglove-requests", action=argparse.BooleanOptionalAction,
                    default=None,
-                   help="with --foxglove: take set-point requests from Foxglove (default: "
-                        "yes without --users, no behind the ACL: see ddc foxglove --help)")
+                   help="with --foxglove: take set-point requests from Foxglove (site key "
+                        "foxglove_requests; default: yes without --users, no behind the "
+                        "ACL: see ddc foxglove --help)")
     p.add_argument("--supervisor-args", default=None,
                    help="extra arguments for the supervisor, quoted (single loop only)")
 
@@ -342,8 +343,10 @@ def run(args) -> int:
                 "zenoh_config": tls_files.get("operator")}
     fox = _foxglove_port(args, site_spec)
     if fox:                   # after the services: it serves what they publish
+        asked = getattr(args, "foxglove_requests", None)
         cmds[FOXGLOVE] = ["-m", "foxglove_bridge", *bridge_argv(
-            operator, loops, fox, requests=getattr(args, "foxglove_requests", None))]
+            operator, loops, fox,
+            requests=site_spec.foxglove_requests if asked is None else asked)]
     _write_site_info(site, site_spec, site_file, operator, tls, runs,
                      {**router_cmds, **cmds})
     procs = _start_services(site, router_cmds, cmds, operator, loops,

@@ -14,6 +14,8 @@ Example (deploy/site.example.toml is a complete one)::
     tls = false                    # routers on tls/ with mutual TLS (ddc up --tls)
     # foxglove = 8765              # also the live Foxglove bridge on this port (true:
                                    # 8765; ddc up --foxglove); default false
+    # foxglove_requests = true     # it takes set-point requests from Foxglove (default:
+                                   # only without access control; ddc foxglove --help)
 
     [defaults]                     # any loop key: every loop starts from these
     plant = "water-tank"
@@ -212,6 +214,7 @@ class SiteSpec:
     routers: int = 1                    # meshed routers ddc up starts
     tls: bool = False                   # the routers listen on tls/ with mutual TLS
     foxglove: int | None = None         # ddc up starts the Foxglove bridge on this port
+    foxglove_requests: bool | None = None   # it takes set-point requests (None: the rule)
 
     def loop(self, name: str) -> LoopSpec:
         for lp in self.loops:
@@ -289,14 +292,15 @@ def from_dict(doc: dict, path: str = "<site>") -> SiteSpec:
         specs.append(spec)
     return SiteSpec(path, head["name"], head["clock"], head["speed"], head["processes"],
                     head["record"], head["connect"], specs, supervise=head["supervise"],
-                    routers=head["routers"], tls=head["tls"], foxglove=head["foxglove"])
+                    routers=head["routers"], tls=head["tls"], foxglove=head["foxglove"],
+                    foxglove_requests=head["foxglove_requests"])
 
 
 def _site_table(site: dict, path: str) -> dict:
     """The checked keys of ``[site]`` with their defaults (SiteError naming the bad one)."""
     where = f"{path} [site]"
     extra = set(site) - {"name", "clock", "speed", "processes", "record", "connect", "supervise",
-                         "routers", "tls", "foxglove"}
+                         "routers", "tls", "foxglove", "foxglove_requests"}
     if extra:
         raise SiteError(f"{where}: unknown key(s) {', '.join(sorted(extra))}")
     # In this order: a file of several bad keys is told of the first one only.
@@ -308,13 +312,15 @@ def _site_table(site: dict, path: str) -> dict:
     routers = _site_routers(site, where)
     tls = _site_flag(site, "tls", False, where)
     foxglove = _site_foxglove(site, where)
+    requests = _site_flag(site, "foxglove_requests", None, where)
     connect = _site_connect(site, where)
     name = site.get("name", Path(path).stem)
     if not isinstance(name, str) or not name.strip():
         raise SiteError(f"{where}: name must be a non-empty string")
     return {"name": name, "clock": clock, "speed": speed, "processes": processes,
             "record": record, "connect": connect, "supervise": supervise,
-            "routers": routers, "tls": tls, "foxglove": foxglove}
+            "routers": routers, "tls": tls, "foxglove": foxglove,
+            "foxglove_requests": requests}
 
 
 def _site_choice(site: dict, key: str, default: str, choices: tuple[str, ...],
@@ -343,9 +349,9 @@ def _site_foxglove(site: dict, where: str) -> int | None:
                     f"(got {value!r})")
 
 
-def _site_flag(site: dict, key: str, default: bool, where: str) -> bool:
+def _site_flag(site: dict, key: str, default: bool | None, where: str) -> bool | None:
     value = site.get(key, default)
-    if not isinstance(value, bool):
+    if not isinstance(value, bool) and not (value is None and key not in site):
         raise SiteError(f"{where}: {key} must be true or false")
     return value
 

@@ -404,3 +404,30 @@ def test_ask_tells_a_late_answer_from_a_refusal():
     assert ok["status"] == "accepted" and ok["seq"] == 3
     bad = ask(_Session([_Reply(ok=_Sample(b"{}"))]), req, 0.5)
     assert bad["status"] == "invalid"
+
+
+@pytest.mark.parametrize("value, expected", [("true", True), ("false", False), (None, None)])
+def test_the_site_file_key_foxglove_requests(value, expected):
+    from runtime import sitefile
+    line = "" if value is None else f"foxglove_requests = {value}\n"
+    site = sitefile.parse(f'[site]\nfoxglove = true\n{line}[[loop]]\nname = "a"\n'
+                          'plant = "water-tank"\n', "s.toml")
+    assert site.foxglove_requests is expected
+    with pytest.raises(sitefile.SiteError, match="foxglove_requests must be true or false"):
+        sitefile.parse('[site]\nfoxglove_requests = 1\n[[loop]]\nname = "a"\n'
+                       'plant = "water-tank"\n', "s.toml")
+
+
+@pytest.mark.parametrize("auth, host, asked, takes", [
+    (None, "127.0.0.1", None, True),         # no ACL, loopback: nobody gains a thing
+    ("op.auth", "127.0.0.1", None, False),   # behind the ACL: the operator's identity
+    (None, "0.0.0.0", None, False),          # beyond this machine
+    ("op.auth", "127.0.0.1", True, True),    # told to
+    (None, "127.0.0.1", False, False),
+])
+def test_when_the_bridge_takes_requests(auth, host, asked, takes):
+    from ddc.foxglove import bridge_argv
+    info = {"endpoint": "tcp/127.0.0.1:1", "auth_file": auth}
+    argv = bridge_argv(info, [LOOP], 8765, host, asked)
+    assert ("--requests" in argv) is takes
+    assert (("--auth-file" in argv) is bool(auth)) and argv[argv.index("--host") + 1] == host
