@@ -97,13 +97,14 @@ class Bridge:
                     topic, schema=_schema(kind), message_encoding="json",
                     context=self.context)
         self.request_topics = requests.request_topics(self.loops)
-        self.counters = Counter(received=0, logged=0, rejected=0, ignored=0,
+        self.counters = Counter(received=0, logged=0, rejected=0, ignored=0, pv_lost=0,
                                 client_messages=0, forwarded=0, subscriptions=0)
         self.replies = Counter()
         self.rejections = Rejections((), (*codec.CATEGORIES, "error"), REJECT_LOG_PERIOD)
         self.client_rejections = Rejections((), requests.CATEGORIES, REJECT_LOG_PERIOD)
         self._t = dict.fromkeys(self.loops, 0.0)
         self._pv_t = dict.fromkeys(self.loops, 0.0)
+        self._pv_seq: dict[str, int] = {}
         self._client_channels: dict[tuple[int, int], tuple[str, str]] = {}
         self._lock = threading.Lock()
         self._queues = {lp: queue.Queue(QUEUE) for lp in self.loops}
@@ -157,12 +158,23 @@ class Bridge:
                 if t < self._pv_t[loop] and self.server is not None:
                     self._clock_back(loop, t)
                 self._pv_t[loop] = t
+                self._count_lost(loop, msg["seq"])
             self._t[loop] = t
         ns = requests.log_time(t)
         channel.log(bytes(data), log_time=ns)
         self.counters["logged"] += 1
         if self._clock and kind == "pv_sample" and self.server is not None:
             self.server.broadcast_time(ns)
+
+    def _count_lost(self, loop: str, seq: int) -> None:
+        """PV samples the bridge never saw (its subscriber is a ring: a bridge falling
+        behind loses the oldest), from the gaps in the plant's numbering; said, paced."""
+        last = self._pv_seq.get(loop)
+        self._pv_seq[loop] = seq
+        if last is not None and seq > last + 1:
+            self.counters["pv_lost"] += seq - last - 1
+            self._say_paced(f"lost-{loop}", f"{loop}: {self.counters['pv_lost']} PV samples "
+                            "lost before Foxglove so far (the bridge fell behind)")
 
     def _clock_back(self, loop: str, t: float) -> None:
         """The plant's clock went back (a restarted plant starts at 0): a new session,
@@ -316,6 +328,7 @@ class Bridge:
     def summary(self) -> str:
         c, r = self.counters, self.replies
         return (f"{c['logged']} messages logged, {c['rejected']} rejected, "
+                f"{c['pv_lost']} PV samples lost, "
                 f"{c['client_messages']} client messages ({c['forwarded']} requests "
                 "forwarded; replies "
                 + (", ".join(f"{k} {v}" for k, v in sorted(r.items())) or "none") + ")")

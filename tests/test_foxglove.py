@@ -431,3 +431,15 @@ def test_when_the_bridge_takes_requests(auth, host, asked, takes):
     argv = bridge_argv(info, [LOOP], 8765, host, asked)
     assert ("--requests" in argv) is takes
     assert (("--auth-file" in argv) is bool(auth)) and argv[argv.index("--host") + 1] == host
+
+
+def test_the_bridge_counts_pv_samples_it_never_saw_and_logs_only_valid_messages():
+    from foxglove_bridge.service import Bridge
+    b = Bridge([LOOP], session=None)
+    for seq in (1, 2, 2, 5, 6, 3):        # a re-sent sample, a gap of two, a restart
+        b.handle(topic("pv"), codec.encode("pv_sample", {
+            "loop": LOOP, "seq": seq, "t": float(seq), "pv": 0.5}))
+    b.handle(topic("pv"), b'{"loop": "L1", "seq": 7}')          # no t, no pv: rejected
+    b.handle(topic("alive/plant"), b"")                          # not a topic: ignored
+    assert b.counters["pv_lost"] == 2 and b.counters["logged"] == 6
+    assert (b.counters["rejected"], b.counters["ignored"]) == (1, 1)
