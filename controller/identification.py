@@ -292,6 +292,17 @@ class Identification:
             pts.append((t, pv))
         t0, c0 = pts[0]
         elapsed = max(0.0, t - t0)
+        expected = self._expected(elapsed)
+        after = 0.0 if self.phase is Phase.STEP_BACK else self._after_first
+        left = None if expected is None or after is None else max(0.0, expected - elapsed) + after
+        floor = max(0.0, self._step_min - elapsed) + (
+            self._step_min if self.phase is Phase.STEP and self.step_return == "step" else 0.0)
+        return self._report(elapsed, expected, left, floor)
+
+    def _expected(self, elapsed: float) -> float | None:
+        """The expected length of the step under way, s (None: not known yet); at least
+        ``elapsed``, for it is not over while it goes on."""
+        pts = self._points
         # Estimated again once the step has gone on by 2 % (a few hundred estimates a
         # step, however often the status goes out: lockstep sends hundreds a second).
         if self._est is None or self._est[0] is not pts[0] or elapsed >= 1.02 * self._est[1]:
@@ -300,11 +311,7 @@ class Identification:
         expected = self._est[2]
         if expected is None and self.phase is Phase.STEP_BACK:
             expected = self._first_len
-        after = 0.0 if self.phase is Phase.STEP_BACK else self._after_first
-        left = None if expected is None or after is None else max(0.0, expected - elapsed) + after
-        floor = max(0.0, self._step_min - elapsed) + (
-            self._step_min if self.phase is Phase.STEP and self.step_return == "step" else 0.0)
-        return self._report(elapsed, expected, left, floor)
+        return None if expected is None else max(expected, elapsed)
 
     def _report(self, elapsed: float, expected: float | None, left: float | None,
                 at_least: float) -> dict:
@@ -351,6 +358,12 @@ class Identification:
                       "the fail-safe MV (restart the controller, or give it --model)")
 
 
+#: Fewest samples of a step before its length is estimated.
+MIN_POINTS = 10
+#: Points of a window averaged by :func:`_mean`.
+WINDOW_POINTS = 32
+
+
 def _at(pts: list[tuple[float, float]], t: float) -> float:
     """The PV of ``pts`` (``(t, pv)`` in time order) at ``t``, linearly interpolated."""
     lo, hi = 0, len(pts) - 1
@@ -372,31 +385,33 @@ def expected_step(pts: list[tuple[float, float]], t_min: float,
 
     The mode logic ends a step when at least ``t_min`` s have passed and, over the last
     third of the elapsed time, the PV moved by less than 1 % of its total change (else
-    at ``t_max``).  With ``a, b, c`` the PV change at a third, two thirds and all of the
-    elapsed time ``e``, the ratio ``q = (c - b) / (b - a)`` of successive increments is
-    ``exp(-e / 3 T)`` on a first-order response past its dead time; the response is
-    continued from now as that exponential (final change ``c + (c - b) q / (1 - q)``)
-    and the rule scanned on it.  None when ``q`` is not in (0, 1) (the PV has not moved
-    yet, is still accelerating, or noise hides the trend) or when the rule would not
-    hold before ``t_max`` with less than half of it elapsed.
+    at ``t_max``).  With ``a, b, c`` the mean PV change over windows of ``e / 6``
+    ending at a third, two thirds and all of the elapsed time ``e``, the ratio
+    ``q = (c - b) / (b - a)`` of successive increments is ``exp(-e / 3 T)`` on a
+    first-order response past its dead time; the response is continued from now as
+    that exponential (final change ``c + (c - b) q / (1 - q)``) and the rule scanned on
+    it.  None before :data:`MIN_POINTS` samples; while the PV has not moved between the
+    first two windows by more than their noise (3 standard errors, the noise from the
+    PV's successive differences); when it goes back (an overshoot, an inverse start);
+    when it is still accelerating (``q >= 1``) with less than half of ``t_max``
+    elapsed (``t_max`` after); or when the rule would not hold before ``t_max`` with
+    less than half of it elapsed.
     """
-    if len(pts) < 4:
+    if len(pts) < MIN_POINTS or pts[-1][0] <= pts[0][0]:
         return None
     t0, c0 = pts[0]
     e = pts[-1][0] - t0
-    a, b, c = (_at(pts, t0 + f * e) - c0 for f in (1 / 3, 2 / 3, 1.0))
-    if b - a == 0 or e <= 0:
-        return None
-    q = (c - b) / (b - a)
-    if not 0.0 < q < 1.0:
-        return None
-    T = e / 3.0 / -math.log(q)
-    final = c + (c - b) * q / (1.0 - q)
+    fit = _exponential(pts, e)
+    if fit is None or fit == "accelerating":
+        return t_max if fit and e >= 0.5 * t_max else None
+    final, c_e, T = fit
 
     def change(tau: float) -> float:        # the PV change tau s after the step
-        if tau <= e:
+        # The trend, not the samples, over the fitted span: noisy samples would meet
+        # the rule by chance.
+        if tau < e / 3:
             return _at(pts, t0 + tau) - c0
-        return final - (final - c) * math.exp(-(tau - e) / T)
+        return final - (final - c_e) * math.exp(-(tau - e) / T)
 
     tau = max(e, t_min)
     while tau < t_max:
@@ -407,6 +422,45 @@ def expected_step(pts: list[tuple[float, float]], t_min: float,
     # Not settled before the longest step on this trend: so slow a trend early on is
     # more likely the start of an S-shaped response than the step's real length.
     return t_max if e >= 0.5 * t_max else None
+
+
+def _exponential(pts, e: float):
+    """The exponential the response ``pts`` (``e`` s long) is going on as:
+    ``(final change, change now, time constant s)``; ``"accelerating"`` (``q >= 1``:
+    still speeding up, or integrating); None when no exponential describes it yet
+    (not clearly moving between the first two windows, or going back)."""
+    t0, c0 = pts[0]
+    w = e / 12.0                            # half a window: three windows e/3 apart
+    a, b, c = (_mean(pts, t0 + f * e - w, w) - c0 for f in (1 / 3, 2 / 3, 1.0))
+    s = math.copysign(1.0, c)
+    thr = 3.0 * math.sqrt(2.0) * _noise(pts) / math.sqrt(
+        min(WINDOW_POINTS, max(1, len(pts) // 6)))
+    d1, d2 = (b - a) * s, (c - b) * s
+    if c == 0 or d1 <= thr or d2 < -thr or a * s < -thr:
+        return None
+    q = max(d2, 0.0) / d1
+    if q >= 1.0:
+        return "accelerating"
+    q = max(q, 1e-9)
+    T = e / 3.0 / -math.log(q)
+    final = c + (c - b) * q / (1.0 - q)
+    return final, final - (final - c) * math.exp(-w / T), T
+
+
+def _noise(pts) -> float:
+    """The PV's noise SD from its second differences near the end (a smooth trend's
+    are near zero; white noise's variance is 6 SD^2)."""
+    tail = [y for _, y in pts[-min(len(pts), 200):]]
+    d2 = [y0 - 2 * y1 + y2 for y0, y1, y2 in zip(tail, tail[1:], tail[2:])]
+    return math.sqrt(sum(d * d for d in d2) / max(1, len(d2)) / 6.0)
+
+
+def _mean(pts: list[tuple[float, float]], centre: float, w: float) -> float:
+    """The PV of ``pts`` averaged over ``[centre - w, centre + w]`` (at most
+    :data:`WINDOW_POINTS` points of it, interpolated: a few binary searches, whatever
+    the record's length)."""
+    n = WINDOW_POINTS
+    return sum(_at(pts, centre - w + 2 * w * (i + 0.5) / n) for i in range(n)) / n
 
 
 _PHASE_WORDS = {"preroll": "pre-roll at rest", "step": "step test",
@@ -437,7 +491,9 @@ def progress_text(p: dict) -> str:
     else:
         head = f"{phase}, {_secs(elapsed)} s plant time, its length not known yet"
     left = p.get("accept_in")
-    if left is not None and left <= 0:
+    if left is not None and left <= 0 and p.get("phase") in ("step", "step_back"):
+        tail = "settling now: set points accepted once its fit is adopted"
+    elif left is not None and left <= 0:
         tail = "set points accepted once the fit is adopted"
     elif left is not None:
         tail = f"set points accepted in ~{_wait(left, speed)}"

@@ -1651,6 +1651,7 @@ class TimeOptimalController:
                                   for d, m in self.plan_models.items()}
         if tr is not None:
             out["plan"] = tr.plan_dict()
+            out["switches"] = {"t_start": tr.t_start, "t2": tr.t2, "t4": tr.t4, "t5": tr.t5}
             if self.mode in ON_PLAN and self.t is not None:
                 nxt = {BANG1: tr.t2, BANG2: tr.next_switch(self.t), HOLD: tr.t5}[self.mode]
                 out["time_left"] = max(0.0, nxt - self.t)

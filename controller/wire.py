@@ -177,6 +177,8 @@ def status_message(st: dict, *, condition: str, identifying: bool, models_known:
            "identifying": identifying}
     if "time_left" in st:
         msg["time_left"] = st["time_left"]
+    if st.get("switches") is not None:
+        msg["switches"] = plain(st["switches"])
     if st.get("fallback") is not None:
         msg["fallback"] = st["fallback"]
     if st.get("estimate") is not None:

@@ -10,7 +10,7 @@ recorder process per loop group, each hosting its loops) or ``per-loop``.
 The clock of one loop from flags: ``--lockstep`` (the plant waits for each MV: tests and
 batch runs), ``--speed N``, or by default realtime at the plant's own speed
 (:func:`plant_sim.config.default_speed`: its scenario run in 50 wall s, at most 50 samples
-per wall s; the water tank at 30x, so a set-point change takes about 5 s to watch).  A
+per wall s; the water tank at 30x, so a set-point change takes about 4 s to watch).  A
 site file says its clock itself (``[site] clock``, lockstep when absent:
 :mod:`runtime.sitefile`).
 """
@@ -49,7 +49,7 @@ def add_parser(sub) -> None:
                        "reason and leaves nothing running.  Without --lockstep or --speed "
                        "the plant runs in real time at its own default speed: its scenario's "
                        "run (a change and its settling) in 50 s of wall time, at most 50 "
-                       "samples per wall s -- the water tank at 30x, a change in about 5 s "
+                       "samples per wall s -- the water tank at 30x, a change in about 4 s "
                        "(the up: line says the speed).")
     add_state_arg(p)
     p.add_argument("--config", metavar="SITE.toml",

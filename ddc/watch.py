@@ -169,9 +169,18 @@ def trend_lines(trend, transient: dict | None, scale: float, desc: dict,
             f"     {time_axis(lo, hi, transient, width)}  t {lo:.5g} .. {hi:.5g} s"]
 
 
+def trend_width() -> int:
+    """Trend columns for this terminal: :data:`WIDTH`, fewer on a narrow one (a trend
+    line carries about 24 characters beside its columns)."""
+    import shutil
+    return max(20, min(WIDTH, shutil.get_terminal_size((WIDTH + 24, 24)).columns - 24))
+
+
 #: The PV scale spans at least this fraction of the PV's magnitude: a PV at rest
 #: (71 degF +- 1e-6) draws flat, not rounding differences blown up to full height.
 MIN_SPAN = 1e-3
+#: ... and at least this much, PV units (a PV resting at 0).
+MIN_ABS_SPAN = 1e-6
 
 
 def _pv_scale(values) -> tuple[float, float]:
@@ -180,7 +189,7 @@ def _pv_scale(values) -> tuple[float, float]:
     if not values:
         return 0.0, 1.0
     lo, hi = min(values), max(values)
-    least = MIN_SPAN * max(abs(lo), abs(hi)) or MIN_SPAN
+    least = max(MIN_SPAN * max(abs(lo), abs(hi)), MIN_ABS_SPAN)
     if hi - lo < least:
         # The middle falls inside a bar, not on the edge between two (where 1e-9 of
         # jitter would flip it).
@@ -257,10 +266,16 @@ def _supervisor_line(sup: dict, pu: str) -> str:
 
 def transient_from_status(ctl: dict | None) -> dict | None:
     """The transient in progress as :func:`render` takes it, from a controller status
-    alone (a watch started mid-transient has missed its ``transient_started``): the
-    change time is the next switch's time less the time left to it."""
-    plan = (ctl or {}).get("plan")
-    mode, left, t = (ctl or {}).get("mode"), (ctl or {}).get("time_left"), (ctl or {}).get("t")
+    alone: its ``switches`` (the plan in force: they follow a re-plan, an adaptation at
+    t2 or a correction), else -- a controller that sends none -- the change time as the
+    next switch's time less the time left to it."""
+    ctl = ctl or {}
+    sw = ctl.get("switches")
+    if sw:
+        z = sw["t_start"]
+        return {"t_start": z, "t2": sw["t2"] - z, "t4": sw["t4"] - z, "t5": sw["t5"] - z}
+    plan = ctl.get("plan")
+    mode, left, t = ctl.get("mode"), ctl.get("time_left"), ctl.get("t")
     if not plan or left is None or t is None or mode not in NEXT or plan.get("segments"):
         return None
     nxt = plan[NEXT[mode][0]]
@@ -294,8 +309,10 @@ class _Feed:
                                   "t4": p["t4"], "t5": p["t5"]}
         else:
             self.state[slot] = msg
-            if slot == "ctl" and self.transient is None:
-                self.transient = transient_from_status(msg)
+            if slot == "ctl" and (msg.get("switches") or self.transient is None):
+                # The status's switches are the plan in force: they move the marks when
+                # the controller re-plans or adapts; the last transient's stay after it.
+                self.transient = transient_from_status(msg) or self.transient
 
     def frame(self, loop: str, desc: dict) -> str:
         rows = [tuple(r) for r in self.trend]
@@ -304,7 +321,7 @@ class _Feed:
             if rows[i][3] is None and rows[i - 1][3] is not None:
                 rows[i] = rows[i][:3] + (rows[i - 1][3],)
         return render(loop, desc, self.state["ctl"], self.state["plant"], rows,
-                      self.state["sup"], self.transient)
+                      self.state["sup"], self.transient, width=trend_width())
 
 
 _KINDS = (("controller_status", "ctl", keys.controller_status),

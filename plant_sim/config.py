@@ -10,7 +10,7 @@ plant only waits and says so).
 own time scale: its scenario's run (``Scenario.duration``, a change and its settling:
 about 6-8 times the lags and dead time of the linear plants, 1,500 s for the water tank)
 in :data:`SCENARIO_WALL` wall s, at most :data:`MAX_SAMPLE_RATE` samples per wall s.  The
-water tank runs at 30x: its default change (t5 about 145 s of plant time) takes about 5 s
+water tank runs at 30x: its default change (t5 about 124 s of plant time) takes about 4 s
 of wall time, a sample every 33 ms.
 """
 from __future__ import annotations

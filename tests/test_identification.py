@@ -274,3 +274,32 @@ def test_the_status_carries_the_progress_and_validates_with_and_without_it():
     assert "identification" not in status(None)              # a status as before
     with pytest.raises(codec.WireError):
         status({**got, "phase": "resting"})
+
+
+def test_the_step_length_estimate_on_noise_overshoot_inverse_and_integrating_responses():
+    import math
+    import random
+    from controller.identification import expected_step
+    rnd = random.Random(4)
+    truth = _settles_at()
+    clean = _first_order(400, every=1.0)
+    # 2 % noise of the change: within 15 % of the rule's end on the noise-free response,
+    # every time (single samples would swing it 3x).
+    for seed in range(5):
+        rnd.seed(seed)
+        noisy = [(t, y + rnd.gauss(0.0, 0.04)) for t, y in clean]
+        est = expected_step(noisy, 200, 20000)
+        assert est is not None and abs(est - truth) < 0.15 * truth, (seed, est)
+    # An underdamped response past its first peak is going back: no exponential, no guess.
+    wn, z = 0.05, 0.2
+    under = [(float(t), 1 - math.exp(-z * wn * t) * math.cos(wn * math.sqrt(1 - z * z) * t))
+             for t in range(0, 120)]
+    assert expected_step(under, 200, 20000) is None
+    # An inverse start (a right-half-plane zero), once it turns back: no guess.
+    inverse = [(float(t), (1 - math.exp(-t / 100)) - 1.5 * (1 - math.exp(-t / 10)))
+               for t in range(0, 90)]
+    assert expected_step(inverse, 200, 20000) is None
+    # Integrating: unknown early, the longest step once half of it has gone.
+    ramp = [(float(t), 0.01 * t) for t in range(0, 200)]
+    assert expected_step(ramp, 20, 1000) is None
+    assert expected_step([(float(t), 0.01 * t) for t in range(0, 600)], 20, 1000) == 1000

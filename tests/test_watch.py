@@ -1,5 +1,6 @@
 """ddc watch's frame (ddc.watch.render and its parts): pure functions on hand-built
 statuses and samples, no Zenoh."""
+import pytest
 from ddc.watch import (BARS, T5_END, T5_SPAN, WIDTH, column_of, columns, render, sparkline,
                        step_view, time_axis, transient_from_status, trend_scale, window)
 
@@ -138,3 +139,21 @@ def test_a_pv_at_rest_draws_flat_not_its_rounding_blown_up():
     assert hi - lo >= 71e-3 and len(set(sparkline(at_rest, 20, lo, hi))) == 1
     moving = [70.0 + 0.1 * i for i in range(20)]      # a real change keeps its own range
     assert _pv_scale(moving) == (min(moving), max(moving))
+
+
+def test_the_marks_follow_the_plan_in_force_not_the_set_point_plan():
+    """An adaptation at t2 moves the switches: the status's ``switches`` say where they
+    are now, and the marks go there (the set-point plan still says the old ones)."""
+    plan = {"t2": 74.2, "t4": 100.0, "t5": 124.0, "first_bound": 0.0, "second_bound": 2.0,
+            "mf": 0.9, "r0": 73.3, "r": 71.0}
+    st = {"mode": "BANG1", "t": 1367.0, "time_left": 20.8, "plan": plan,
+          "switches": {"t_start": 1285.0, "t2": 1387.8, "t4": 1410.0, "t5": 1431.0}}
+    assert transient_from_status(st) == {"t_start": 1285.0, "t2": pytest.approx(102.8),
+                                         "t4": pytest.approx(125.0),
+                                         "t5": pytest.approx(146.0)}
+
+
+def test_a_pv_resting_at_zero_draws_flat_too():
+    from ddc.watch import MIN_ABS_SPAN, _pv_scale
+    lo, hi = _pv_scale([1e-12, -1e-12])
+    assert hi - lo >= MIN_ABS_SPAN
