@@ -390,7 +390,10 @@ def expected_step(pts: list[tuple[float, float]], t_min: float,
     ``q = (c - b) / (b - a)`` of successive increments is ``exp(-e / 3 T)`` on a
     first-order response past its dead time; the response is continued from now as
     that exponential (final change ``c + (c - b) q / (1 - q)``) and the rule scanned on
-    it.  None before :data:`MIN_POINTS` samples; while the PV has not moved between the
+    it, on noisy samples as the chance that the rule is met at each sample (the median
+    end where those chances add up to ln 2).  None
+    before :data:`MIN_POINTS` samples; while the trend's time constant is over twice
+    the time elapsed (an S-shaped start, guessed far ahead); while the PV has not moved between the
     first two windows by more than their noise (3 standard errors, the noise from the
     PV's successive differences); when it goes back (an overshoot, an inverse start);
     when it is still accelerating (``q >= 1``) with less than half of ``t_max``
@@ -404,7 +407,11 @@ def expected_step(pts: list[tuple[float, float]], t_min: float,
     fit = _exponential(pts, e)
     if fit is None or fit == "accelerating":
         return t_max if fit and e >= 0.5 * t_max else None
-    final, c_e, T = fit
+    final, c_e, T, sd = fit
+    if T > 2.0 * e:
+        return None            # an S-shaped start: the trend would be guessed far ahead
+    spread = math.sqrt(2.0) * sd            # SD of the difference of two samples
+    dt = e / (len(pts) - 1)
 
     def change(tau: float) -> float:        # the PV change tau s after the step
         # The trend, not the samples, over the fitted span: noisy samples would meet
@@ -413,10 +420,16 @@ def expected_step(pts: list[tuple[float, float]], t_min: float,
             return _at(pts, t0 + tau) - c0
         return final - (final - c_e) * math.exp(-(tau - e) / T)
 
-    tau = max(e, t_min)
+    # The rule is met at a sample with the chance that the trend's move over the last
+    # third, plus the noise of two samples, is under 1 % of the change: on noisy
+    # samples it is met by chance before the trend settles.  The step ends about where
+    # that chance, summed over the samples from now, reaches ln 2 (its median end).
+    tau, hazard = max(e, t_min), 0.0
     while tau < t_max:
         total = abs(change(tau))
-        if total > 0 and abs(change(tau) - change(2 * tau / 3)) < 0.01 * total:
+        moved = change(tau) - change(2 * tau / 3)
+        hazard += _met(moved, 0.01 * total, spread) * max(1.0, 0.01 * tau / dt)
+        if hazard >= math.log(2.0):
             return tau
         tau *= 1.01
     # Not settled before the longest step on this trend: so slow a trend early on is
@@ -424,14 +437,25 @@ def expected_step(pts: list[tuple[float, float]], t_min: float,
     return t_max if e >= 0.5 * t_max else None
 
 
+def _met(moved: float, within: float, spread: float) -> float:
+    """The chance that ``moved`` plus noise of SD ``spread`` lies within ``+-within``
+    (1 or 0 without noise)."""
+    if spread <= 0.0:
+        return 1.0 if abs(moved) < within else 0.0
+    k = 1.0 / (spread * math.sqrt(2.0))
+    return 0.5 * (math.erf((within - moved) * k) - math.erf((-within - moved) * k))
+
+
 def _exponential(pts, e: float):
     """The exponential the response ``pts`` (``e`` s long) is going on as:
-    ``(final change, change now, time constant s)``; ``"accelerating"`` (``q >= 1``:
+    ``(final change, change now, time constant s, noise SD)``; ``"accelerating"`` (``q >= 1``:
     still speeding up, or integrating); None when no exponential describes it yet
     (not clearly moving between the first two windows, or going back)."""
     t0, c0 = pts[0]
-    w = e / 12.0                            # half a window: three windows e/3 apart
-    a, b, c = (_mean(pts, t0 + f * e - w, w) - c0 for f in (1 / 3, 2 / 3, 1.0))
+    # Three windows e/4 apart over the second half, where a lag chain's slowest lag
+    # already dominates (the first half of an S-shaped response would bias T up).
+    w = e / 16.0                            # half a window
+    a, b, c = (_mean(pts, t0 + f * e - w, w) - c0 for f in (0.5, 0.75, 1.0))
     s = math.copysign(1.0, c)
     thr = 3.0 * math.sqrt(2.0) * _noise(pts) / math.sqrt(
         min(WINDOW_POINTS, max(1, len(pts) // 6)))
@@ -442,17 +466,18 @@ def _exponential(pts, e: float):
     if q >= 1.0:
         return "accelerating"
     q = max(q, 1e-9)
-    T = e / 3.0 / -math.log(q)
+    T = e / 4.0 / -math.log(q)
     final = c + (c - b) * q / (1.0 - q)
-    return final, final - (final - c) * math.exp(-w / T), T
+    return final, final - (final - c) * math.exp(-w / T), T, _noise(pts)
 
 
 def _noise(pts) -> float:
-    """The PV's noise SD from its second differences near the end (a smooth trend's
-    are near zero; white noise's variance is 6 SD^2)."""
-    tail = [y for _, y in pts[-min(len(pts), 200):]]
-    d2 = [y0 - 2 * y1 + y2 for y0, y1, y2 in zip(tail, tail[1:], tail[2:])]
-    return math.sqrt(sum(d * d for d in d2) / max(1, len(d2)) / 6.0)
+    """The PV's noise SD from its third differences near the end (a smooth trend's are
+    near zero, even where it bends; white noise's variance is 20 SD^2)."""
+    # The second half only: the kink where the response leaves rest is no noise.
+    y = [v for _, v in pts[-min(len(pts) // 2, 200):]]
+    d3 = [y3 - 3 * y2 + 3 * y1 - y0 for y0, y1, y2, y3 in zip(y, y[1:], y[2:], y[3:])]
+    return math.sqrt(sum(d * d for d in d3) / max(1, len(d3)) / 20.0)
 
 
 def _mean(pts: list[tuple[float, float]], centre: float, w: float) -> float:
