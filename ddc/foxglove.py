@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 from .sitecmd import add_state_arg, site_info, site_of
 
@@ -37,7 +38,50 @@ def add_parser(sub) -> None:
                         "served on loopback (nobody can ask who could not already), no "
                         "behind the ACL (ddc up --users: anyone reaching the port would "
                         "ask as the operator)")
+    p.add_argument("--layout", metavar="FILE",
+                   help="write the Foxglove layout (deploy/foxglove/ddc-loop.json) for "
+                        "--loop L (default: the site's only loop) to FILE and exit: "
+                        "Foxglove takes no variables in topic names, so a layout names "
+                        "its loop")
     p.set_defaults(run=run)
+
+
+#: The shipped layout, for loop ``loop1``.
+LAYOUT = Path(__file__).resolve().parents[1] / "deploy" / "foxglove" / "ddc-loop.json"
+
+
+def layout_for(loop: str) -> str:
+    """The shipped layout's text with every topic and the request's loop renamed from
+    ``loop1`` to ``loop`` (a checked loop name: it cannot hold a quote or a slash)."""
+    from schemas import keys
+    keys.check_loop(loop)
+    text = LAYOUT.read_text(encoding="utf-8")
+    return (text.replace("ddc/loop1/", f"ddc/{loop}/")
+            .replace('\\"loop\\": \\"loop1\\"', f'\\"loop\\": \\"{loop}\\"'))
+
+
+def _write_layout(args) -> int:
+    from .common import CliError
+    loop = (args.loop or [None])[0]
+    if loop is None or len(args.loop) > 1:
+        info = site_info(site_of(args), router=False) if loop is None else {}
+        loops = args.loop or info.get("loops") or [info.get("loop")]
+        if len(loops) != 1:
+            raise CliError(f"--layout: name one loop with --loop (a layout names its loop; "
+                           f"loops: {', '.join(map(str, loops))})")
+        loop = loops[0]
+    try:
+        text = layout_for(loop)
+    except ValueError as e:
+        raise CliError(f"--layout: {e}")
+    except OSError as e:
+        raise CliError(f"--layout: cannot read the shipped layout {LAYOUT}: {e.strerror}", 1)
+    try:
+        Path(args.layout).write_text(text, encoding="utf-8")
+    except OSError as e:
+        raise CliError(f"--layout: cannot write {args.layout}: {e.strerror}", 1)
+    print(f"layout for loop {loop} -> {args.layout} (Foxglove: Layouts, Import from file)")
+    return 0
 
 
 def requests_by_default(info: dict, host: str) -> bool:
@@ -98,6 +142,8 @@ def wait_serving(site, proc, argv: list[str], since: int, timeout: float) -> str
 
 
 def run(args) -> int:
+    if args.layout:
+        return _write_layout(args)
     from foxglove_bridge.cli import run as bridge
     from .common import CliError
     info = site_info(site_of(args))

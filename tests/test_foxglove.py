@@ -443,3 +443,19 @@ def test_the_bridge_counts_pv_samples_it_never_saw_and_logs_only_valid_messages(
     b.handle(topic("alive/plant"), b"")                          # not a topic: ignored
     assert b.counters["pv_lost"] == 2 and b.counters["logged"] == 6
     assert (b.counters["rejected"], b.counters["ignored"]) == (1, 1)
+
+
+def test_ddc_foxglove_writes_the_layout_for_a_loop_of_another_name(tmp_path):
+    from test_foxglove_layout import layout_problems, message_paths
+    out = tmp_path / "tic.json"
+    code, stdout, err = ddc("foxglove", "--state", str(tmp_path / "none"), "--loop",
+                            "TIC101", "--layout", str(out))
+    assert code == 0 and "TIC101" in stdout, stdout + err
+    layout = json.loads(out.read_text())
+    paths = message_paths(layout)
+    assert paths and all(p.startswith("ddc/TIC101/") for _, _, p in paths)
+    assert layout_problems(layout, "TIC101") == []
+    assert "loop1" not in out.read_text()
+    code, _, err = ddc("foxglove", "--state", str(tmp_path / "none"), "--loop", "a/b",
+                       "--layout", str(out))
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
