@@ -32,9 +32,10 @@ from pathlib import Path
 from runtime import session
 from schemas import keys
 from runtime.reporting import logger
-from runtime.cli import (CliError, add_site_arguments, arg_type, close_hosted, finite,
+from runtime.cli import (add_site_arguments, arg_type, close_hosted, finite,
                          loop_name, number, parse_range, Parser, positive, read_json,
-                         run_main, site_loops, site_settings, Usage, stop_on_signals)
+                         run_main, site_loops, site_settings, Usage, stop_on_signals,
+                         service_session)
 
 from .arrivals import default_pv_timeout
 from .models import PARAMS, SOPDT
@@ -204,10 +205,7 @@ def run(argv: list[str] | None = None) -> int:
     from .service import run_controllers
 
     stop = stop_on_signals()
-    try:
-        zs = session.open_session(zsettings)
-    except session.SessionError as e:
-        raise CliError(str(e), 1) from None
+    zs = service_session(zsettings)
     services: list = []
     threads = []
     try:

@@ -457,7 +457,8 @@ def _exponential(pts, e: float):
     w = e / 16.0                            # half a window
     a, b, c = (_mean(pts, t0 + f * e - w, w) - c0 for f in (0.5, 0.75, 1.0))
     s = math.copysign(1.0, c)
-    thr = 3.0 * math.sqrt(2.0) * _noise(pts) / math.sqrt(
+    sd = _noise(pts)
+    thr = 3.0 * math.sqrt(2.0) * sd / math.sqrt(
         min(WINDOW_POINTS, max(1, len(pts) // 6)))
     d1, d2 = (b - a) * s, (c - b) * s
     if c == 0 or d1 <= thr or d2 < -thr or a * s < -thr:
@@ -468,7 +469,7 @@ def _exponential(pts, e: float):
     q = max(q, 1e-9)
     T = e / 4.0 / -math.log(q)
     final = c + (c - b) * q / (1.0 - q)
-    return final, final - (final - c) * math.exp(-w / T), T, _noise(pts)
+    return final, final - (final - c) * math.exp(-w / T), T, sd
 
 
 def _noise(pts) -> float:

@@ -18,7 +18,7 @@ import time
 
 from runtime import session
 from runtime.cli import (CliError, integer, loop_name, Parser, run_main, Usage,
-                         stop_on_signals)
+                         stop_on_signals, service_session)
 
 PROG = "python -m foxglove_bridge"
 #: Foxglove's conventional WebSocket port.
@@ -71,10 +71,7 @@ def run(argv: list[str] | None = None) -> int:
     except ValueError as e:
         raise Usage(str(e)) from None
     stop = stop_on_signals()
-    try:
-        zs = session.open_session(zsettings)
-    except session.SessionError as e:
-        raise CliError(str(e), 1) from None
+    zs = service_session(zsettings)
     try:
         return _serve(zs, loops, args, tls, stop, zsettings)
     finally:
@@ -119,15 +116,16 @@ class _Paced(logging.Filter):
     client can make the SDK warn once per frame it sends."""
 
     def __init__(self) -> None:
+        from .requests import Notices
         super().__init__()
-        self._last: dict[str, float] = {}
+        self._pace = Notices(1.0)
 
     def filter(self, record) -> bool:
-        kind = re.sub(r"\d+", "#", record.getMessage())[:120]
-        now = time.monotonic()
-        if now - self._last.get(kind, -1e9) < 1.0:
+        text = record.getMessage()
+        line = self._pace.text(re.sub(r"\d+", "#", text)[:120], text, time.monotonic())
+        if line is None:
             return False
-        self._last[kind] = now
+        record.msg, record.args = line, ()
         return True
 
 

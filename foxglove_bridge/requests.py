@@ -151,23 +151,25 @@ class Allowance:
 
 
 class Notices:
-    """At most one status message per loop and ``period`` s, saying how many more were
-    held back (a flood of bad requests must not fill the clients' control queues: the
-    SDK disconnects a client whose queue fills).  Pure: time injected."""
+    """At most one message per key (a loop's status notices, a kind of log line) and
+    ``period`` s, saying how many more were held back: a flood of bad requests must not
+    fill the clients' control queues (the SDK disconnects a client whose queue fills)
+    nor the log.  Pure: time injected."""
 
     def __init__(self, period: float = 1.0) -> None:
         self.period = float(period)
         self._last: dict[str, float] = {}
         self._held: dict[str, int] = {}
 
-    def text(self, loop: str, message: str, now: float) -> str | None:
-        """The status to show now for ``message`` on ``loop``, or None (held back)."""
-        last = self._last.get(loop)
+    def text(self, key: str, message: str, now: float) -> str | None:
+        """The message to show now for ``message`` under ``key``, or None (held
+        back)."""
+        last = self._last.get(key)
         if last is not None and now - last < self.period:
-            self._held[loop] = self._held.get(loop, 0) + 1
+            self._held[key] = self._held.get(key, 0) + 1
             return None
-        self._last[loop] = now
-        held = self._held.pop(loop, 0)
+        self._last[key] = now
+        held = self._held.pop(key, 0)
         return message + (f" (and {held} more since the last)" if held else "")
 
 

@@ -35,6 +35,7 @@ from collections import Counter
 from foxglove.websocket import ServerListener
 
 from runtime.reporting import Rejections, logger
+from runtime.session import drain
 from schemas import codec, keys
 from schemas.codec import WireError
 from supervisor.client import ask
@@ -89,8 +90,8 @@ class Bridge:
         self.reply_timeout = reply_timeout
         self.context = foxglove.Context()
         self.channels: dict[str, object] = {}
+        topics = {**keys.TOPICS, **keys.FOXGLOVE_TOPICS}
         for lp in self.loops:
-            topics = {**keys.TOPICS, **keys.FOXGLOVE_TOPICS}
             for suffix, kind in topics.items():
                 topic = f"{keys.ROOT}/{lp}/{suffix}"
                 self.channels[topic] = foxglove.Channel(
@@ -109,7 +110,7 @@ class Bridge:
         self._lock = threading.Lock()
         self._queues = {lp: queue.Queue(QUEUE) for lp in self.loops}
         self._allowance = requests.Allowance(RATE, BURST)
-        self._paced: dict[str, tuple[float | None, int]] = {}
+        self._log_pace = requests.Notices(REJECT_LOG_PERIOD)
         self._notices = requests.Notices(NOTICE_PERIOD)
         self._clock = len(self.loops) == 1
         self.accepts_requests = bool(accept_requests)
@@ -191,15 +192,8 @@ class Bridge:
 
     def drain(self, sub, limit: int = 4096) -> int:
         """Handle the samples waiting in ``sub``, at most ``limit``; how many."""
-        n = 0
-        while n < limit and (sample := sub.try_recv()) is not None:
-            n += 1
-            key = str(sample.key_expr)
-            try:
-                self.handle(key, sample.payload.to_bytes())
-            except Exception as e:            # a bug on one odd message: count it, go on
-                self._reject(key, "error", f"{type(e).__name__}: {e}")
-        return n
+        return drain(sub, self.handle, lambda key, why: self._reject(key, "error", why),
+                     limit)
 
     # -- client requests -----------------------------------------------------------------
 
@@ -316,14 +310,10 @@ class Bridge:
         """Log ``text``, at most one line of ``kind`` per :data:`REJECT_LOG_PERIOD` (a
         client may send a lot), saying how many were left out.  Client strings go in
         as repr(): they cannot forge log lines."""
-        now = time.monotonic()
         with self._lock:
-            last, held = self._paced.get(kind, (None, 0))
-            if last is not None and now - last < REJECT_LOG_PERIOD:
-                self._paced[kind] = (last, held + 1)
-                return
-            self._paced[kind] = (now, 0)
-        say(text + (f" ({held} more like it not logged)" if held else ""))
+            line = self._log_pace.text(kind, text, time.monotonic())
+        if line:
+            say(line)
 
     def summary(self) -> str:
         c, r = self.counters, self.replies

@@ -42,9 +42,9 @@ import sys
 import threading
 
 from runtime import session
-from runtime.cli import (CliError, add_site_arguments, finite, loop_name, nonnegative,
+from runtime.cli import (add_site_arguments, finite, loop_name, nonnegative,
                          positive, Parser,
-                         read_json, run_main, site_loops, site_settings, Usage)
+                         read_json, run_main, site_loops, site_settings, Usage, service_session)
 
 PROG = "python -m plant_sim"
 _CONFIG_DICTS = ("overrides", "zenoh")
@@ -265,10 +265,7 @@ def _serve(plants, zsettings, stop) -> int:
 
     say = logger("plant_sim")
 
-    try:
-        zs = session.open_session(zsettings)
-    except session.SessionError as e:
-        raise CliError(str(e), 1) from None
+    zs = service_session(zsettings)
     services = []
     try:
         for plant, mv0, cfg, args in plants:

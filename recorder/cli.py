@@ -14,7 +14,8 @@ import sys
 
 from runtime import session
 from runtime.cli import (CliError, add_site_arguments, loop_name, Parser, positive,
-                         run_main, site_loops, site_settings, Usage, stop_on_signals)
+                         run_main, site_loops, site_settings, Usage, stop_on_signals,
+                         service_session)
 from schemas import keys
 
 from .service import CHANNEL, Recorder, say, run_recorders
@@ -130,11 +131,11 @@ def run(argv: list[str] | None = None) -> int:
     if not _open_files(recs):
         return 1
     try:
-        zs = session.open_session(zsettings)
-    except session.SessionError as e:
+        zs = service_session(zsettings)
+    except CliError:
         for rec in recs:
             rec.close()
-        raise CliError(str(e), 1) from None
+        raise
     pairs, tokens = [], []
     code = 1
     try:

@@ -42,6 +42,7 @@ from collections import Counter
 from pathlib import Path
 
 from runtime.reporting import Rejections, logger
+from runtime.session import drain
 from schemas import codec, keys
 from schemas.codec import WireError
 from schemas.mcaplog import McapLog
@@ -185,17 +186,9 @@ class Recorder:
     def drain(self, sub, limit: int = 4096) -> int:
         """Handle the samples waiting in ``sub`` (a channel subscriber), at most ``limit``
         (so a flood still lets the stop flag be seen); returns how many."""
-        n = 0
-        while n < limit and (sample := sub.try_recv()) is not None:
-            n += 1
-            key = str(sample.key_expr)
-            try:
-                self.handle(key, sample.payload.to_bytes())
-            except OSError:
-                raise                         # the disk: fatal, said by the caller
-            except Exception as e:            # a bug on one odd message: count it, go on
-                self._reject(key, ERROR, f"{type(e).__name__}: {e}")
-        return n
+        # An OSError is the disk's: fatal, said by the caller.
+        return drain(sub, self.handle, lambda key, why: self._reject(key, ERROR, why),
+                     limit, fatal=OSError)
 
     def summary(self) -> str:
         c = self.counters

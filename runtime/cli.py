@@ -271,3 +271,14 @@ def stop_on_signals():
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     return stop
+
+
+def service_session(settings):
+    """A service's Zenoh session (:func:`runtime.session.open_session`); refused by Zenoh
+    (port in use, no router, bad credentials): :class:`CliError` with its one line,
+    exit 1."""
+    from . import session
+    try:
+        return session.open_session(settings)
+    except session.SessionError as e:
+        raise CliError(str(e), 1) from None

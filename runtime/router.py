@@ -26,10 +26,9 @@ import re
 import sys
 
 from runtime import acl
-from runtime.cli import CliError, Parser, Usage, run_main
+from runtime.cli import Parser, Usage, run_main, service_session
 from runtime.reporting import logger
-from runtime.session import (DEFAULT_ENDPOINT, SessionError, Settings, load_config,
-                             open_session, parse_endpoints)
+from runtime.session import DEFAULT_ENDPOINT, Settings, load_config, parse_endpoints
 from schemas import keys
 from .cli import stop_on_signals
 
@@ -202,10 +201,7 @@ def run(argv=None) -> int:
             raise Usage(str(e).splitlines()[0]) from None
         return 0
     stop = stop_on_signals()
-    try:
-        session = open_session(settings)
-    except SessionError as e:                      # zenoh refuses: port in use, bad endpoint
-        raise CliError(str(e), 1) from None
+    session = service_session(settings)            # zenoh refuses: port in use, bad endpoint
     say = logger(args.name)                        # router-2: ... in a site's logs
     say(f"listening on {', '.join(settings.listen)}" + (f" ({notes})" if notes else ""))
     token = session.liveliness().declare_token(keys.router_alive(args.name))

@@ -254,3 +254,22 @@ def undeclare(*entities) -> None:
                 ent.undeclare()
             except Exception:
                 pass
+
+
+def drain(sub, handle, reject, limit: int = 4096, fatal=()) -> int:
+    """Hand the samples waiting in channel subscriber ``sub`` to ``handle(key, payload
+    bytes)``, at most ``limit`` (so a flood still lets a stop flag be seen); how many.
+    An exception of ``handle`` is a bug on one odd message: ``reject(key, "Type:
+    message")`` counts it and the rest go on -- except those of the ``fatal`` types,
+    raised on (a disk error is the caller's to say)."""
+    n = 0
+    while n < limit and (sample := sub.try_recv()) is not None:
+        n += 1
+        key = str(sample.key_expr)
+        try:
+            handle(key, sample.payload.to_bytes())
+        except fatal:
+            raise
+        except Exception as e:
+            reject(key, f"{type(e).__name__}: {e}")
+    return n

@@ -28,7 +28,7 @@ from runtime import session
 from runtime.reporting import logger
 from runtime.cli import (CliError, add_site_arguments, arg_type, close_hosted, nonnegative,
                          parse_range, Parser, positive, run_main, site_loops,
-                         site_settings, Usage, stop_on_signals)
+                         site_settings, Usage, stop_on_signals, service_session)
 from schemas import keys
 
 from . import options
@@ -161,11 +161,11 @@ def run(argv: list[str] | None = None) -> int:
     # Handlers first: a SIGTERM during start-up (waiting for the plant) still ends cleanly.
     stop = stop_on_signals()
     try:
-        zs = session.open_session(zsettings)
-    except session.SessionError as e:
+        zs = service_session(zsettings)
+    except CliError:
         for lg in logs:
             lg.close()
-        raise CliError(str(e), 1) from None
+        raise
     wake = threading.Event()
     services = [SupervisorService(zs, cfg, lg, wake) for (cfg, _), lg in zip(cfgs, logs)]
     threads = []
