@@ -12,7 +12,6 @@ test: ``0`` at the step and ``|`` at its expected end).
 """
 from __future__ import annotations
 
-import math
 import sys
 import threading
 import time
