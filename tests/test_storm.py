@@ -63,7 +63,7 @@ def client_main(endpoint: str, loop: str, ident: int, rate: float, seconds: floa
             with lock:
                 msg = codec.decode("setpoint_reply", reply.ok.payload.to_bytes(), loop)
                 got[rid] = {"status": msg["status"], "category": msg.get("category"),
-                            "seq": msg.get("seq"), "r": msg.get("r"),
+                            "reason": msg.get("reason"), "seq": msg.get("seq"), "r": msg.get("r"),
                             "latency": now - sent[rid][0], "want": sent[rid][1]}
         return cb
     n = int(round(rate * seconds))
@@ -225,12 +225,21 @@ def test_a_storm_of_setpoint_requests_is_answered_and_the_last_accepted_wins(sit
     for res in results:                                     # none lost, per client
         assert len(res["replies"]) == res["sent"], (res["client"], res["sent"], len(res["replies"]))
     # The bad ones were answered as what they are; the valid ones accepted, or refused
-    # as too soon under a lock-out.
+    # as too soon under a lock-out, or while the controller said BAD: on a loaded 2-core
+    # host the plant's samples can stop for the PV timeout (0.1 s here), and refusing
+    # then is right, but only if the controller's watchdog did trip.
+    trips = (after["controller_status"]["counters"]["watchdog_trips"]
+             - before["controller_status"]["counters"]["watchdog_trips"])
+    busy = 0
     for r in replies:
         if r["want"] is not None:
             assert r["category"] == r["want"], r
+        elif r["status"] != "accepted" and r["category"] == "controller_busy":
+            assert trips > 0 and "BAD" in r["reason"], (trips, r)
+            busy += 1
         elif r["status"] != "accepted":
             assert lockout and r["category"] == "lockout", r
+    print(f"watchdog trips during the storm: {trips}; valid requests refused as BAD: {busy}")
     if lockout:                       # one change per lock-out (the storm may run long)
         assert 2 <= by_status["accepted"] <= 1 + 1.5 * SECONDS * SPEED / lockout, by_status
     # The supervisor counted what the clients counted.
