@@ -8,15 +8,11 @@ import pytest
 
 from controller.switching import switching_times
 from controller.models import SOPDT
+from cli_fixtures import ddc
 
-DDC = [sys.executable, "-m", "ddc"]
+
 BASE = ["--Kp", "1", "--T", "1", "--b", "0.5", "--d", "0.1", "--r0", "0.5", "--r", "0.65",
         "--K", "1", "--k", "0"]
-
-
-def ddc(*args, stdin=None):
-    p = subprocess.run([*DDC, *args], input=stdin, capture_output=True, text=True, timeout=120)
-    return p.returncode, p.stdout, p.stderr
 
 
 def test_times_json_reference_values():

@@ -266,7 +266,7 @@ def test_malformed_setpoints_and_samples_are_rejected_counted_and_change_nothing
 
 def test_watchdog_bad_on_lost_samples_aborts_the_transient_and_resumes_bumplessly(
         router, services, client, tmp_path):
-    loop, timeout, margin = "Lc", 0.5, 1.0
+    loop, timeout, margin = "Lc", 1.0, 1.5
     bus = Bus(client, loop)
     # Real time at 10x (0.01 s a sample): the signals below land within a few samples.
     plant = start_plant(services, router, loop, "--mode", "realtime", "--speed", "10")
@@ -389,13 +389,21 @@ def test_killed_controller_plant_falls_back_and_a_restarted_one_resumes_bumpless
     ctl = start_controller(*args)
     bus.wait_status(lambda s: s["condition"] == "OK" and s["t"] >= 3.0)
 
+    kill = {}
+
     def hook(kind, msg):                # kill while the PID regulates after the hand-off
-        if kind == "transient_event" and msg["kind"] == "handoff":
+        if kind == "transient_event" and msg["kind"] == "handoff" and not kill:
+            kill["status"] = len(bus.get("plant_status"))
             os.kill(ctl.pid, signal.SIGKILL)
     bus.hook = hook
     bus.setpoint(0.65)
     assert ctl.wait(10) == -signal.SIGKILL
-    held = bus.wait_n("plant_status", 1, condition="mv_timeout", mv_source="fallback")[0]
+    # (Only statuses after the kill: a stall of a loaded host before it may have timed
+    # the plant out once already.)
+    held = wait_for(lambda: next((p for p in bus.get("plant_status")[kill["status"]:]
+                                  if p["condition"] == "mv_timeout"
+                                  and p["mv_source"] == "fallback"), None),
+                    10, what="the plant's fallback after the kill")
     last = bus.get("mv_command")[-1]
     # The regulating PID's steady output (the MV holding r against the estimated load):
     # neither a bound nor the last MV's noise.

@@ -3,10 +3,8 @@ foxglove``, and a client speaking Foxglove's WebSocket protocol (foxglove_bridge
 channels with the schemas of schemas/, PV samples that validate, set-point requests that
 go through the supervisor, bad ones that never reach the controller."""
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -15,17 +13,12 @@ import pytest
 
 from foxglove_bridge.client import Client
 from schemas import codec, keys
+from cli_fixtures import DDC, ddc
 from zenoh_fixtures import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-DDC = [sys.executable, "-m", "ddc"]
 USERS = str(ROOT / "deploy" / "zenoh" / "users.txt")
 LOOP = "L1"
-
-
-def ddc(*args, timeout=120):
-    p = subprocess.run([*DDC, *args], capture_output=True, text=True, timeout=timeout)
-    return p.returncode, p.stdout, p.stderr
 
 
 def schema_file(kind: str) -> dict:
@@ -109,8 +102,13 @@ def test_pv_samples_arrive_in_order_and_validate_with_plant_time(bridge):
     stamps = {ns for ns, _ in pv}
     within = [t for t in c.times if pv[0][0] <= t <= pv[-1][0]]
     assert len(within) >= 100 and set(within) <= stamps
-    seqs = [m["seq"] for _, m in pv]
+    # In order, each sample once, but for the plant's re-sends (lockstep: a sample whose
+    # answer is late goes again, marked resent), each a repeat of the latest one.
+    seqs = [m["seq"] for _, m in pv if not m.get("resent")]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    for i, (_, m) in enumerate(pv):
+        if m.get("resent") and i:
+            assert m["seq"] == pv[i - 1][1]["seq"], (pv[i - 1][1], m)
 
 
 class Seen:

@@ -1,22 +1,15 @@
 """The operator's view, end to end: ddc up, status, setpoint, watch, log, down -- real
 services over real Zenoh on loopback, each test with its own state directory."""
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from schemas.mcaplog import read_record
+from cli_fixtures import ddc, setpoint
 from zenoh_fixtures import process_alive as alive
 
-DDC = [sys.executable, "-m", "ddc"]
-
-
-def ddc(*args, timeout=120):
-    p = subprocess.run([*DDC, *args], capture_output=True, text=True, timeout=timeout)
-    return p.returncode, p.stdout, p.stderr
 
 
 @pytest.fixture
@@ -47,8 +40,8 @@ def test_up_status_setpoint_watch_log_down(site):
     code, out, err = ddc("up", "--state", state, "--plant", "second-order")
     assert code == 1 and "already up" in err                     # one site per state dir
     # An accepted change prints the plan; the controller makes the transient.
-    code, out, err = ddc("setpoint", "--state", state, "0.65")
-    assert code == 0 and out.startswith("accepted") and "t2" in out, out + err
+    code, out, err = setpoint(state, 0.65)
+    assert out.startswith("accepted") and "t2" in out, out + err
     runs = site / "runs" / "L1"
     deadline = time.monotonic() + 60
     files = []
@@ -116,7 +109,7 @@ def test_up_without_a_clock_flag_runs_in_real_time_at_the_plants_speed(tmp_path)
         plant = json.loads(out)["plant_status"]
         assert (plant["mode"], plant["speed"]) == ("realtime", 30.0), plant
         t0, w0 = plant["t"], time.monotonic()
-        code, out, err = ddc("setpoint", "--state", str(state), "71", "--preview", "--json")
+        code, out, err = setpoint(state, 71, "--preview", "--json")
         t5 = json.loads(out)["plan"]["t5"]
         assert 2.0 < t5 / 30.0 < 8.0, t5                   # a few seconds to watch
         time.sleep(1.0)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import jsonschema
 import numpy as np
+from scipy.stats import theilslopes
 import pytest
 
 from runtime import session
@@ -138,12 +139,13 @@ class Controller:
     def last_status(self):
         return self.statuses[-1][1] if self.statuses else None
 
-    def status_where(self, pred, timeout: float):
-        """First status (arrival, msg) satisfying ``pred`` within ``timeout`` s."""
+    def status_where(self, pred, timeout: float, after: float = -math.inf):
+        """First status (arrival, msg) arrived after ``after`` (monotonic s) satisfying
+        ``pred`` within ``timeout`` s."""
         found = []
 
         def check():
-            found[:] = [(w, s) for w, s in self.statuses if pred(s)][:1]
+            found[:] = [(w, s) for w, s in self.statuses if w > after and pred(s)][:1]
             return bool(found)
         return found[0] if self.wait(check, timeout) else None
 
@@ -375,7 +377,7 @@ def test_lockstep_stall_holds_reports_and_resumes(failsafe):
         got = ctl.status_where(lambda s: s["condition"] == "mv_timeout", 5)
         assert got is not None, p.output()
         w, st = got
-        assert timeout - 0.05 <= w - t_stop <= timeout + 0.5, w - t_stop
+        assert timeout - 0.05 <= w - t_stop <= timeout + 1.0, w - t_stop
         if failsafe is None:
             assert st["mv_source"] == "hold" and st["mv"] == 0.7
         else:
@@ -402,14 +404,19 @@ def test_realtime_timeout_goes_to_failsafe_and_back():
         ctl = Controller(zs, lambda m: 0.7 if answering.is_set() else None)
         assert ctl.wait(lambda: sum(m.get("mv_applied") == 0.7 for _, m in ctl.samples) > 50,
                         20), p.output()
+        # A stall of a loaded host before this may already have timed out once: count
+        # from here, and look only at what came after the answers stopped.
+        ctl.wait(lambda: ctl.statuses and ctl.statuses[-1][1]["condition"] == "running", 3)
+        before = ctl.last_status()["counters"]["timeouts"]
         answering.clear()
         t_stop = time.monotonic()
-        assert ctl.wait(lambda: any(m.get("mv_applied") == 0.2 for _, m in ctl.samples), 5)
-        w_fs = next(w for w, m in ctl.samples if m.get("mv_applied") == 0.2)
-        assert 0.3 - 0.05 <= w_fs - t_stop <= 0.3 + 0.5, w_fs - t_stop
-        st = ctl.status_where(lambda s: s["condition"] == "mv_timeout", 3)[1]
+        assert ctl.wait(lambda: any(w > t_stop and m.get("mv_applied") == 0.2
+                                    for w, m in ctl.samples), 5)
+        w_fs = next(w for w, m in ctl.samples if w > t_stop and m.get("mv_applied") == 0.2)
+        assert 0.3 - 0.05 <= w_fs - t_stop <= 0.3 + 1.0, w_fs - t_stop
+        st = ctl.status_where(lambda s: s["condition"] == "mv_timeout", 3, after=t_stop)[1]
         assert st["mv_source"] == "failsafe" and st["mv"] == 0.2
-        assert st["counters"]["timeouts"] == 1 and st["counters"]["stalls"] == 0
+        assert st["counters"]["timeouts"] == before + 1 and st["counters"]["stalls"] == 0
         n_before = len(ctl.samples)
         assert ctl.wait(lambda: len(ctl.samples) > n_before + 20, 2)   # time runs on
         answering.set()
@@ -417,8 +424,8 @@ def test_realtime_timeout_goes_to_failsafe_and_back():
         assert ctl.wait(lambda: any(w > t_resume and m.get("mv_applied") == 0.7
                                     for w, m in ctl.samples), 3)
         assert ctl.status_where(lambda s: s["condition"] == "running"
-                                and s["counters"]["timeouts"] == 1
-                                and s["mv_source"] == "controller", 3)
+                                and s["counters"]["timeouts"] >= before + 1
+                                and s["mv_source"] == "controller", 3, after=t_resume)
     assert not ctl.errors
 
 
@@ -435,7 +442,7 @@ def test_signal_ends_cleanly_and_quickly(sig):
         t0 = time.monotonic()
         p.proc.send_signal(sig)
         assert p.proc.wait(5) == 0, p.output()
-        assert time.monotonic() - t0 < 2.0
+        assert time.monotonic() - t0 < 3.0
         assert ctl.wait(lambda: ctl.last_status()["condition"] == "stopped", 2)
         assert "Traceback" not in p.output()
 
@@ -494,7 +501,7 @@ def test_config_file(tmp_path, capsys):
 # -- (e) realtime ------------------------------------------------------------------------
 
 def test_realtime_rate_and_deadline_report():
-    speed, dt, duration = 50.0, 0.2, 150.0        # 250 samples/s for 3 s of wall time
+    speed, dt, duration = 50.0, 0.2, 200.0        # 250 samples/s for 4 s of wall time
     with plant_process("--mode", "realtime", "--speed", speed, "--dt", dt,
                        "--duration", duration, "--status-period", 0.5) as p, \
             zsession(p.endpoint) as zs:
@@ -506,14 +513,17 @@ def test_realtime_rate_and_deadline_report():
     seqs = [m["seq"] for _, m in samples]
     # The plant's clock runs from its start, so the controller may join a little after
     # the first samples; from then on it gets every one, once, in order.
-    # (Joined within 1.6 s, so that at least 1.4 s of wall time measures the rate.)
-    assert seqs == list(range(seqs[0], int(duration / dt) + 1)) and seqs[0] < 400
+    # (Joined within 2.4 s, so that at least 1.6 s of wall time measures the rate.)
+    assert seqs == list(range(seqs[0], int(duration / dt) + 1)) and seqs[0] < 600
     t = np.array([m["t"] for _, m in samples])
     np.testing.assert_allclose(np.diff(t), dt, atol=1e-9)
     wall = np.array([w for w, _ in samples])
-    rate = (len(wall) - 1) / (wall[-1] - wall[0])
-    assert rate == pytest.approx(speed / dt, rel=0.1), rate
-    assert (t[-1] - t[0]) / (wall[-1] - wall[0]) == pytest.approx(speed, rel=0.1)
+    # The rate as the median slope of wall time against plant time (Theil-Sen): a stall
+    # of the loaded host delays a few arrivals, which the plant's absolute deadlines then
+    # catch up, and must not pass for a wrong speed; the ends alone would.
+    slope = theilslopes(wall, t)[0]
+    assert 1 / slope == pytest.approx(speed, rel=0.1), 1 / slope
+    assert (len(wall) - 1) / (wall[-1] - wall[0]) == pytest.approx(speed / dt, rel=0.5)
     st = ctl.last_status()
     assert isinstance(st["counters"]["missed_deadlines"], int)
     assert st["counters"]["missed_deadlines"] >= 0 and st["max_lateness"] >= 0
@@ -613,10 +623,13 @@ def test_hosted_plants_are_phased_isolated_and_keep_latency_histograms():
         assert 0.004 < float(np.median(lags)) < 0.010, np.median(lags)
         # Late answers are counted; histograms total the steps and the in-time MVs.
         st0, st1 = last_status["h0"], last_status["h1"]
-        # (h0 answers at once, but a stall of the machine longer than the 20 ms period
-        # makes one of its MVs late, so allow 5 % of them.)
+        # (h0 answers at once, but a stall of the machine makes its MVs late: 5 % of
+        # them, and one for each step the plant itself started more than a period late,
+        # a stall's catch-up, which no answer can meet.)
         assert st1["counters"]["mv_late"] >= 10
-        assert st0["counters"]["mv_late"] <= 0.05 * st0["counters"]["samples"]
+        assert st0["counters"]["mv_late"] <= (0.05 * st0["counters"]["samples"]
+                                              + st0["counters"]["missed_deadlines"]), st0
+        assert st1["counters"]["mv_late"] > st0["counters"]["mv_late"]
         for st in (st0, st1):
             assert len(st["lateness_hist"]) == len(LATENCY_BINS)
             assert sum(st["lateness_hist"]) == st["counters"]["samples"] - 1

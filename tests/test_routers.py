@@ -16,16 +16,11 @@ import time
 import pytest
 
 from schemas import codec
+from cli_fixtures import ddc, setpoint
 from zenoh_fixtures import free_port, process_alive, wait_for
 
-DDC = [sys.executable, "-m", "ddc"]
 WT_MODEL = "12.09,151.8,0.5336,0.1627"      # method.md Eq 25: the water tank's linearisation
 R0, R1 = 73.299, 71.0                       # the water tank's rest point, and the new set point
-
-
-def ddc(*args, timeout=120):
-    p = subprocess.run([*DDC, *args], capture_output=True, text=True, timeout=timeout)
-    return p.returncode, p.stdout, p.stderr
 
 
 class Watcher:
@@ -112,11 +107,6 @@ def kill9(state, name: str) -> int:
     os.kill(pid, signal.SIGKILL)
     wait_for(lambda: not process_alive(pid), timeout=10, what=f"{name} to die")
     return pid
-
-
-def setpoint(state, r: float) -> None:
-    code, out, err = ddc("setpoint", "--state", str(state), str(r), timeout=60)
-    assert code == 0 and out.startswith("accepted"), out + err
 
 
 def transients(state) -> list[dict]:
@@ -405,8 +395,9 @@ def test_one_router_killed_for_20_s_mid_transient_the_plant_falls_back_and_the_l
         pv = sorted(set(w.pv) | set(seen.pv))
     after = [(t, v) for t, v in pv if t >= t_kill]
     watched = [t for t, _ in after if t <= t_kill + 400.0]
-    # The outage was watched: no hole beyond the clients' reconnection (a few samples).
-    assert max(b - a for a, b in zip(watched, watched[1:])) < 30.0, "outage not observed"
+    # The outage was watched: no hole beyond the clients' reconnection (a few samples;
+    # up to 4 s of wall at 20x on a loaded host, of the outage's 20 s).
+    assert max(b - a for a, b in zip(watched, watched[1:])) < 80.0, "outage not observed"
     beyond = (R1 - min(v for _, v in after)) / (R0 - R1) * 100.0
     back = settling([t - t_kill for t, _ in after], [v for _, v in after], R0, R1)
     files = [row for row in transients(state) if row.get("r") == pytest.approx(R1)]

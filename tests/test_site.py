@@ -9,17 +9,12 @@ from pathlib import Path
 import pytest
 
 from runtime import sitefile
+from cli_fixtures import ddc, setpoint
 from zenoh_fixtures import client, router, services  # noqa: F401
 from zenoh_fixtures import process_alive as _alive
 
-DDC = [sys.executable, "-m", "ddc"]
 ROOT = Path(__file__).resolve().parent.parent
 WT_MODEL = "12.09,151.8,0.5336,0.1627"     # method.md Eq 25: the water tank's linearisation
-
-
-def ddc(*args, timeout=120):
-    p = subprocess.run([*DDC, *args], capture_output=True, text=True, timeout=timeout)
-    return p.returncode, p.stdout, p.stderr
 
 
 # -- parsing --------------------------------------------------------------------------------
@@ -159,9 +154,7 @@ def _run_site(tmp_path, text: str, names: list[str], changes: dict) -> dict:
             assert r["supervisor_status"]["condition"] in ("waiting", "ready"), r
         seen["status"] = st
         for name in names:
-            code, out, err = ddc("setpoint", "--state", str(state), "--loop", name,
-                                 str(changes[name]))
-            assert code == 0 and out.startswith("accepted"), (name, out + err)
+            setpoint(state, changes[name], "--loop", name)
         runs = state / "runs"
         deadline = time.monotonic() + 120
         listed = []
@@ -196,7 +189,11 @@ def test_a_site_of_ten_loops_comes_up_every_loop_makes_a_transient_and_all_stops
     assert all(len(v) == 1 and v[0]["state"] == "complete" for v in per_loop.values()), per_loop
     for n in names:                                          # the table shows every loop
         assert any(line.startswith(n) for line in seen["table"].splitlines()), seen["table"]
-        assert [r["status"] for r in seen["requests"][n]] == ["accepted"]   # logged per loop
+        # Logged per loop: accepted, after any refusals while that controller reported
+        # BAD (cli_fixtures.setpoint asks again then).
+        logged = [(r["status"], r["category"], r["reason"]) for r in seen["requests"][n]]
+        assert logged[-1][0] == "accepted" and all(
+            c == "controller_busy" and "BAD" in why for _, c, why in logged[:-1]), logged
     code, text_down = seen["down"]
     assert code == 0 and "killed" not in text_down, text_down   # stopped by SIGTERM
     assert not [s for s, p in seen["pids"].items() if _alive(p)]     # no orphans
@@ -232,8 +229,7 @@ def test_a_site_behind_the_acl_router_works_for_the_right_identities_only(tmp_pa
         info = json.loads((state / "site.json").read_text())
         with pytest.raises(Exception):              # no credentials: no connection at all
             open_session(Settings("client", connect=[info["endpoint"]])).close()
-        code, out, err = ddc("setpoint", "--state", str(state), "--loop", "FIC01", "0.6")
-        assert code == 0 and out.startswith("accepted"), out + err
+        setpoint(state, 0.6, "--loop", "FIC01")
         user, password = read_auth_file(info["auth_file"])
         zs = open_session(Settings("client", connect=[info["endpoint"]], user=user,
                                    password=password))
@@ -276,8 +272,7 @@ def test_per_loop_identities_keep_one_loops_plant_off_another_loops_keys(tmp_pat
         assert "--acl-per-loop" in info["commands"]["router"]
         assert any(str(state / "auth" / "plant-FIC01.auth") in a
                    for a in info["commands"]["plant-FIC01"])
-        code, out, err = ddc("setpoint", "--state", str(state), "--loop", "FIC01", "0.6")
-        assert code == 0 and out.startswith("accepted"), out + err
+        setpoint(state, 0.6, "--loop", "FIC01")
 
         def session_of(name):
             user, password = read_auth_file(str(state / "auth" / f"{name}.auth"))

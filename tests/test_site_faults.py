@@ -7,22 +7,16 @@ import json
 import os
 import signal
 import subprocess
-import sys
 
 import pytest
 
 from ddc.backoff import Backoff
+from cli_fixtures import DDC, ddc, setpoint
 from zenoh_fixtures import free_port, wait_for
 
-DDC = [sys.executable, "-m", "ddc"]
 SERVICES = ("plant", "controller", "supervisor", "recorder")
 #: A loop that settles in a few seconds of wall time (lockstep unless --speed is given).
 LOOP = ("--plant", "second-order", "--loop", "L1", "--model", "1.3,28,0.3,0.2")
-
-
-def ddc(*args, timeout=120):
-    p = subprocess.run([*DDC, *args], capture_output=True, text=True, timeout=timeout)
-    return p.returncode, p.stdout, p.stderr
 
 
 class FakeClock:
@@ -122,8 +116,7 @@ def regulating_ok(state) -> bool:
 def change_completes(state, r: float, timeout: float = 90.0) -> None:
     """``ddc setpoint r`` is accepted and its transient runs to the end (its file is
     complete and the controller regulates at r)."""
-    code, out, err = ddc("setpoint", "--state", str(state), str(r))
-    assert code == 0 and out.startswith("accepted"), out + err
+    setpoint(state, r)
 
     def done():
         code, out, _ = ddc("log", "list", "--runs", str(state / "runs"), "--json")
@@ -247,15 +240,16 @@ def test_the_watchdog_logs_exit_codes_backs_off_and_leaves_exit_2_alone(tmp_path
 def test_plant_killed_mid_transient_the_transient_is_aborted_and_a_restart_regulates(site):
     """The issue's acceptance: kill -9 of the plant mid-transient, the controller reports
     BAD, the transient is aborted (its file says so), and after ``ddc restart plant``
-    the loop regulates again (real time at 5x: the transient lasts about 4 s of wall)."""
-    state = site("--speed", "5")
+    the loop regulates again (real time at 2x: the bangs last about 7.5 s of wall, so the
+    kill lands in them even on a loaded host, where each ``ddc status`` poll below takes
+    1-3 s and reads a status up to a period old)."""
+    state = site("--speed", "2")
     wait_for(lambda: regulating_ok(state), timeout=30, interval=0.3, what="regulating")
-    code, out, err = ddc("setpoint", "--state", str(state), "0.65")
-    assert code == 0 and out.startswith("accepted"), out + err
+    setpoint(state, 0.65)
 
     def mode():
         return (status(state, "--wait", "0.3")[1].get("controller_status") or {}).get("mode")
-    assert wait_for(lambda: mode() in ("BANG1", "BANG2", "HOLD"), timeout=10, interval=0.05,
+    assert wait_for(lambda: mode() in ("BANG1", "BANG2"), timeout=20, interval=0.05,
                     what="the transient under way")
     os.kill(pid(state, "plant"), signal.SIGKILL)
 

@@ -23,12 +23,12 @@ import pytest
 from plant_sim.timing import LATENCY_BINS
 from runtime.session import Settings, open_session
 from schemas import codec, keys
+from cli_fixtures import ddc
 from zenoh_fixtures import ROOT, free_port, wait_for
 
 LOOP = "S"
 CLIENTS, RATE, SECONDS = 4, 250.0, 10.0     # 4 x 250/s x 10 s = 10,000 requests
 INVALID_EVERY = 10                          # one request in ten is not a valid one
-DDC = [sys.executable, "-m", "ddc"]
 # The second-order plant (dt 0.1 s) at 4x: a sample every 25 ms of wall time.
 SPEED = 4.0
 UP = ["--plant", "second-order", "--loop", LOOP, "--speed", f"{SPEED:g}",
@@ -105,12 +105,6 @@ def _env() -> dict:
     return dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.environ.get("PYTHONPATH", "")]))
 
 
-def _ddc(*args, timeout=120):
-    p = subprocess.run([*DDC, *args], capture_output=True, text=True, timeout=timeout,
-                       env=_env(), cwd=ROOT)
-    return p.returncode, p.stdout, p.stderr
-
-
 #: The supervisor's Zenoh transmit queue at its smallest, waiting 1 us before dropping: a
 #: publication that may be dropped under load is then dropped at once, not 1 run in 10.
 SMALL_QUEUE = ("{transport: {link: {tx: {queue: {size: {data: 1}, "
@@ -129,13 +123,13 @@ def site(tmp_path, request):
     if not request.param:
         (tmp_path / "small-queue.json5").write_text(SMALL_QUEUE)
         extra += f" --zenoh-config={tmp_path / 'small-queue.json5'}"
-    code, out, err = _ddc("up", "--state", str(state), "--port", str(port), *UP,
-                          f"--supervisor-args={extra}")
+    code, out, err = ddc("up", "--state", str(state), "--port", str(port), *UP,
+                          f"--supervisor-args={extra}", env=_env(), cwd=ROOT)
     assert code == 0, out + err
     try:
         yield state, f"tcp/127.0.0.1:{port}", request.param
     finally:
-        _ddc("down", "--state", str(state))
+        ddc("down", "--state", str(state), env=_env(), cwd=ROOT)
 
 
 class _Latest:
@@ -241,7 +235,8 @@ def test_a_storm_of_setpoint_requests_is_answered_and_the_last_accepted_wins(sit
             assert lockout and r["category"] == "lockout", r
     print(f"watchdog trips during the storm: {trips}; valid requests refused as BAD: {busy}")
     if lockout:                       # one change per lock-out (the storm may run long)
-        assert 2 <= by_status["accepted"] <= 1 + 1.5 * SECONDS * SPEED / lockout, by_status
+        lasted = max(SECONDS, max(res["seconds"] for res in results))
+        assert 2 <= by_status["accepted"] <= 1 + 1.5 * lasted * SPEED / lockout, by_status
     # The supervisor counted what the clients counted.
     b, a = before["supervisor_status"]["counters"], after["supervisor_status"]["counters"]
     assert a["requests"] - b["requests"] == sent
