@@ -14,7 +14,7 @@ from pathlib import Path
 SUITES = ("bench.method_bench", "bench.plant_bench", "bench.sim_bench", "bench.loop_bench",
           "bench.loops_bench", "bench.codec_bench", "bench.startup_bench",
           "bench.robust_bench", "bench.mintime_bench", "bench.classfit_bench",
-          "bench.classes_bench", "bench.foxglove_bench")
+          "bench.classes_bench", "bench.band_tradeoff", "bench.foxglove_bench")
 
 
 def _generic(rows: list[dict]) -> list[tuple]:
