@@ -100,13 +100,34 @@ def update_cost(period: float = 0.5, n: int = 5000, repeats: int = 5) -> float:
     pv = 73.3 + NOISE_SD * rng.standard_normal(n * repeats)
     mv = HEATER + 0.01 * rng.standard_normal(n * repeats)
     est = DisturbanceEstimator(model, 73.3, HEATER, noise_sd=NOISE_SD, t0=0.0)
+    return _best_us(lambda i: est.update((i + 1) * period, pv[i], mv[i]), n, repeats)
+
+
+def _best_us(step, n: int, repeats: int) -> float:
+    """Wall time (us) of one ``step(i)``: the best of ``repeats`` runs of ``n`` calls, ``i``
+    counting on across the runs."""
     best = float("inf")
     for r in range(repeats):
         t0 = time.perf_counter()
         for i in range(r * n, (r + 1) * n):
-            est.update((i + 1) * period, pv[i], mv[i])
+            step(i)
         best = min(best, time.perf_counter() - t0)
     return best / n * 1e6
+
+
+def lti_update_cost(order: int = 10, period: float = 0.5, n: int = 5000,
+                    repeats: int = 5) -> float:
+    """Wall time (us, best of ``repeats`` runs of ``n``) of one update of the planning
+    model's filter (controller.estimator_lti) on a chain of ``order`` equal 5 s lags with
+    a dead time of 7.3 periods (not a whole number of them)."""
+    from controller.classes import Lags, linear
+    from controller.estimator_lti import LoadFilter
+    lin = linear(Lags(1.0, (5.0,) * order, 7.3 * period), 0.5, 0.5)
+    rng = np.random.default_rng(1)
+    pv = 0.5 + 1e-3 * rng.standard_normal(n * repeats)
+    mv = 0.5 + 0.01 * rng.standard_normal(n * repeats)
+    f = LoadFilter(lin, 0.5, noise_sd=1e-3, t0=0.0)
+    return _best_us(lambda i: f.update((i + 1) * period, pv[i], mv[i]), n, repeats)
 
 
 def main() -> int:
@@ -127,6 +148,8 @@ def main() -> int:
     print(f"(the mean PV over T s, the controller's rest point, has SD "
           f"{NOISE_SD * (PERIOD / model.T) ** 0.5:.4f} degF)")
     print(f"one update: {update_cost():.1f} us (dead time {model.dead_time / 0.5:.1f} samples)")
+    print(f"lti: one update of the planning model's filter, n = 10 lags: "
+          f"{lti_update_cost():.1f} us (dead time 7.3 samples)")
     return 0
 
 
