@@ -89,7 +89,12 @@ averages little (``|gain|`` times ``d``'s SD is about 0.8 of one sample's noise 
 0.05-0.2 s spacing), yet the plans' offsets under noise stay near 1 % of the change:
 the state's and ``d``'s errors are correlated and partly cancel at rest.  The time scale
 itself (the analogue of the SOPDT filter's ``T``, but it adds every lag) is too slow:
-its plans miss by up to half the change.
+its plans miss by up to half the change.  For comparison, the SOPDT and its estimate
+(the old path's fallback beyond TRACK_MISMATCH) on the 15 s case: -17.6 %, 128 s, a
+smaller miss at its (later) t5 but slower into the band.  With PV noise SD 0.003 and the
+load (six seeds, offsets at t5, median 2 % settling): 15 s before, the old path (mostly
+on that fallback, the noise tripping TRACK_MISMATCH) -14 to -38 %, 118 s, the filter
+-31 +- 1 %, 126 s; 40 s before, old -20 to -25 %, 94 s, the filter -1 to -4 %, 46 s.
 
 Cost: measured (``python -m bench.estimator_bench``, the ``lti`` row), ten equal lags
 (n = 10) with a dead time of 7.3 periods at a regular period: 30 us per update (best of

@@ -28,7 +28,11 @@ since the last.  Its estimate is in :meth:`TimeOptimalController.status` (``esti
   plan equals the closed form's).  A change asked for while the process moves (a load,
   the PID still settling a previous change, an operator's MANUAL move) is planned from
   the running estimate and marked ``start="moving"``.  Re-plans mid-transient use the
-  running estimate too (:func:`controller.estimator.plan_with_disturbance`).
+  running estimate too (:func:`controller.estimator.plan_with_disturbance`).  On a
+  planning model beyond the SOPDT both start from that model's own Kalman filter
+  (:mod:`controller.estimator_lti`, one per planning model, started with the track at
+  each change from rest): its state and load estimate, so a load since the rest point
+  is in the plan.
 * **Fast finish.**  At t5, before the hand-off, the estimator predicts the PV with ``mf``
   held for :data:`FINISH_HORIZON` major time constants; if it leaves the settling band
   (and :data:`CORRECTION_SIGMAS` of the prediction's SD), a corrective minimum-time
@@ -95,6 +99,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .estimator import DisturbanceEstimator, plan_with_disturbance
+from .estimator_lti import FilterBank, plan_with_load
 from .fallback import safe_fallback
 from .models import SOPDT, ModelState, propagate, response_from_state
 from .pid import PID
@@ -177,7 +182,8 @@ RECHECK_BAND = 0.5
 GUARD_FRACTION = 0.5
 #: Samples a planning model's open-loop track (modes._Track) is kept for.
 TRACK_SAMPLES = 5000
-#: A moving start is planned on the SOPDT and the estimate instead when the planning
+#: Without a planning model's filter to trust (controller.estimator_lti.FilterBank), a
+#: moving start is planned on the SOPDT and the estimate instead when the planning
 #: model's open-loop PV differs from the estimate by more than this fraction of the
 #: change (a load since the track's rest point).
 TRACK_MISMATCH = 0.05
@@ -527,6 +533,8 @@ class TimeOptimalController:
     # ------------------------------------------------------------------ inputs
     #: The MV since the last change from rest (:class:`_Track`), None before one.
     _track: _Track | None = None
+    #: The planning models' Kalman filters, started with the track (:meth:`_new_track`).
+    _kf: FilterBank | None = None
     #: Samples stopped, or the plant ran on an MV not ours (:meth:`interrupt`): the next
     #: sample resumes the loop (:meth:`_resume`).
     _interrupted: bool = False
@@ -785,7 +793,7 @@ class TimeOptimalController:
         elif self.mode == STEP_TEST:
             self.mode = MANUAL
         self.transient = None
-        self._track = None
+        self._track = self._kf = None
         self._interrupted = True
 
     def _refinish_check(self) -> None:
@@ -991,6 +999,7 @@ class TimeOptimalController:
             self._resume(t, pv, held)
         elif self.est is not None:
             self._estimate(t, pv, self.mv if held is None else held)
+            self._filter(t, pv, held)
         elif self._on_plan():
             # The model runs beside the plant under the MV held since the last sample
             # (the paper's loop; the estimator replaces it).
@@ -1046,6 +1055,14 @@ class TimeOptimalController:
             v = d2 * d2
             dv = self._d2_var
             self._d2_var = v if dv is None else dv + NOISE_WEIGHT * (v - dv)
+
+    def _filter(self, t: float, pv: float, held: float | None) -> None:
+        """The planning models' filters take the sample under the MV the plant held:
+        its word, else the last MV we sent (the track's; an operator's :meth:`set_manual`
+        between samples changed ``self.mv``, not what the plant held)."""
+        if self._kf is not None and self._track is not None:
+            sent = self._track.mv[-1][1] if self._track.mv else self.mv
+            self._kf.update(t, pv, sent if held is None else held, self.est.innovation)
 
     def _est_model(self, model: SOPDT) -> None:
         """Run the estimator on ``model`` from now (a model adopted at rest)."""
@@ -1198,12 +1215,17 @@ class TimeOptimalController:
 
     def _replan_of(self, r: float) -> _Plan:
         """A re-plan of the running transient to ``r``: from the planning model's state
-        (its track), the estimate, or the model run open loop (``estimate=False``)."""
+        (its filter's, else its track's), the estimate, or the model run open loop
+        (``estimate=False``)."""
         tr = self.transient
         if tr.lin is not None and self._track is not None:
-            x0, hist = self._track.state(tr.lin, self.t)
-            res = plan_segments(tr.lin, x0, hist, r, self.mv_max, self.mv_min,
-                                objective=self.objective, band=self.settle_band)
+            loaded = self._plan_loaded(tr.plan_model, r, r - tr.r0)
+            if loaded is not None:
+                res = loaded[0]
+            else:                         # the open-loop track, no load
+                x0, hist = self._track.state(tr.lin, self.t)
+                res = plan_segments(tr.lin, x0, hist, r, self.mv_max, self.mv_min,
+                                    objective=self.objective, band=self.settle_band)
             return _Plan(res, True, tr.c_ref, tr.m_ref, tr.model, self.est,
                          plan_model=tr.plan_model, lin=tr.lin)
         if self.est is not None:
@@ -1237,9 +1259,29 @@ class TimeOptimalController:
                if pm is not None else 0.0)
         if (pm is not None and self.mode in (REGULATING, MANUAL)
                 and not self._model_moving(pm, tol)):
-            self._track = _Track(self.t, c_ref, m_ref)
+            self._new_track(self.t, c_ref, m_ref)
         else:
-            self._track = None
+            self._track = self._kf = None
+
+    def _new_track(self, t: float, c_ref: float, m_ref: float) -> None:
+        """The track from the rest point ``(c_ref, m_ref)`` at ``t`` (s), and with it the
+        Kalman filters of the planning models in use (:class:`~controller.estimator_lti.
+        FilterBank`), which a moving start and a re-plan start from."""
+        self._track = _Track(t, c_ref, m_ref)
+        pms = [pm for pm in self.plan_models.values() if pm is not None]
+        self._kf = (FilterBank(pms, t, c_ref, m_ref, noise_sd=self._noise_scale(c_ref))
+                    if pms and self.est is not None else None)
+
+    def _plan_loaded(self, pm, r: float, change: float) -> tuple | None:
+        """``(plan, lin)``: the plan to ``r`` from the Kalman filter on ``pm`` (its state
+        and load estimate, :func:`~controller.estimator_lti.plan_with_load`) and its linear
+        model (about the track's rest point); None when there is none to trust
+        (:meth:`~controller.estimator_lti.FilterBank.usable`)."""
+        f = None if self._kf is None else self._kf.usable(pm, change)
+        if f is None:
+            return None
+        return plan_with_load(f, r, self.mv_max, self.mv_min, objective=self.objective,
+                              band=self.settle_band), f.lin
 
     def _model_moving(self, pm, tol: float) -> bool:
         """With a planning model and its track (:class:`_Track`): whether the model's PV,
@@ -1258,8 +1300,14 @@ class TimeOptimalController:
 
     def _plan_moving(self, r, c_ref, m_ref, model, est, pm) -> _Plan:
         """A change asked for while the process moves, planned on the planning model
-        ``pm`` from its state: the model driven open loop by the MV applied since the
-        last change from rest (:class:`_Track`), linear about that rest point."""
+        ``pm`` from its state: its Kalman filter's (:meth:`_plan_loaded`), else the model
+        driven open loop by the MV applied since the last change from rest
+        (:class:`_Track`), linear about that rest point (or the SOPDT's, when that is
+        far from the estimate: :data:`TRACK_MISMATCH`)."""
+        loaded = self._plan_loaded(pm, r, r - c_ref)
+        if loaded is not None:           # from the planning model's filter: the load in
+            return _Plan(loaded[0], False, c_ref, m_ref, model, est, MOVING,
+                         plan_model=pm, lin=loaded[1])
         lin, x0, hist = self._track.on(pm, self.t)
         y_now = float(output_at(lin, x0, hist, [(0.0, self.mv)], [0.0])[0])
         if abs(y_now - est.pv_hat) > TRACK_MISMATCH * abs(r - c_ref):
@@ -1336,7 +1384,7 @@ class TimeOptimalController:
         tr.follow(t, res)
         tr.keep_plan()
         if start == REST:                     # the rest point a planning model starts at
-            self._track = _Track(t, c_ref, m_ref)
+            self._new_track(t, c_ref, m_ref)
         for s in self._recent:                # the pre-roll opens the record
             tr.t.append(s[0]), tr.mv.append(s[1]), tr.pv.append(s[2])
         self.transient = tr

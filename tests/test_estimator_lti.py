@@ -1,15 +1,20 @@
 """The Kalman filter on a planning model (controller.estimator_lti) against independent
 truth: the true plant simulated by plant_sim.linear (its own exact holds and dead-time
 queue) with a step input load and noise, the plant's own state, and plans simulated on
-the true plant with the load."""
+the true plant with the load; in process, the moving start and the re-plan on the
+third-order plant before (the open-loop track) and after."""
 import copy
 
 import numpy as np
 import pytest
 
+from controller import estimator_lti
 from controller.classes import Lags, Underdamped, linear
 from controller.estimator_lti import LoadFilter, plan_with_load
+from controller.models import SOPDT
+from controller.modes import TimeOptimalController
 from controller.segments import plan_segments, state_after
+from plant_sim.catalog import make_plant
 from plant_sim.linear import LinearPlant
 
 MODELS = {
@@ -143,3 +148,64 @@ def test_a_plan_with_the_load_puts_the_loaded_plant_at_rest_at_r_at_t5():
     old = plan_segments(lin, *state_after(lin, m_ref, schedule, t), r, 1.0, 0.0)
     ts, ys = _simulate(plant, old.segments, old.t5 + 20.0)
     assert abs(ys[np.flatnonzero(ts >= old.t5)[0]] - r) > 0.2 * change
+
+
+# ------------------------------------------------------------------ in process
+
+def _in_process(monkeypatch, old, t_req, lead, replan, load=-0.0366, r=0.6):
+    """Third-order plant, its exact planning model: 0.5 -> 0.65 at 10 s; a load ``lead`` s
+    before ``t_req``; at ``t_req`` either a re-plan to ``r`` (``replan``) or, after a
+    5 s MANUAL move, a change to ``r`` while the process moves.  ``old``: the filters
+    never trusted, so the open-loop track (or its SOPDT fallback) plans, as before.
+    Returns (PV - r at t5 over the change, 2 % settling from the request, the start)."""
+    if old:
+        monkeypatch.setattr(estimator_lti.FilterBank, "usable", lambda *a: None)
+    plant = make_plant("third-order")
+    dt = plant.scenario.dt
+    ctl = TimeOptimalController(SOPDT(1.0, 22.0, 0.45, 0.3), plant.mv_min, plant.mv_max,
+                                dt=dt, mv0=plant.mv, setpoint=plant.pv,
+                                plan_model=Lags(1.0, (20.0, 10.0, 6.0), 2.0))
+    t, y, events, T, Y = 0.0, plant.pv, [], [], []
+    while t < 300.0:
+        if abs(t - 10.0) < dt / 2:
+            ctl.request_setpoint(0.65)
+        if abs(t - (t_req - lead)) < dt / 2:
+            plant.set_load(load)
+        if not replan and abs(t - (t_req - 5.0)) < dt / 2:
+            ctl.set_manual(0.8)
+        if abs(t - t_req) < dt / 2:
+            if not replan:
+                ctl.set_auto(0.65)
+            ctl.request_setpoint(r)
+        mv = ctl.on_sample(t, y)
+        events += ctl.pop_events()
+        T.append(t), Y.append(plant.pv)
+        y = plant.step(dt, mv)
+        t += dt
+    T, Y = np.array(T), np.array(Y)
+    ev = [e for e in events if e["kind"] in ("transient_started", "replanned")
+          and e["r"] == r][-1]
+    start = [e for e in events if e["kind"] == "transient_started" and e["t"] <= ev["t"]][-1]
+    t5 = start["t"] + ev["plan"]["t5"]
+    change = abs(r - 0.65)
+    off = (Y[np.flatnonzero(T >= t5)[0]] - r) / change
+    out = np.flatnonzero(np.abs(Y - r) > 0.02 * change)
+    return off, T[out[-1] + 1] - ev["t"], ev
+
+
+def test_a_moving_start_under_a_load_is_planned_from_the_filter(monkeypatch):
+    before, settle_before, _ = _in_process(monkeypatch, True, 105.0, 40.0, False)
+    monkeypatch.undo()
+    after, settle_after, ev = _in_process(monkeypatch, False, 105.0, 40.0, False)
+    assert ev["start"] == "moving" and "segments" in ev["plan"]
+    assert abs(after) < 0.05 and abs(after) < 0.5 * abs(before)
+    assert settle_after < settle_before
+
+
+def test_a_replan_under_a_load_is_planned_from_the_filter(monkeypatch):
+    before, settle_before, _ = _in_process(monkeypatch, True, 36.0, 30.0, True)
+    monkeypatch.undo()
+    after, settle_after, ev = _in_process(monkeypatch, False, 36.0, 30.0, True)
+    assert ev["kind"] == "replanned" and "segments" in ev["plan"]
+    # Better, not perfect: 30 s after the load the PV has shown only part of it.
+    assert abs(after) < 0.7 * abs(before) and settle_after < settle_before
