@@ -393,8 +393,8 @@ class FilterBank:
     Parameters
     ----------
     models : iterable
-        Planning models (:mod:`controller.classes`; None entries skipped, duplicates by
-        identity made once).
+        Planning models (:mod:`controller.classes`, frozen dataclasses; None entries
+        skipped, equal ones made once).
     t0 : float
         Plant time (s) of the rest point.
     c_ref, m_ref : float
@@ -407,7 +407,7 @@ class FilterBank:
                  noise_sd: float) -> None:
         self.filters: list = []
         for pm in models:
-            if pm is not None and all(pm is not q for q, _ in self.filters):
+            if pm is not None and all(pm != q for q, _ in self.filters):
                 lin = classes.linear(pm, c_ref, m_ref)
                 self.filters.append((pm, LoadFilter(lin, m_ref, noise_sd=noise_sd, t0=t0)))
         self._ms = [0.0] * len(self.filters)
@@ -423,11 +423,12 @@ class FilterBank:
             self._ms[i] += w * (f.innovation ** 2 - self._ms[i])
 
     def usable(self, pm, change: float) -> LoadFilter | None:
-        """The filter on planning model ``pm`` (by identity) when a plan of a change of
-        ``change`` PV units may start from it: warmed up and not predicting the PV badly
-        worse than the SOPDT estimator (module docstring); else None."""
+        """The filter on planning model ``pm`` (an equal one: a learner may adopt the
+        same model again as a new object) when a plan of a change of ``change`` PV units
+        may start from it: warmed up and not predicting the PV badly worse than the SOPDT
+        estimator (module docstring); else None."""
         for i, (q, f) in enumerate(self.filters):
-            if q is pm:
+            if q == pm:
                 rms, rival = math.sqrt(self._ms[i]), math.sqrt(self._rival_ms)
                 bad = rms > max(INNOVATION_RATIO * rival, INNOVATION_FLOOR * abs(change))
                 return f if f.updates >= WARM_UPDATES and not bad else None

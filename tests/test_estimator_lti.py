@@ -209,3 +209,30 @@ def test_a_replan_under_a_load_is_planned_from_the_filter(monkeypatch):
     assert ev["kind"] == "replanned" and "segments" in ev["plan"]
     # Better, not perfect: 30 s after the load the PV has shown only part of it.
     assert abs(after) < 0.7 * abs(before) and settle_after < settle_before
+
+
+def _bank_on(plant_pm, pm, rival=0.0, n=600):
+    """A FilterBank on ``pm`` fed by a plant that is ``plant_pm``, with the MV wandering;
+    ``rival`` is the SOPDT estimator's innovation it is told each sample."""
+    plant = _plant(plant_pm)
+    bank = estimator_lti.FilterBank([pm, None, pm], 0.0, plant.pv, plant.mv, noise_sd=1e-3)
+    for i in range(1, n + 1):
+        u = 0.5 + 0.3 * np.sin(i / 40.0)
+        bank.update(i * 0.1, plant.step(0.1, u), u, rival)
+    return bank
+
+
+def test_the_bank_trusts_a_filter_that_predicts_the_pv_and_not_one_that_does_not():
+    pm = MODELS["third-order"]
+    right = _bank_on(pm, pm)
+    assert len(right.filters) == 1                          # one filter per model
+    assert right.usable(Lags(1.0, (20.0, 10.0, 6.0), 2.05), 0.1) is right.filters[0][1]
+    assert right.usable(MODELS["underdamped"], 0.1) is None      # no filter on that
+    # The same filter on a plant it does not describe: its one-step misses exceed both
+    # the rival's (here none) and the floor of the change, so it is not planned from.
+    wrong = _bank_on(Lags(1.0, (4.0,), 0.3), pm)
+    assert wrong.usable(pm, 0.05) is None
+    # ... unless the rival predicts worse still.
+    assert _bank_on(Lags(1.0, (4.0,), 0.3), pm, rival=1.0).usable(pm, 0.05) is not None
+    fresh = estimator_lti.FilterBank([pm], 0.0, 0.5, 0.5, noise_sd=1e-3)
+    assert fresh.usable(pm, 0.1) is None                     # not warmed up
