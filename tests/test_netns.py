@@ -173,7 +173,9 @@ def test_the_plant_link_down_for_2_s_mid_transient(netsite):
     t_abort = aborted["t"]
     settled = wait_for(lambda: _at_rest(probe, r, 0.05 * 2.0, 100.0), 120, 0.1,
                        "PV at rest at the set point, REGULATING:\n" + _logs(tmp))
-    after = [s for s in probe.messages("status/controller") if s["t"] >= t_abort]
+    # (t is null in a status made before the controller's first sample.)
+    after = [s for s in probe.messages("status/controller")
+             if s["t"] is not None and s["t"] >= t_abort]
     RECOVERY.update(r0=r0, r=r, peak=max(s["pv"] for s in after),
                     mv=after[0]["mv"], fallback=fell["mv"])
     print(f"\nlink down: aborted at t {t_abort:g} s, the controller's MV then "

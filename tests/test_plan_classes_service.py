@@ -84,16 +84,25 @@ def test_identify_with_plan_classes_plans_the_change_on_three_lags_and_settles_a
     # The step test's class is a candidate only (controller.planlearn): the loop plans
     # on the SOPDT until a transient's record confirms a class.
     assert ident["source"] == "identify" and ident.get("plan_model") is None
-    # The way back to the pre-test PV starts moving: no evidence of a class.
+    # The way back to the pre-test PV: it starts moving when the step test's fit ends
+    # before the PV has settled (no evidence of a class). On a loaded host the fit can
+    # end after (lockstep: plant time runs on while the fit takes wall time), and then
+    # the way back starts from rest and is evidence like any change.
+    way_back = bus.wait_n("transient_event", 1, timeout=60, kind="transient_started")[0]
     back = bus.wait_n("fit_result", 1, timeout=60, source="refit")[0]
     bus.wait_status(lambda s: s["mode"] == "REGULATING" and s["t"] >= back["t"] + 40.0,
                     timeout=30)
-    # A first change from rest, on the closed form; its record confirms three lags.
+    # A first change from rest, on the closed form unless the way back was evidence;
+    # the first record from rest confirms three lags.
     bus.setpoint(0.6)
     first = bus.wait_n("transient_event", 2, timeout=30, kind="transient_started")[-1]
-    assert "segments" not in first["plan"] and "plan_model" not in first
+    from_rest = way_back["start"] == "rest"
+    if not from_rest:
+        assert "segments" not in first["plan"] and "plan_model" not in first
     fit1 = bus.wait_n("fit_result", 2, timeout=60, source="refit")[-1]
-    plan_back = bus.wait_n("model_update", 1, timeout=60, fit_seq=fit1["seq"])[-1]
+    confirmed = back if from_rest else fit1
+    bus.wait_n("model_update", 1, timeout=60, fit_seq=confirmed["seq"])
+    plan_back = [m for m in bus.get("model_update") if m.get("plan_model")][-1]
     assert plan_back["version"] == 2
     pm = plan_back["plan_model"]
     assert pm["kind"] == "lags" and len(pm["taus"]) == 3
@@ -107,8 +116,9 @@ def test_identify_with_plan_classes_plans_the_change_on_three_lags_and_settles_a
     assert started["r"] == R and started["start"] == "rest"
     # The model in force: the last one published, or one no further from it than a
     # decision worth publishing (controller.planlearn.same_model).
+    latest = [m for m in bus.get("model_update") if m.get("plan_model")][-1]
     assert same_model(classes.from_dict(started["plan_model"]),
-                      classes.from_dict(plan_back["plan_model"]))
+                      classes.from_dict(latest["plan_model"]))
     assert len(started["plan"]["segments"]) == 4        # bang, bang, bang, final MV
     done = bus.wait_n("transient_event", 3, timeout=60, kind="transient_done")[-1]
     got = record_settling(done["file"], started)
