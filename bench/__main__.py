@@ -1,6 +1,6 @@
 """``python -m bench`` (``make bench``): every benchmark of the project, each suite's own
 table as it runs, then ONE table of every headline figure beside its anchor measured in
-the same run, and bench/results.json.  Takes about 15 minutes on the 2-core machine,
+the same run, and bench/results.json.  Takes about 16 minutes on the 2-core machine,
 9-10 of them the Foxglove bridge's A B A B windows of 60 s (bench.foxglove_bench)."""
 from __future__ import annotations
 
