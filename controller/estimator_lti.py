@@ -105,6 +105,32 @@ interval adds one ``(n+1) x (n+1)`` exponential and one or two ``n x n`` ones (a
 
 Whether to plan from it (:meth:`FilterBank.usable`)
 ---------------------------------------------------
+Only a planning model proven on held-out records is planned from through its filter: its
+held-out prediction error beyond the PV's noise (``evidence``:
+:attr:`controller.planlearn.PlanDecision.evidence`, :func:`controller.planlearn.
+model_error`; RMS, fraction of the change) must be known and within
+:data:`EVIDENCE_LIMIT`.  On a structurally wrong model the fast load estimate takes the
+model's dynamic error during a bang for a load, and the plan shifts ``mf`` by it (no
+load, noise-free PV, t5 offset and 2 % settling, open-loop track -> filter: the
+tenth-order plant planned on 8 lags of 12.5 s, a second change asked after the first's
+hand-off, the process still moving, -5.1 %, 106 s -> -17.7 %, 348 s; the triple-lag plant planned on lags (1.2, 0.9, 0.8) s, a
+re-plan +3.3 %, 1.9 s -> +13.2 %, 6.4 s); the one-step innovation test below does not
+see it, the SOPDT estimator's innovations being worse still during a transient.  The
+limit, 0.0075 (3/8 of the 2 % band), was chosen by measurement on the records of the
+learner's own pipeline (step test and the campaign 0.5 -> 0.65 -> 0.5 -> 0.65 in process,
+``ddc.inprocess``, PV noise SD 2 % of the change, and noise-free).  The evidence the
+learner reported for the models it adopted at the end: third-order 0.0, triple-lag
+0.0040, underdamped 0.0054 (trusted: e.g. a moving start +29.4 %, 80 s -> +0.4 %, 12 s),
+tenth-order (9 lags fitted to 10) 0.0085 (refused: its filter re-planned worse, -0.1 %,
+81 s -> -2.1 %, 109 s); noise-free, every fit 0.0033 or less.  The wrong models on the same
+records (every record held out): third-order lags (24, 8, 5) s 0.0097 (0.0156
+noise-free), gain 0.9 lags (18, 12, 4) s 0.068, gain 1.1 0.089; triple-lag (1.2, 0.9,
+0.8) s 0.0107 (0.0116), gain 0.92 0.056; tenth-order 8 lags 0.037, gain 1.08 0.070;
+underdamped 0.091.  An evidence from the step test alone is weak (its change is smaller
+against the noise: fitted models 0.011-0.015 there), so a model is often trusted only
+from its second held-out record.  Without evidence (a model file's, a test's) the old
+path plans, as before this filter existed.
+
 A filter is used once it has taken :data:`WARM_UPDATES` samples, unless its one-step
 predictions are badly worse than the SOPDT estimator's over the same samples: the root
 mean square of its innovations (a running mean over :data:`INNOVATION_WEIGHT`) above
@@ -119,6 +145,7 @@ Pure: numpy and the controller's own linear algebra; no I/O.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -129,7 +156,7 @@ from .segments import plan_segments
 from .switching import INVALID, SwitchingResult
 
 __all__ = ["LoadFilter", "FilterBank", "default_disturbance_tc", "plan_with_load",
-           "WARM_UPDATES", "INNOVATION_RATIO", "INNOVATION_FLOOR"]
+           "WARM_UPDATES", "INNOVATION_RATIO", "INNOVATION_FLOOR", "EVIDENCE_LIMIT"]
 
 #: Weight of the newest spacing in the running mean of the sample period.
 _PERIOD_WEIGHT = 1.0 / 16.0
@@ -145,6 +172,11 @@ INNOVATION_WEIGHT = 1.0 / 32.0
 INNOVATION_RATIO = 2.0
 #: ... and this fraction of the change is not planned from.
 INNOVATION_FLOOR = 0.005
+#: A planning model whose held-out prediction error beyond the noise (RMS, fraction of
+#: the change: controller.planlearn.PlanDecision.evidence) is unknown or exceeds this is
+#: not planned from by its filter (module docstring: chosen by measurement, between the
+#: fitted models' 0.0054 and the wrong models' 0.0097).
+EVIDENCE_LIMIT = 0.0075
 
 
 def default_disturbance_tc(lin: LinearModel) -> float:
@@ -208,7 +240,7 @@ class LoadFilter:
         self._h_bar: float | None = None
         rest = lin.rest_per_mv
         self._X = rest * self.m_ref
-        self._pieces = [(-math.inf, self.m_ref)]    # (start, MV held from it), plant time
+        self._pieces = deque([(-math.inf, self.m_ref)])  # (start, MV held from it), plant t
         self._z = np.zeros(n + 1)
         sd0 = self.noise_sd / abs(lin.gain) if d_sd0 is None else float(d_sd0)
         v = np.append(rest, 1.0)
@@ -257,7 +289,7 @@ class LoadFilter:
         self._X = self._advance(self._X, self.t - dead, t - dead)
         # Forget the pieces no later update needs (their lookups only move forward).
         while len(self._pieces) > 1 and self._pieces[1][0] <= t - dead:
-            self._pieces.pop(0)
+            self._pieces.popleft()
         _, _, F = self._hold(h)
         self._z = F @ self._z
         self._P = F @ self._P @ F.T
@@ -280,9 +312,9 @@ class LoadFilter:
         return x
 
     def _u_delayed(self) -> float:
-        """The MV at input time ``t - dead`` (right-continuous)."""
-        s = self.t - self.lin.dead
-        return next(u for start, u in reversed(self._pieces) if start <= s)
+        """The MV at input time ``t - dead`` (right-continuous): after :meth:`_predict`'s
+        pruning the first piece kept is the one holding then."""
+        return self._pieces[0][1]
 
     def _correct(self, pv: float) -> None:
         """The measurement update with the PV sample ``pv``."""
@@ -422,11 +454,15 @@ class FilterBank:
             f.update(t, pv, mv)
             self._ms[i] += w * (f.innovation ** 2 - self._ms[i])
 
-    def usable(self, pm, change: float) -> LoadFilter | None:
+    def usable(self, pm, change: float, evidence: float | None) -> LoadFilter | None:
         """The filter on planning model ``pm`` (an equal one: a learner may adopt the
         same model again as a new object) when a plan of a change of ``change`` PV units
-        may start from it: warmed up and not predicting the PV badly worse than the SOPDT
-        estimator (module docstring); else None."""
+        may start from it: ``pm`` proven on held-out records (``evidence``, its held-out
+        prediction error as a fraction of the change, not None and within
+        :data:`EVIDENCE_LIMIT`), warmed up and not predicting the PV badly worse than the
+        SOPDT estimator (module docstring); else None."""
+        if evidence is None or not evidence <= EVIDENCE_LIMIT:
+            return None
         for i, (q, f) in enumerate(self.filters):
             if q == pm:
                 rms, rival = math.sqrt(self._ms[i]), math.sqrt(self._rival_ms)

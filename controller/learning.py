@@ -224,7 +224,7 @@ class Learning:
         ``plan.model`` from the next one; False (said) when the mode logic refuses it."""
         only = direction if self.per_direction else None
         try:
-            ctl.set_plan_model(plan.model, only)
+            ctl.set_plan_model(plan.model, only, evidence=plan.evidence)
             ctl.retune_pid()          # from the planning model's half-rule SOPDT
         except ValueError as e:
             self._say(f"planning model refused: {e}")

@@ -32,7 +32,8 @@ since the last.  Its estimate is in :meth:`TimeOptimalController.status` (``esti
   planning model beyond the SOPDT both start from that model's own Kalman filter
   (:mod:`controller.estimator_lti`, one per planning model, started with the track at
   each change from rest): its state and load estimate, so a load since the rest point
-  is in the plan.
+  is in the plan; only for a planning model proven on held-out records (the evidence
+  given to :meth:`TimeOptimalController.set_plan_model`), else from its open-loop track.
 * **Fast finish.**  At t5, before the hand-off, the estimator predicts the PV with ``mf``
   held for :data:`FINISH_HORIZON` major time constants; if it leaves the settling band
   (and :data:`CORRECTION_SIGMAS` of the prediction's SD), a corrective minimum-time
@@ -467,6 +468,8 @@ class TimeOptimalController:
         self.dt = float(dt)
         self.switch_timing = SwitchTiming(switch_timing)
         self.plan_models: dict = {UP: None, DOWN: None}
+        #: Held-out prediction error of each direction's planning model (set_plan_model).
+        self.plan_evidence: dict = {UP: None, DOWN: None}
         if plan_model is not None:
             pms = plan_model if isinstance(plan_model, dict) else {UP: plan_model,
                                                                    DOWN: plan_model}
@@ -535,6 +538,9 @@ class TimeOptimalController:
     _track: _Track | None = None
     #: The planning models' Kalman filters, started with the track (:meth:`_new_track`).
     _kf: FilterBank | None = None
+    #: The MV we last returned (MV units): what the plant held until the next sample
+    #: unless it says otherwise; not a set_manual's new MV, nor lost with a new track.
+    _mv_sent: float | None = None
     #: Samples stopped, or the plant ran on an MV not ours (:meth:`interrupt`): the next
     #: sample resumes the loop (:meth:`_resume`).
     _interrupted: bool = False
@@ -559,12 +565,20 @@ class TimeOptimalController:
         if self.est is not None and not self._on_plan():
             self._est_model(self.tuning_model())
 
-    def set_plan_model(self, model, direction: str | None = None) -> None:
+    def set_plan_model(self, model, direction: str | None = None,
+                       evidence: float | None = None) -> None:
         """Plan changes of one direction (both when None) on ``model``, a planning model
         of :mod:`controller.classes` (``Lags``, ``Underdamped``, ``StateSpace``); None, an
         SOPDT or a chain of one or two lags (an SOPDT too: :func:`controller.classes.
         as_sopdt`) goes back to the closed form, the fast path with the fast finish.
-        Takes effect at the next change."""
+        Takes effect at the next change.
+
+        ``evidence`` is the model's held-out prediction error beyond the PV's noise (RMS,
+        fraction of the change: :attr:`controller.planlearn.PlanDecision.evidence`), None
+        when no record independent of its fit has checked it (a model file's, a test's).
+        Moving starts and re-plans start from the model's Kalman filter only on evidence
+        within :data:`controller.estimator_lti.EVIDENCE_LIMIT`; else from its open-loop
+        track, as before the filter existed."""
         if isinstance(model, SOPDT):
             model = None
         if model is not None:
@@ -576,8 +590,11 @@ class TimeOptimalController:
                 raise ValueError(f"invalid plan model: {why}")
             if classes.as_sopdt(model) is not None:
                 model = None
+        if evidence is not None and not _finite_number(evidence):
+            raise ValueError(f"invalid plan-model evidence: {evidence!r}")
         for d in (UP, DOWN) if direction is None else (direction,):
             self.plan_models[d] = model
+            self.plan_evidence[d] = None if model is None else evidence
 
     def hold_evidence(self, t, m, c, m0: float) -> None:
         """Keep the record ``(t, m, c)`` (rest MV ``m0``) the model was identified from
@@ -973,7 +990,7 @@ class TimeOptimalController:
         if self._pending is not None and not catching_up:
             r, self._pending = self._pending, None
             self._start(t, r)
-        self.mv = self._advance(t, pv)
+        self.mv = self._mv_sent = self._advance(t, pv)
         self._recent.append((t, self.mv, pv))
         if self._track is not None and not self._track.add(t, self.mv):
             self._renew_track()
@@ -1058,10 +1075,10 @@ class TimeOptimalController:
 
     def _filter(self, t: float, pv: float, held: float | None) -> None:
         """The planning models' filters take the sample under the MV the plant held:
-        its word, else the last MV we sent (the track's; an operator's :meth:`set_manual`
-        between samples changed ``self.mv``, not what the plant held)."""
+        its word, else the last MV we sent (an operator's :meth:`set_manual` between
+        samples changed ``self.mv``, not what the plant held)."""
         if self._kf is not None and self._track is not None:
-            sent = self._track.mv[-1][1] if self._track.mv else self.mv
+            sent = self.mv if self._mv_sent is None else self._mv_sent
             self._kf.update(t, pv, sent if held is None else held, self.est.innovation)
 
     def _est_model(self, model: SOPDT) -> None:
@@ -1276,8 +1293,12 @@ class TimeOptimalController:
         """``(plan, lin)``: the plan to ``r`` from the Kalman filter on ``pm`` (its state
         and load estimate, :func:`~controller.estimator_lti.plan_with_load`) and its linear
         model (about the track's rest point); None when there is none to trust
-        (:meth:`~controller.estimator_lti.FilterBank.usable`)."""
-        f = None if self._kf is None else self._kf.usable(pm, change)
+        (:meth:`~controller.estimator_lti.FilterBank.usable`: among other things, no
+        held-out evidence for ``pm`` within its limit)."""
+        if self._kf is None:
+            return None
+        ev = [self.plan_evidence[d] for d in (UP, DOWN) if self.plan_models[d] == pm]
+        f = self._kf.usable(pm, change, None if not ev or None in ev else max(ev))
         if f is None:
             return None
         return plan_with_load(f, r, self.mv_max, self.mv_min, objective=self.objective,

@@ -29,6 +29,16 @@ the numerical planner (:mod:`controller.segments`), and on which:
 3. A record not uniformly sampled is not classified (the class fit's exact response is
    fast only on a uniform grid): the decision says so and keeps the model in use.
 
+Evidence: every decision carries :attr:`PlanDecision.evidence`, the held-out prediction
+error beyond the PV's noise (:func:`model_error`) of the planning model it leaves in
+use, over records independent of that model's
+own fit (for a model adopted, the records held out at its adoption; for one kept, the
+records it has seen since, the newest included; for a model file's, the step test);
+None for the closed form, or for a model no independent record has checked (adopted
+with nothing held out).  The controller trusts the planning model's Kalman filter only
+on that evidence (:meth:`controller.modes.TimeOptimalController.set_plan_model`): a
+filter's fast load estimate takes a wrong model's dynamic error for a load.
+
 Prediction error: the model's exact response to a record's MV from the record's rest
 point (:func:`controller.classes.response`; rest PV the mean of the first
 :data:`REST_SAMPLES`), relative to the record's PV change; the figure of a set of
@@ -49,7 +59,7 @@ import numpy as np
 from . import classes
 from .models import SOPDT
 
-__all__ = ["PlanLearner", "PlanDecision", "prediction_error", "MAX_HELD",
+__all__ = ["PlanLearner", "PlanDecision", "prediction_error", "model_error", "MAX_HELD",
            "HELD_OUT_SLACK"]
 
 #: Records held out for the check (the newest before the candidate's own).
@@ -73,6 +83,33 @@ PREDICTION_FLOOR = 1e-3
 def prediction_error(model, records) -> float:
     """Relative RMS prediction error of ``model`` over ``records``, pooled (module
     docstring); 0 for no records, inf for a record without a PV change."""
+    return _pooled(model, records, beyond_noise=False)
+
+
+def noise_sd(c) -> float:
+    """The PV's measurement noise SD (PV units) from the record ``c`` alone, no model: the
+    median absolute deviation of its second differences (robust to the few samples a
+    change of slope bends), over sqrt(6) (white noise's second difference has variance
+    ``6 sd^2``); a smooth PV sampled fast gives nearly 0."""
+    d2 = np.diff(np.asarray(c, dtype=float), 2)
+    if d2.size == 0:
+        return 0.0
+    return 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6.0)
+
+
+def model_error(model, records) -> float:
+    """Relative RMS error of ``model``'s prediction over ``records`` beyond the PV's
+    noise (pooled as :func:`prediction_error`): the mean square of the misses less each
+    record's expected share of the noise (:func:`noise_sd`, per sample and, through the
+    rest PV's mean of :data:`REST_SAMPLES` samples, once more over ``REST_SAMPLES``), at
+    least 0.  Noise-free it is :func:`prediction_error`, up to a smooth PV's tiny second
+    differences; under noise what is left is the model's own error, which the raw RMS
+    buries (2 % noise gives 0.02 to an exact model).  0 for no records, inf for a record
+    without a PV change."""
+    return _pooled(model, records, beyond_noise=True)
+
+
+def _pooled(model, records, beyond_noise: bool) -> float:
     sq, n = 0.0, 0
     for t, m, c, m0 in records:
         c = np.asarray(c, dtype=float)
@@ -82,8 +119,10 @@ def prediction_error(model, records) -> float:
             return float("inf")
         y = classes.response(model, t, m, m0=m0, c0=c0)
         sq += float(np.sum(((y - c) / span) ** 2))
+        if beyond_noise:
+            sq -= c.size * (noise_sd(c) / span) ** 2 * (1.0 + 1.0 / REST_SAMPLES)
         n += c.size
-    return math.sqrt(sq / n) if n else 0.0
+    return math.sqrt(max(sq, 0.0) / n) if n else 0.0
 
 
 def _uniform(record) -> bool:
@@ -94,12 +133,17 @@ def _uniform(record) -> bool:
 class PlanDecision:
     """What :class:`PlanLearner` decided: ``model`` the planning model from now on (None:
     the closed form on the SOPDT), ``changed`` whether that is new, ``reason`` in words,
-    ``candidates`` the selection's table."""
+    ``candidates`` the selection's table, ``evidence`` the held-out prediction error of
+    ``model`` (RMS, fraction of the change; module docstring), None when no record
+    independent of its fit has checked it (and for the closed form).  ``evidence`` stays
+    out of :meth:`to_dict` (the campaign's rows and the service's messages keep their
+    fields)."""
 
     model: object | None
     changed: bool
     reason: str
     candidates: list = field(default_factory=list)
+    evidence: float | None = None
 
     def to_dict(self) -> dict:
         return {"plan_model": None if self.model is None else classes.to_dict(self.model),
@@ -124,60 +168,78 @@ class PlanLearner:
         self._select = select
         self.model = None if isinstance(model, SOPDT) else model
         self.records: list = []
+        #: Held-out prediction error of :attr:`model` (:class:`PlanDecision`'s evidence).
+        self.evidence: float | None = None
+        self._fitted_on = None          # the record :attr:`model` was fitted on
+
+    def _decision(self, changed: bool, reason: str, table=()) -> PlanDecision:
+        return PlanDecision(self.model, changed, reason, list(table),
+                            None if self.model is None else self.evidence)
 
     def identified(self, record) -> PlanDecision:
         """The step test's record: choose the class (module docstring, 1)."""
         if not _uniform(record):
-            return PlanDecision(self.model, False, "step test not uniformly sampled: not "
-                                "classified")
+            return self._decision(False, "step test not uniformly sampled: not "
+                                  "classified")
         sel = self._select([record])
         self.records = [record]
+        if self.model is not None:        # a model file's: the step test checks it
+            self.evidence = model_error(self.model, [record])
         if sel.model is None:
-            return PlanDecision(self.model, False, f"no class fitted ({sel.reason})")
+            return self._decision(False, f"no class fitted ({sel.reason})")
         what = ("the SOPDT" if isinstance(sel.model, SOPDT)
                 else classes.describe(sel.model))
-        return PlanDecision(self.model, False, f"step test: {what} fits best "
-                            f"({sel.reason}); held out until a transient confirms a class",
-                            _table(sel))
+        return self._decision(False, f"step test: {what} fits best ({sel.reason}); held "
+                              "out until a transient confirms a class", _table(sel))
 
     def learn(self, record, sopdt: SOPDT, usable: bool = True) -> PlanDecision:
         """A finished transient's record (module docstring, 2); ``sopdt`` the SOPDT model
         in use (what the closed form would plan with); ``usable`` False for a transient
         that started moving (kept, not learnt from)."""
         if not usable:
-            return PlanDecision(self.model, False, "kept: the transient did not start at "
-                                "rest (no evidence)")
+            return self._decision(False, "kept: the transient did not start at rest (no "
+                                  "evidence)")
         if not _uniform(record):
-            return PlanDecision(self.model, False, "kept: the record is not uniformly "
-                                "sampled (not classified)")
+            return self._decision(False, "kept: the record is not uniformly sampled (not "
+                                  "classified)")
         held = self.records[-MAX_HELD:]
         self.records = held + [record]
         sel = self._select([record])
         if sel.model is None:
-            return PlanDecision(self.model, False, f"kept: no class fitted ({sel.reason})")
+            return self._decision(False, f"kept: no class fitted ({sel.reason})")
         if not held:
-            return self._adopt(sel, "nothing held out", sopdt)
+            return self._adopt(sel, "nothing held out", sopdt, None)
         current = self.model if self.model is not None else sopdt
         e_now = max(prediction_error(current, held), PREDICTION_FLOOR)
         e_new = max(prediction_error(sel.model, held), PREDICTION_FLOOR)
         if e_new <= e_now * (1.0 + HELD_OUT_SLACK):
-            return self._adopt(sel, f"held out: {e_new:.3g} against {e_now:.3g}", sopdt)
+            return self._adopt(sel, f"held out: {e_new:.3g} against {e_now:.3g}", sopdt,
+                               model_error(sel.model, held))
         miss = prediction_error(current, [record])
         if miss > REFUTED and e_new <= REFUTED:
             return self._adopt(sel, f"the model in use missed this record by {miss:.3g} "
-                               f"of the change (held out: {e_new:.3g})", sopdt)
-        return PlanDecision(self.model, False, f"kept: the fit ({classes.describe(sel.model)})"
-                            f" predicts the held-out records worse ({e_new:.3g} against "
-                            f"{e_now:.3g})", _table(sel))
+                               f"of the change (held out: {e_new:.3g})", sopdt,
+                               model_error(sel.model, held))
+        self._kept_evidence()
+        return self._decision(False, f"kept: the fit ({classes.describe(sel.model)}) "
+                              f"predicts the held-out records worse ({e_new:.3g} against "
+                              f"{e_now:.3g})", _table(sel))
 
-    def _adopt(self, sel, why: str, sopdt: SOPDT) -> PlanDecision:
+    def _kept_evidence(self) -> None:
+        """The model kept, checked on every record kept but the one it was fitted on."""
+        if self.model is not None:
+            unseen = [r for r in self.records if r is not self._fitted_on]
+            self.evidence = model_error(self.model, unseen) if unseen else None
+
+    def _adopt(self, sel, why: str, sopdt: SOPDT, evidence: float | None) -> PlanDecision:
         # An SOPDT, or a chain of one or two lags (an SOPDT too), is the closed form's.
         chosen = None if classes.as_sopdt(sel.model) is not None else sel.model
         changed = not same_model(chosen, self.model)
-        self.model = chosen
+        self.model, self.evidence = chosen, evidence
+        self._fitted_on = self.records[-1]
         what = "the closed form on the SOPDT" if chosen is None else classes.describe(chosen)
-        return PlanDecision(chosen, changed, f"plan with {what} ({why}; {sel.reason})",
-                            _table(sel))
+        return self._decision(changed, f"plan with {what} ({why}; {sel.reason})",
+                              _table(sel))
 
 
 def same_model(a, b, rel: float = SAME_REL) -> bool:

@@ -447,7 +447,8 @@ def run_campaign(plant: Plant, setpoints, model0, dt: float, *, rest: int = 30,
             t_, m_, c_ = step_test["record"]
             for d, lr in _distinct(ctl.plan_learners):
                 pd = lr.identified((t_, m_, c_, step_test["m0"]))
-                _use_plan_model(ctl, pd.model, retune, d if per_direction else None)
+                _use_plan_model(ctl, pd.model, retune, d if per_direction else None,
+                                pd.evidence)
     rows: list[CampaignRow] = []
     todo = list(setpoints)
     return _campaign(ctl, plant, todo, dt, rest, per_direction, max_samples, on_row,
@@ -481,11 +482,12 @@ def _distinct(learners: dict):
 
 
 def _use_plan_model(ctl: TimeOptimalController, model, retune: bool,
-                    direction: str | None = None) -> None:
-    """Plan on ``model`` (None: the closed form) for ``direction`` (None: both) and, with
-    ``retune``, re-tune the PID (:meth:`~controller.modes.TimeOptimalController.
+                    direction: str | None = None, evidence: float | None = None) -> None:
+    """Plan on ``model`` (None: the closed form) for ``direction`` (None: both), its
+    held-out ``evidence`` (:attr:`controller.planlearn.PlanDecision.evidence`) with it,
+    and, with ``retune``, re-tune the PID (:meth:`~controller.modes.TimeOptimalController.
     pid_model`: from the planning model's half-rule SOPDT when it has one)."""
-    ctl.set_plan_model(model, direction)
+    ctl.set_plan_model(model, direction, evidence)
     if retune:
         ctl.retune_pid()
 
@@ -502,7 +504,8 @@ def _plan_learning(ctl: TimeOptimalController, tr, rec, per_direction: bool,
     try:
         pd = learners[tr.direction].learn((*rec, tr.m_ref), ctl.model_for(tr.r0, tr.r),
                                           usable=usable)
-        _use_plan_model(ctl, pd.model, retune, tr.direction if per_direction else None)
+        _use_plan_model(ctl, pd.model, retune, tr.direction if per_direction else None,
+                        pd.evidence)
     except (ValueError, TypeError, ArithmeticError, np.linalg.LinAlgError) as e:
         return {"plan_model": None, "changed": False,
                 "reason": f"plan learning failed: {type(e).__name__}: {e}"}

@@ -2,17 +2,21 @@
 truth: the true plant simulated by plant_sim.linear (its own exact holds and dead-time
 queue) with a step input load and noise, the plant's own state, and plans simulated on
 the true plant with the load; in process, the moving start and the re-plan on the
-third-order plant before (the open-loop track) and after."""
+third-order plant before (the open-loop track) and after, and the gate on held-out
+evidence (a wrong model's filter refused on its own evidence, a near-exact fit's kept,
+none without evidence)."""
 import copy
+import functools
 
 import numpy as np
 import pytest
 
-from controller import estimator_lti
+from controller import classes, estimator_lti
 from controller.classes import Lags, Underdamped, linear
 from controller.estimator_lti import LoadFilter, plan_with_load
 from controller.models import SOPDT
 from controller.modes import TimeOptimalController
+from controller.planlearn import model_error
 from controller.segments import plan_segments, state_after
 from plant_sim.catalog import make_plant
 from plant_sim.linear import LinearPlant
@@ -152,28 +156,58 @@ def test_a_plan_with_the_load_puts_the_loaded_plant_at_rest_at_r_at_t5():
 
 # ------------------------------------------------------------------ in process
 
-def _in_process(monkeypatch, old, t_req, lead, replan, load=-0.0366, r=0.6):
-    """Third-order plant, its exact planning model: 0.5 -> 0.65 at 10 s; a load ``lead`` s
-    before ``t_req``; at ``t_req`` either a re-plan to ``r`` (``replan``) or, after a
-    5 s MANUAL move, a change to ``r`` while the process moves.  ``old``: the filters
-    never trusted, so the open-loop track (or its SOPDT fallback) plans, as before.
-    Returns (PV - r at t5 over the change, 2 % settling from the request, the start)."""
+PLANNED = {"third-order": Lags(1.0, (20.0, 10.0, 6.0), 2.0),
+           "triple-lag": Lags(1.0, (1.0, 1.0, 1.0), 0.0)}     # the catalog plants' own
+
+
+def _scale(name):
+    """The plant's time scale over the third-order plant's (its scenario's times)."""
+    return classes.time_scale(PLANNED[name]) / classes.time_scale(PLANNED["third-order"])
+
+
+def _bang_record(name):
+    """A noise-free record of a bang-bang change from rest on the catalog plant
+    ``(t, m, c, m0)``: what a planning model's held-out evidence is measured on."""
+    plant = make_plant(name)
+    dt, s = plant.scenario.dt, _scale(name)
+    n = lambda x: int(round(x * s / dt))
+    mvs = [0.5] * n(2) + [1.0] * n(17) + [0.0] * n(6) + [0.65] * n(80)
+    plant.reset(0.5)
+    t, c = [], []
+    for k, u in enumerate(mvs):
+        t.append(k * dt), c.append(plant.pv)
+        plant.step(dt, u)
+    return np.array(t), np.array(mvs), np.array(c), 0.5
+
+
+def _in_process(monkeypatch, old, t_req, lead, replan, load=-0.0366, r=0.6, *,
+                name="third-order", pm=None, evidence=0.0, model=None):
+    """The catalog plant ``name`` planned on ``pm`` (default its own model) with held-out
+    ``evidence``: 0.5 -> 0.65 at 10 s; a load ``lead`` s before ``t_req``; at ``t_req``
+    either a re-plan to ``r`` (``replan``) or, after a 5 s MANUAL move, a change to ``r``
+    while the process moves (times scaled by the plant's time scale).  ``old``: the
+    filters never trusted, so the open-loop track (or its SOPDT fallback) plans, as
+    before.  Returns (PV - r at t5 over the change, 2 % settling from the request, the
+    start)."""
     if old:
         monkeypatch.setattr(estimator_lti.FilterBank, "usable", lambda *a: None)
-    plant = make_plant("third-order")
-    dt = plant.scenario.dt
-    ctl = TimeOptimalController(SOPDT(1.0, 22.0, 0.45, 0.3), plant.mv_min, plant.mv_max,
-                                dt=dt, mv0=plant.mv, setpoint=plant.pv,
-                                plan_model=Lags(1.0, (20.0, 10.0, 6.0), 2.0))
+    plant = make_plant(name)
+    dt, s = plant.scenario.dt, _scale(name)
+    pm = PLANNED[name] if pm is None else pm
+    ctl = TimeOptimalController(model or SOPDT(1.0, 22.0, 0.45, 0.3), plant.mv_min,
+                                plant.mv_max, dt=dt, mv0=plant.mv, setpoint=plant.pv,
+                                plan_model=pm)
+    ctl.set_plan_model(pm, evidence=evidence)
     t, y, events, T, Y = 0.0, plant.pv, [], [], []
-    while t < 300.0:
-        if abs(t - 10.0) < dt / 2:
+    hit = lambda x: abs(t - x * s) < dt / 2
+    while t < 300.0 * s:
+        if hit(10.0):
             ctl.request_setpoint(0.65)
-        if abs(t - (t_req - lead)) < dt / 2:
+        if load and hit(t_req - lead):
             plant.set_load(load)
-        if not replan and abs(t - (t_req - 5.0)) < dt / 2:
+        if not replan and hit(t_req - 5.0):
             ctl.set_manual(0.8)
-        if abs(t - t_req) < dt / 2:
+        if hit(t_req):
             if not replan:
                 ctl.set_auto(0.65)
             ctl.request_setpoint(r)
@@ -193,19 +227,69 @@ def _in_process(monkeypatch, old, t_req, lead, replan, load=-0.0366, r=0.6):
     return off, T[out[-1] + 1] - ev["t"], ev
 
 
+def _evidence(pm, name="third-order"):
+    return model_error(pm, [_bang_record(name)])
+
+
 def test_a_moving_start_under_a_load_is_planned_from_the_filter(monkeypatch):
+    evidence = _evidence(PLANNED["third-order"])              # the plant's own: ~0
     before, settle_before, _ = _in_process(monkeypatch, True, 105.0, 40.0, False)
     monkeypatch.undo()
-    after, settle_after, ev = _in_process(monkeypatch, False, 105.0, 40.0, False)
+    after, settle_after, ev = _in_process(monkeypatch, False, 105.0, 40.0, False,
+                                          evidence=evidence)
     assert ev["start"] == "moving" and "segments" in ev["plan"]
     assert abs(after) < 0.05 and abs(after) < 0.5 * abs(before)
     assert settle_after < settle_before
 
 
+def test_a_near_exact_fit_with_small_evidence_keeps_the_filters_gain(monkeypatch):
+    """A fit of the third-order plant's class from a noisy record (its lags off by up to
+    15 %): on a record it was not fitted on it predicts within the limit, and the
+    moving start under a load gains as the exact model's does."""
+    fit = Lags(0.99764, (20.282, 8.9611, 6.8815), 1.928)
+    evidence = _evidence(fit)
+    assert 0 < evidence <= estimator_lti.EVIDENCE_LIMIT
+    before, settle_before, _ = _in_process(monkeypatch, True, 105.0, 40.0, False, pm=fit)
+    monkeypatch.undo()
+    after, settle_after, _ = _in_process(monkeypatch, False, 105.0, 40.0, False, pm=fit,
+                                         evidence=evidence)
+    assert abs(after) < 0.05 and abs(after) < 0.5 * abs(before)
+    assert settle_after < settle_before
+
+
+def test_without_evidence_the_old_path_plans(monkeypatch):
+    """A planning model no held-out record has checked (a model file's): the open-loop
+    track, exactly as with the filters never trusted."""
+    old = _in_process(monkeypatch, True, 105.0, 40.0, False)
+    monkeypatch.undo()
+    none = _in_process(monkeypatch, False, 105.0, 40.0, False, evidence=None)
+    assert none[:2] == old[:2] and none[2]["plan"] == old[2]["plan"]
+
+
+def test_a_wrong_models_filter_is_refused_on_its_held_out_evidence(monkeypatch):
+    """The triple-lag plant planned on lags (1.2, 0.9, 0.8) s, a re-plan without a load:
+    its filter takes the model's error during the bang for a load and the re-plan misses
+    more than the open-loop track's.  Its own held-out evidence (a bang record of the
+    plant) is over the limit, and with it the re-plan is the old path's."""
+    wrong = Lags(1.0, (1.2, 0.9, 0.8), 0.05)
+    sopdt = SOPDT(0.98555, 1.32, 1.0, 0.3482)
+    evidence = _evidence(wrong, "triple-lag")
+    assert evidence > estimator_lti.EVIDENCE_LIMIT
+    run = functools.partial(_in_process, monkeypatch, name="triple-lag", pm=wrong,
+                            model=sopdt, load=0.0)
+    old = run(True, 36.0, 0.0, True)
+    monkeypatch.undo()
+    trusted = run(False, 36.0, 0.0, True, evidence=0.0)       # as before the gate
+    gated = run(False, 36.0, 0.0, True, evidence=evidence)
+    assert abs(trusted[0]) > abs(old[0]) + 0.02 and trusted[1] > old[1]   # the defect
+    assert gated[:2] == old[:2] and gated[2]["plan"] == old[2]["plan"]
+
+
 def test_a_replan_under_a_load_is_planned_from_the_filter(monkeypatch):
     before, settle_before, _ = _in_process(monkeypatch, True, 36.0, 30.0, True)
     monkeypatch.undo()
-    after, settle_after, ev = _in_process(monkeypatch, False, 36.0, 30.0, True)
+    after, settle_after, ev = _in_process(monkeypatch, False, 36.0, 30.0, True,
+                                          evidence=_evidence(PLANNED["third-order"]))
     assert ev["kind"] == "replanned" and "segments" in ev["plan"]
     # Better, not perfect: 30 s after the load the PV has shown only part of it.
     assert abs(after) < 0.7 * abs(before) and settle_after < settle_before
@@ -226,13 +310,18 @@ def test_the_bank_trusts_a_filter_that_predicts_the_pv_and_not_one_that_does_not
     pm = MODELS["third-order"]
     right = _bank_on(pm, pm)
     assert len(right.filters) == 1                          # one filter per model
-    assert right.usable(Lags(1.0, (20.0, 10.0, 6.0), 2.05), 0.1) is right.filters[0][1]
-    assert right.usable(MODELS["underdamped"], 0.1) is None      # no filter on that
+    assert right.usable(Lags(1.0, (20.0, 10.0, 6.0), 2.05), 0.1, 0.0) is right.filters[0][1]
+    assert right.usable(MODELS["underdamped"], 0.1, 0.0) is None   # no filter on that
+    # Not without held-out evidence within the limit, however well it predicts.
+    assert right.usable(pm, 0.1, None) is None
+    assert right.usable(pm, 0.1, 1.01 * estimator_lti.EVIDENCE_LIMIT) is None
+    assert right.usable(pm, 0.1, estimator_lti.EVIDENCE_LIMIT) is right.filters[0][1]
     # The same filter on a plant it does not describe: its one-step misses exceed both
     # the rival's (here none) and the floor of the change, so it is not planned from.
     wrong = _bank_on(Lags(1.0, (4.0,), 0.3), pm)
-    assert wrong.usable(pm, 0.05) is None
+    assert wrong.usable(pm, 0.05, 0.0) is None
     # ... unless the rival predicts worse still.
-    assert _bank_on(Lags(1.0, (4.0,), 0.3), pm, rival=1.0).usable(pm, 0.05) is not None
+    worse = _bank_on(Lags(1.0, (4.0,), 0.3), pm, rival=1.0)
+    assert worse.usable(pm, 0.05, 0.0) is not None
     fresh = estimator_lti.FilterBank([pm], 0.0, 0.5, 0.5, noise_sd=1e-3)
-    assert fresh.usable(pm, 0.1) is None                     # not warmed up
+    assert fresh.usable(pm, 0.1, 0.0) is None                # not warmed up
