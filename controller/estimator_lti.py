@@ -129,7 +129,10 @@ noise-free), gain 0.9 lags (18, 12, 4) s 0.068, gain 1.1 0.089; triple-lag (1.2,
 underdamped 0.091.  An evidence from the step test alone is weak (its change is smaller
 against the noise: fitted models 0.011-0.015 there), so a model is often trusted only
 from its second held-out record.  Without evidence (a model file's, a test's) the old
-path plans, as before this filter existed.
+path plans, as before this filter existed.  A re-plan mid-transient is never planned
+from the filter (:meth:`controller.modes.TimeOptimalController._replan_of`): mid-bang
+even a near-exact fit's filter takes the fit's small error for a load (third-order, no
+load: 15.2 s to 2 % from the track, 46.2 s from the filter).
 
 A filter is used once it has taken :data:`WARM_UPDATES` samples, unless its one-step
 predictions are badly worse than the SOPDT estimator's over the same samples: the root

@@ -29,11 +29,13 @@ since the last.  Its estimate is in :meth:`TimeOptimalController.status` (``esti
   the PID still settling a previous change, an operator's MANUAL move) is planned from
   the running estimate and marked ``start="moving"``.  Re-plans mid-transient use the
   running estimate too (:func:`controller.estimator.plan_with_disturbance`).  On a
-  planning model beyond the SOPDT both start from that model's own Kalman filter
-  (:mod:`controller.estimator_lti`, one per planning model, started with the track at
-  each change from rest): its state and load estimate, so a load since the rest point
-  is in the plan; only for a planning model proven on held-out records (the evidence
-  given to :meth:`TimeOptimalController.set_plan_model`), else from its open-loop track.
+  planning model beyond the SOPDT a moving start starts from that model's own Kalman
+  filter (:mod:`controller.estimator_lti`, one per planning model, started with the
+  track at each change from rest): its state and load estimate, so a load since the
+  rest point is in the plan; only for a planning model proven on held-out records (the
+  evidence given to :meth:`TimeOptimalController.set_plan_model`), else from its
+  open-loop track.  A re-plan starts from the track (:meth:`TimeOptimalController.
+  _replan_of` says why).
 * **Fast finish.**  At t5, before the hand-off, the estimator predicts the PV with ``mf``
   held for :data:`FINISH_HORIZON` major time constants; if it leaves the settling band
   (and :data:`CORRECTION_SIGMAS` of the prediction's SD), a corrective minimum-time
@@ -576,7 +578,7 @@ class TimeOptimalController:
         ``evidence`` is the model's held-out prediction error beyond the PV's noise (RMS,
         fraction of the change: :attr:`controller.planlearn.PlanDecision.evidence`), None
         when no record independent of its fit has checked it (a model file's, a test's).
-        Moving starts and re-plans start from the model's Kalman filter only on evidence
+        Moving starts (not re-plans) start from the model's Kalman filter only on evidence
         within :data:`controller.estimator_lti.EVIDENCE_LIMIT`; else from its open-loop
         track, as before the filter existed."""
         if isinstance(model, SOPDT):
@@ -1232,17 +1234,20 @@ class TimeOptimalController:
 
     def _replan_of(self, r: float) -> _Plan:
         """A re-plan of the running transient to ``r``: from the planning model's state
-        (its filter's, else its track's), the estimate, or the model run open loop
-        (``estimate=False``)."""
+        (its track's), the estimate, or the model run open loop (``estimate=False``).
+
+        Not from the planning model's filter (as a moving start is): mid-bang a PV off
+        the model's path is a load or the model's own error, and the filter's fast load
+        estimate takes both for a load.  Measured (tests/test_estimator_lti.py's
+        harness, third-order plant, a near-exact fit, re-plan at 36 s): without a load
+        -0.2 % of the change at t5 and 15.2 s to 2 % on the track, -2.2 % and 46.2 s
+        from the filter; with a load 30 s before, -53.8 % / 114.9 s against -23.7 % /
+        96.6 s.  A re-plan without a load is the common one."""
         tr = self.transient
         if tr.lin is not None and self._track is not None:
-            loaded = self._plan_loaded(tr.plan_model, r, r - tr.r0)
-            if loaded is not None:
-                res = loaded[0]
-            else:                         # the open-loop track, no load
-                x0, hist = self._track.state(tr.lin, self.t)
-                res = plan_segments(tr.lin, x0, hist, r, self.mv_max, self.mv_min,
-                                    objective=self.objective, band=self.settle_band)
+            x0, hist = self._track.state(tr.lin, self.t)
+            res = plan_segments(tr.lin, x0, hist, r, self.mv_max, self.mv_min,
+                                objective=self.objective, band=self.settle_band)
             return _Plan(res, True, tr.c_ref, tr.m_ref, tr.model, self.est,
                          plan_model=tr.plan_model, lin=tr.lin)
         if self.est is not None:

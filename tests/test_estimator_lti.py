@@ -1,10 +1,10 @@
 """The Kalman filter on a planning model (controller.estimator_lti) against independent
 truth: the true plant simulated by plant_sim.linear (its own exact holds and dead-time
 queue) with a step input load and noise, the plant's own state, and plans simulated on
-the true plant with the load; in process, the moving start and the re-plan on the
-third-order plant before (the open-loop track) and after, and the gate on held-out
-evidence (a wrong model's filter refused on its own evidence, a near-exact fit's kept,
-none without evidence)."""
+the true plant with the load; in process, the moving start on the third-order plant
+before (the open-loop track) and after, the re-plan still from the track, and the gate
+on held-out evidence (a wrong model's filter refused on its own evidence, a near-exact
+fit's kept, none without evidence)."""
 import copy
 import functools
 
@@ -267,32 +267,41 @@ def test_without_evidence_the_old_path_plans(monkeypatch):
 
 
 def test_a_wrong_models_filter_is_refused_on_its_held_out_evidence(monkeypatch):
-    """The triple-lag plant planned on lags (1.2, 0.9, 0.8) s, a re-plan without a load:
-    its filter takes the model's error during the bang for a load and the re-plan misses
-    more than the open-loop track's.  Its own held-out evidence (a bang record of the
-    plant) is over the limit, and with it the re-plan is the old path's."""
+    """The triple-lag plant planned on lags (1.2, 0.9, 0.8) s, a moving start soon after
+    the first change's hand-off, without a load: its filter takes the model's error
+    during the bang for a load and the change settles later than from the open-loop
+    track.  Its own held-out evidence (a bang record of the plant) is over the limit,
+    and with it the change is planned as on the old path."""
     wrong = Lags(1.0, (1.2, 0.9, 0.8), 0.05)
     sopdt = SOPDT(0.98555, 1.32, 1.0, 0.3482)
     evidence = _evidence(wrong, "triple-lag")
     assert evidence > estimator_lti.EVIDENCE_LIMIT
     run = functools.partial(_in_process, monkeypatch, name="triple-lag", pm=wrong,
                             model=sopdt, load=0.0)
-    old = run(True, 36.0, 0.0, True)
+    old = run(True, 45.0, 0.0, False)
     monkeypatch.undo()
-    trusted = run(False, 36.0, 0.0, True, evidence=0.0)       # as before the gate
-    gated = run(False, 36.0, 0.0, True, evidence=evidence)
-    assert abs(trusted[0]) > abs(old[0]) + 0.02 and trusted[1] > old[1]   # the defect
+    trusted = run(False, 45.0, 0.0, False, evidence=0.0)      # as before the gate
+    gated = run(False, 45.0, 0.0, False, evidence=evidence)
+    assert trusted[2]["start"] == "moving" and trusted[1] > 1.1 * old[1]   # the defect
     assert gated[:2] == old[:2] and gated[2]["plan"] == old[2]["plan"]
 
 
-def test_a_replan_under_a_load_is_planned_from_the_filter(monkeypatch):
-    before, settle_before, _ = _in_process(monkeypatch, True, 36.0, 30.0, True)
+@pytest.mark.parametrize("load", [0.0, -0.0366])
+def test_a_replan_is_planned_from_the_track_not_the_filter(monkeypatch, load):
+    """A re-plan mid-bang on a near-exact fit with evidence well within the limit: the
+    plan is the open-loop track's, whatever the filter says (modes._replan_of); without
+    a load it puts the PV at r at t5 within the 2 % band."""
+    fit = Lags(0.99764, (20.282, 8.9611, 6.8815), 1.928)
+    evidence = _evidence(fit)
+    assert evidence <= estimator_lti.EVIDENCE_LIMIT
+    old = _in_process(monkeypatch, True, 36.0, 30.0, True, load=load, pm=fit)
     monkeypatch.undo()
-    after, settle_after, ev = _in_process(monkeypatch, False, 36.0, 30.0, True,
-                                          evidence=_evidence(PLANNED["third-order"]))
-    assert ev["kind"] == "replanned" and "segments" in ev["plan"]
-    # Better, not perfect: 30 s after the load the PV has shown only part of it.
-    assert abs(after) < 0.7 * abs(before) and settle_after < settle_before
+    new = _in_process(monkeypatch, False, 36.0, 30.0, True, load=load, pm=fit,
+                      evidence=evidence)
+    assert new[2]["kind"] == "replanned" and "segments" in new[2]["plan"]
+    assert new[:2] == old[:2] and new[2]["plan"] == old[2]["plan"]
+    if not load:
+        assert abs(new[0]) < 0.02
 
 
 def _bank_on(plant_pm, pm, rival=0.0, n=600):
