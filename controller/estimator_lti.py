@@ -82,7 +82,9 @@ open-loop track (old)  -39.0 %, 112 s    -21.4 %, 119 s    -39.5 %, 112 s   14.8
 1 s                    -26.6 %, 104 s    +2.9 %, 52 s      -28.7 %, 106 s   1.7 %
 =====================  ================  ================  ===============  ==========
 
-(The harness is ``tests/test_estimator_lti.py``'s ``_in_process``.)  15 s after a load
+(The harness is ``tests/test_estimator_lti.py``'s ``_in_process``.  The re-plan column
+was the filter's tuning measured on re-plans; re-plans are now planned from the track,
+not the filter: :meth:`controller.modes.TimeOptimalController._replan_of`.)  15 s after a load
 the PV has shown only a few per cent of it through three lags, and no tuning that keeps
 the noise down finds it; 40 s after, the default does.  At the default the estimate
 averages little (``|gain|`` times ``d``'s SD is about 0.8 of one sample's noise SD at

@@ -31,7 +31,7 @@ since the last.  Its estimate is in :meth:`TimeOptimalController.status` (``esti
   running estimate too (:func:`controller.estimator.plan_with_disturbance`).  On a
   planning model beyond the SOPDT a moving start starts from that model's own Kalman
   filter (:mod:`controller.estimator_lti`, one per planning model, started with the
-  track at each change from rest): its state and load estimate, so a load since the
+  track at each change from rest and when the track is renewed at rest): its state and load estimate, so a load since the
   rest point is in the plan; only for a planning model proven on held-out records (the
   evidence given to :meth:`TimeOptimalController.set_plan_model`), else from its
   open-loop track.  A re-plan starts from the track (:meth:`TimeOptimalController.
@@ -577,7 +577,8 @@ class TimeOptimalController:
 
         ``evidence`` is the model's held-out prediction error beyond the PV's noise (RMS,
         fraction of the change: :attr:`controller.planlearn.PlanDecision.evidence`), None
-        when no record independent of its fit has checked it (a model file's, a test's).
+        when no record independent of its fit has checked it (a model file's, a test's;
+        a value that is not a finite number counts as none).
         Moving starts (not re-plans) start from the model's Kalman filter only on evidence
         within :data:`controller.estimator_lti.EVIDENCE_LIMIT`; else from its open-loop
         track, as before the filter existed."""
@@ -593,7 +594,9 @@ class TimeOptimalController:
             if classes.as_sopdt(model) is not None:
                 model = None
         if evidence is not None and not _finite_number(evidence):
-            raise ValueError(f"invalid plan-model evidence: {evidence!r}")
+            # No figure (a record without a PV change gives inf): no evidence, so the
+            # model is still planned on and only its filter stays unused.
+            evidence = None
         for d in (UP, DOWN) if direction is None else (direction,):
             self.plan_models[d] = model
             self.plan_evidence[d] = None if model is None else evidence
@@ -1288,7 +1291,7 @@ class TimeOptimalController:
     def _new_track(self, t: float, c_ref: float, m_ref: float) -> None:
         """The track from the rest point ``(c_ref, m_ref)`` at ``t`` (s), and with it the
         Kalman filters of the planning models in use (:class:`~controller.estimator_lti.
-        FilterBank`), which a moving start and a re-plan start from."""
+        FilterBank`), which a moving start starts from."""
         self._track = _Track(t, c_ref, m_ref)
         pms = [pm for pm in self.plan_models.values() if pm is not None]
         self._kf = (FilterBank(pms, t, c_ref, m_ref, noise_sd=self._noise_scale(c_ref))
@@ -1331,7 +1334,9 @@ class TimeOptimalController:
         (:class:`_Track`), linear about that rest point (or the SOPDT's, when that is
         far from the estimate: :data:`TRACK_MISMATCH`)."""
         loaded = self._plan_loaded(pm, r, r - c_ref)
-        if loaded is not None:           # from the planning model's filter: the load in
+        if loaded is not None and loaded[0].ok:   # the filter's: the load in
+            # (Not ok: a passing spike of the load estimate can put mf past a limit for
+            # a moment; the track's plan below is then still asked.)
             return _Plan(loaded[0], False, c_ref, m_ref, model, est, MOVING,
                          plan_model=pm, lin=loaded[1])
         lin, x0, hist = self._track.on(pm, self.t)

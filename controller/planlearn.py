@@ -31,9 +31,9 @@ the numerical planner (:mod:`controller.segments`), and on which:
 
 Evidence: every decision carries :attr:`PlanDecision.evidence`, the held-out prediction
 error beyond the PV's noise (:func:`model_error`) of the planning model it leaves in
-use, over records independent of that model's
-own fit (for a model adopted, the records held out at its adoption; for one kept, the
-records it has seen since, the newest included; for a model file's, the step test);
+use, over records independent of that model's own fit (for a model adopted, the records
+held out at its adoption; for one kept, every record kept but the one it was fitted on,
+the newest included; for a model file's, the step test);
 None for the closed form, or for a model no independent record has checked (adopted
 with nothing held out).  The controller trusts the planning model's Kalman filter only
 on that evidence (:meth:`controller.modes.TimeOptimalController.set_plan_model`): a

@@ -242,6 +242,7 @@ class ControllerService:
                                     setpoint=setpoint, fallback_delay=self._fallback_delay)
         if old is not None:                 # counters are totals since start
             ctl.counters = old.counters
+            ctl.plan_evidence = dict(old.plan_evidence)   # it goes with plan_models
         self.ident.hold(ctl, mv0)           # the MV still until the step test
         return ctl
 

@@ -10,6 +10,7 @@ refusal, and it says how often it had to.
 """
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
@@ -29,17 +30,30 @@ def ddc(*args, timeout: float = 120, env: dict | None = None, cwd=None,
     return p.returncode, p.stdout, p.stderr
 
 
+def watchdog_trips(state, loop: str | None = None) -> int:
+    """The controller's ``watchdog_trips`` counter (of ``loop``, or the only loop), from
+    ``ddc status --json``."""
+    code, out, err = ddc("status", "--state", str(state), "--json", "--wait", "2", timeout=60)
+    st = json.loads(out)
+    rows = st.get("loops") or [st]
+    row = next(r for r in rows if loop is None or r.get("loop") == loop)
+    return int(row["controller_status"]["counters"]["watchdog_trips"])
+
+
 def setpoint(state, r, *args: str, tries: int = 8, pause: float = 0.3,
              timeout: float = 120) -> tuple[int, str, str]:
     """``ddc setpoint --state STATE R ARGS`` until it is not refused because the
-    controller reports BAD (at most ``tries`` times, ``pause`` s apart); asserts the
-    last answer is ``accepted`` (``previewed`` with ``--preview``: exit 0) and returns
-    it."""
+    controller reports BAD (at most ``tries`` times, ``pause`` s apart), and only if that
+    controller's watchdog did trip (a BAD without one is a defect, not load); asserts
+    the last answer is ``accepted`` (``previewed`` with ``--preview``: exit 0) and
+    returns it."""
+    loop = args[args.index("--loop") + 1] if "--loop" in args else None
     for i in range(tries):
         code, out, err = ddc("setpoint", "--state", str(state), str(r), *args,
                              timeout=timeout)
         if BAD not in out or i == tries - 1:
             break
+        assert watchdog_trips(state, loop) > 0, f"refused as BAD with no watchdog trip: {out}"
         print(f"setpoint {r}: refused while the controller reported BAD (try {i + 1}); "
               "asking again")
         time.sleep(pause)

@@ -304,7 +304,9 @@ def test_watchdog_bad_on_lost_samples_aborts_the_transient_and_resumes_bumplessl
     # No samples: BAD within the timeout, and the plan under way is over: aborted, its
     # file closed with the reason, never refitted.
     bad = bus.wait_status(lambda s: s["condition"] == "BAD")
-    assert time.monotonic() - sent < timeout + margin
+    # Not before the configured timeout (this plant's default is 0.1 s), and within it
+    # plus a loaded host's margin.
+    assert timeout - 0.05 <= time.monotonic() - sent < timeout + margin
     aborted = bus.wait_n("transient_event", 1, kind="transient_aborted")[0]
     assert "PV timeout" in aborted["reason"] and aborted["r"] == pytest.approx(0.65)
     s = bus.wait_status(lambda s: s["counters"]["transients_aborted"] == 1)

@@ -396,7 +396,9 @@ def test_lockstep_stall_holds_reports_and_resumes(failsafe):
 
 
 def test_realtime_timeout_goes_to_failsafe_and_back():
-    with plant_process("--mode", "realtime", "--speed", 50, "--dt", 0.2, "--mv-timeout", 0.3,
+    # An MV timeout of 1.5 s, far from the realtime default (0.5 s), so the window below
+    # tells the configured one from the default even with a loaded host's slack.
+    with plant_process("--mode", "realtime", "--speed", 50, "--dt", 0.2, "--mv-timeout", 1.5,
                        "--failsafe", 0.2, "--status-period", 0.2) as p, \
             zsession(p.endpoint) as zs:
         answering = threading.Event()
@@ -413,7 +415,7 @@ def test_realtime_timeout_goes_to_failsafe_and_back():
         assert ctl.wait(lambda: any(w > t_stop and m.get("mv_applied") == 0.2
                                     for w, m in ctl.samples), 5)
         w_fs = next(w for w, m in ctl.samples if w > t_stop and m.get("mv_applied") == 0.2)
-        assert 0.3 - 0.05 <= w_fs - t_stop <= 0.3 + 1.0, w_fs - t_stop
+        assert 1.5 - 0.05 <= w_fs - t_stop <= 1.5 + 1.0, w_fs - t_stop
         st = ctl.status_where(lambda s: s["condition"] == "mv_timeout", 3, after=t_stop)[1]
         assert st["mv_source"] == "failsafe" and st["mv"] == 0.2
         assert st["counters"]["timeouts"] == before + 1 and st["counters"]["stalls"] == 0
