@@ -257,6 +257,18 @@ def test_a_near_exact_fit_with_small_evidence_keeps_the_filters_gain(monkeypatch
     assert settle_after < settle_before
 
 
+@pytest.mark.parametrize("bad", [float("inf"), float("nan")])
+def test_an_evidence_that_is_no_number_is_none_and_the_model_still_in_force(bad):
+    """A record without a PV change gives the learner an infinite error: the model it
+    adopted still goes in (the learner and the controller agree), without a filter."""
+    pm = PLANNED["third-order"]
+    ctl = TimeOptimalController(SOPDT(1.0, 22.0, 0.45, 0.3), 0.0, 1.0, dt=0.1, mv0=0.5,
+                                setpoint=0.5)
+    ctl.set_plan_model(pm, evidence=bad)
+    assert ctl.plan_models == {"up": pm, "down": pm}
+    assert ctl.plan_evidence == {"up": None, "down": None}
+
+
 def test_without_evidence_the_old_path_plans(monkeypatch):
     """A planning model no held-out record has checked (a model file's): the open-loop
     track, exactly as with the filters never trusted."""
