@@ -74,10 +74,15 @@ class SampleOrder:
         which then decides the MV itself.
     """
 
-    #: How many of our last MVs a held MV is compared with: after a gap the plant may
-    #: still hold the one before our latest (that answer was in flight when samples
-    #: stopped), which is ours, not a fail-safe of its own.
-    RECENT = 3
+    #: How many of our last MVs (and fallback MVs) a held MV is compared with: after a
+    #: gap the plant may still hold one of many answers back, which is ours, not a
+    #: fail-safe of its own.  On a loaded host the answers reach a realtime plant late
+    #: and in bursts: a site of ten loops at 50x (100 samples/s each) held MVs 18
+    #: answers old, and with RECENT 3 a 0.14 s stall then took our own MV for a foreign
+    #: one, re-initialised the loop and lost a finished transient's refit.  256 answers
+    #: cover more than an MV timeout of the fastest plants (2.5 s at 100 samples/s); the
+    #: comparison runs only on the first sample after a gap.
+    RECENT = 256
 
     def __init__(self, tolerance: float, check_held: bool = True) -> None:
         self.tolerance = float(tolerance)
@@ -85,7 +90,7 @@ class SampleOrder:
         #: ``(seq, t, mv bytes)`` of the last answer, or None before the first.
         self.last: tuple[int, float, bytes] | None = None
         self._recent: deque = deque(maxlen=self.RECENT)
-        self._fallback: float | None = None    # the last fallback MV we sent
+        self._fallbacks: deque = deque(maxlen=self.RECENT)   # the fallback MVs we sent
         self._plan: tuple = ()                 # ... and the MVs of the last plan sent
 
     def classify(self, seq: int, t: float, held: float | None, after_gap: bool,
@@ -108,10 +113,11 @@ class SampleOrder:
         return Arrival.NEXT
 
     def ours(self, held: float, mv_now: float | None) -> bool:
-        """Whether ``held`` is ``mv_now``, one of the last MVs sent or the last fallback
-        MV sent (the plant applies it on its MV timeout: still our loop)."""
-        mvs = (*(() if mv_now is None else (mv_now,)), *self._recent,
-               *(() if self._fallback is None else (self._fallback,)), *self._plan)
+        """Whether ``held`` is ``mv_now``, one of the last MVs sent or one of the last
+        fallback MVs sent (the plant applies its latest on its MV timeout: still our
+        loop), or an MV of the last plan sent."""
+        mvs = (*(() if mv_now is None else (mv_now,)), *self._recent, *self._fallbacks,
+               *self._plan)
         return any(abs(held - mv) <= self.tolerance for mv in mvs)
 
     def answered(self, seq: int, t: float, mv: float, data: bytes,
@@ -122,7 +128,7 @@ class SampleOrder:
         self.last = (seq, t, data)
         self._recent.append(mv)
         if fallback is not None:
-            self._fallback = fallback
+            self._fallbacks.append(fallback)
         self._plan = tuple(u for _, u in plan) if plan else ()
 
     def forget(self) -> None:

@@ -31,16 +31,20 @@ def test_sample_order_places_each_sample_against_the_last_answer():
     assert order.classify(6, 0.6, None, False, 0.7) is Arrival.FIRST
 
 
-def test_after_a_gap_a_held_mv_none_of_our_last_three_is_foreign():
+def test_after_a_gap_a_held_mv_none_of_our_recent_answers_is_foreign():
     order = SampleOrder(1e-9)
-    for i, mv in enumerate((0.1, 0.2, 0.3, 0.4)):
-        order.answered(i, 0.1 * i, mv, b"")
-    # Ours: the latest, or one of the three before (in flight when samples stopped).
-    for held in (0.4, 0.3, 0.2, 0.9):
-        assert order.classify(9, 9.0, held, True, 0.9) is Arrival.NEXT, held
-    assert order.classify(9, 9.0, 0.1, True, 0.9) is Arrival.FOREIGN   # fell out of three
-    assert order.classify(9, 9.0, 0.1, False, 0.9) is Arrival.NEXT     # no gap: not asked
-    assert order.classify(9, 9.0, None, True, 0.9) is Arrival.NEXT     # not said
+    n = SampleOrder.RECENT + 1
+    mvs = [0.1 + 0.5 * i / n for i in range(n)]          # a slow ramp, as a PID's MV
+    for i, mv in enumerate(mvs):
+        order.answered(i, 0.1 * i, mv, b"", fallback=mv - 0.01)
+    # Ours: the latest, or any answer or fallback of the recent ones (on a loaded host
+    # the plant holds answers that reached it late: 18 back was measured), or now's.
+    for held in (mvs[-1], mvs[-2], mvs[-19], mvs[1], mvs[-19] - 0.01, 0.9):
+        assert order.classify(n + 5, 9e3, held, True, 0.9) is Arrival.NEXT, held
+    assert order.classify(n + 5, 9e3, mvs[0], True, 0.9) is Arrival.FOREIGN  # fell out
+    assert order.classify(n + 5, 9e3, 0.05, True, 0.9) is Arrival.FOREIGN    # never ours
+    assert order.classify(n + 5, 9e3, 0.05, False, 0.9) is Arrival.NEXT  # no gap: not asked
+    assert order.classify(n + 5, 9e3, None, True, 0.9) is Arrival.NEXT   # not said
     assert SampleOrder(1e-9, check_held=False).classify(0, 0.0, 0.1, True, 0.9) \
         is Arrival.FIRST
     own = SampleOrder(1e-9, check_held=False)     # the controller's own fail-safe decides
