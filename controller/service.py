@@ -38,7 +38,8 @@ no MV is sent (there is nothing to answer), so the plant holds its last MV or ap
 its own fail-safe.  When samples return the condition is OK again and the loop carries
 on where it was.  The mode logic is re-initialised from the new sample (set point = PV,
 MV = its ``mv_applied``, bumpless) when the plant restarted, or when it is holding
-an MV that is none of our last three answers (its fail-safe).  With ``failsafe``
+an MV that is none of our recent answers or fallbacks (its fail-safe:
+:class:`controller.arrivals.SampleOrder`).  With ``failsafe``
 configured the controller itself goes to MANUAL at that MV when the timeout trips
 (abandoning any transient), and stays there until the next set point.
 
