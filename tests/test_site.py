@@ -118,8 +118,9 @@ def test_a_hosted_service_refuses_loop_options_beside_site(tmp_path):
 
 # -- whole sites ---------------------------------------------------------------------------
 
-def _site_text(n_tank: int, n_second: int, processes: str = "shared", groups=("main",)):
-    lines = ['[site]', 'name = "test-site"', 'clock = "realtime"', 'speed = 50',
+def _site_text(n_tank: int, n_second: int, processes: str = "shared", groups=("main",),
+               speed: float = 50):
+    lines = ['[site]', 'name = "test-site"', 'clock = "realtime"', f'speed = {speed:g}',
              f'processes = "{processes}"', '', '[defaults]', 'plant = "water-tank"',
              f'model = "{WT_MODEL}"']
     names = [f"TIC{i + 1:02d}" for i in range(n_tank)] + [f"FIC{i + 1:02d}" for i in range(n_second)]
@@ -177,7 +178,10 @@ def _run_site(tmp_path, text: str, names: list[str], changes: dict) -> dict:
 
 
 def test_a_site_of_ten_loops_comes_up_every_loop_makes_a_transient_and_all_stops(tmp_path):
-    text, names = _site_text(6, 4, groups=("east", "west"))
+    # 20x: 280 samples/s in all. At 50x (700/s) a loaded 2-core CI host let the answers
+    # reach the plants 18 samples late and, once, past the plants' 0.5 s MV timeout
+    # mid-transient: that change aborted, and the refit this test waits for never came.
+    text, names = _site_text(6, 4, groups=("east", "west"), speed=20)
     changes = {n: 71.5 if n.startswith("TIC") else 0.62 for n in names}
     seen = _run_site(tmp_path, text, names, changes)
     # Two groups: one process per service kind and group (plus the router).
