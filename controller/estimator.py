@@ -119,6 +119,15 @@ def _finite(*values) -> bool:
     return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
 
 
+def _check_sample(t, pv, mv, last: float | None) -> None:
+    """ValueError unless ``t``, ``pv`` and ``mv`` are finite and ``t`` is later than the
+    last update's time ``last`` (None before the first): a filter's update arguments."""
+    if not _finite(t, pv, mv):
+        raise ValueError(f"t, pv and mv must be finite (got {t!r}, {pv!r}, {mv!r})")
+    if last is not None and not t - last > 0:
+        raise ValueError(f"t={t!r} is not later than the last update ({last!r})")
+
+
 def _check_model(model, c_ref, m_ref) -> None:
     """ValueError unless ``model`` is a valid SOPDT and the rest point is finite."""
     if not isinstance(model, SOPDT):
@@ -266,13 +275,9 @@ class DisturbanceEstimator:
         ValueError
             A non-finite argument, or ``t`` not later than the previous update.
         """
-        if not _finite(t, pv, mv):
-            raise ValueError(f"t, pv and mv must be finite (got {t!r}, {pv!r}, {mv!r})")
+        _check_sample(t, pv, mv, self.t)
         if self.t is not None:
-            h = t - self.t
-            if not h > 0:
-                raise ValueError(f"t={t!r} is not later than the last update ({self.t!r})")
-            self._predict(h, float(mv))
+            self._predict(t - self.t, float(mv))
         self.t, self._mv = float(t), float(mv)
         self._Ud = self._u_at(self.t - self._dead, drop=True)
         self._correct(float(pv))

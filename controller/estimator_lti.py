@@ -155,7 +155,7 @@ from collections import deque
 import numpy as np
 
 from . import classes
-from .estimator import _finite
+from .estimator import _check_sample, _finite
 from .mintime import LinearModel, undelayed_state
 from .segments import plan_segments
 from .switching import INVALID, SwitchingResult
@@ -263,11 +263,8 @@ class LoadFilter:
         ValueError
             A non-finite argument, or ``t`` not later than the previous update.
         """
-        if not _finite(t, pv, mv):
-            raise ValueError(f"t, pv and mv must be finite (got {t!r}, {pv!r}, {mv!r})")
+        _check_sample(t, pv, mv, self.t)
         if self.t is not None:
-            if not t > self.t:
-                raise ValueError(f"t={t!r} is not later than the last update ({self.t!r})")
             self._predict(float(t), float(mv))
         self.t = float(t)
         self._correct(float(pv))

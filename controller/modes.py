@@ -1082,7 +1082,7 @@ class TimeOptimalController:
         """The planning models' filters take the sample under the MV the plant held:
         its word, else the last MV we sent (an operator's :meth:`set_manual` between
         samples changed ``self.mv``, not what the plant held)."""
-        if self._kf is not None and self._track is not None:
+        if self._kf is not None:            # (made and dropped with the track)
             sent = self.mv if self._mv_sent is None else self._mv_sent
             self._kf.update(t, pv, sent if held is None else held, self.est.innovation)
 
